@@ -1,0 +1,69 @@
+# mcgru — what a user can do. `make help` lists the targets.
+# Every target creates the project's virtual environment first when it is missing.
+
+CASE    ?= linear
+MODEL   ?= mcgru
+PRESET  ?= paper
+TRIALS  ?= 20
+WORKERS ?= 1
+DEVICES ?=
+STRATEGY ?=
+TUNED   ?=
+SET     ?=
+VENV    ?= .venv
+PYTHON  ?= python3
+# torch is installed first and on its own: the CPU wheel on these machines' disk by default;
+# set TORCH_SPEC (e.g. TORCH_SPEC='torch>=2.4') to use another build.
+TORCH_SPEC ?= torch==2.13.0
+
+PY    := $(VENV)/bin/python
+MCGRU := $(VENV)/bin/mcgru
+STAMP := $(VENV)/.installed
+
+TRAIN_FLAGS = --model $(MODEL) --preset $(PRESET) \
+	$(if $(DEVICES),--devices $(DEVICES)) $(if $(STRATEGY),--strategy $(STRATEGY)) \
+	$(if $(TUNED),--tuned) $(foreach s,$(SET),--set $(s))
+
+.DEFAULT_GOAL := help
+.PHONY: help venv test test-slow data train compare tune ui bench clean
+
+help: ## list the targets
+	@awk 'BEGIN {FS = ":.*## "} /^[a-z-]+:.*## / {printf "  make %-10s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
+	@echo "  variables: CASE=linear|bouc_wen|column MODEL=mcgru|gru|lstm|gru_static|lstm_static PRESET=paper|quick|smoke"
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@$(PY) -m pip install -q --upgrade pip
+	@$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q "$(TORCH_SPEC)"
+	$(PY) -m pip install -q -e ".[test]"
+	@touch $@
+
+venv: $(STAMP) ## create .venv and install mcgru with its test extras (idempotent)
+
+test: $(STAMP) ## run the test suite (fast presets; well inside CI's time)
+	$(PY) -m pytest -m "not slow" -q
+
+test-slow: $(STAMP) ## run the paper-scale checks marked slow
+	$(PY) -m pytest -m slow -q
+
+data: $(STAMP) ## build (or find) the cached dataset: make data CASE=bouc_wen PRESET=paper
+	$(MCGRU) data $(CASE) --preset $(PRESET)
+
+train: $(STAMP) ## train and log an MLflow run: make train CASE=column MODEL=mcgru PRESET=paper
+	$(MCGRU) train $(CASE) $(TRAIN_FLAGS)
+
+compare: $(STAMP) ## the paper's GRU/LSTM vs MC-GRU comparison: make compare CASE=bouc_wen
+	$(MCGRU) compare $(CASE) --preset $(PRESET)
+
+tune: $(STAMP) ## Optuna study: make tune CASE=column MODEL=mcgru TRIALS=20 WORKERS=2
+	$(MCGRU) tune $(CASE) --model $(MODEL) --preset $(PRESET) --trials $(TRIALS) --workers $(WORKERS)
+
+ui: $(STAMP) ## open the MLflow UI on 127.0.0.1 over ./mlruns
+	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db \
+		--default-artifact-root ./mlruns/artifacts --host 127.0.0.1 --port 5000
+
+bench: $(STAMP) ## speed benchmarks: training step, surrogate vs simulator, dataset builds -> bench.json
+	$(MCGRU) bench --out bench.json
+
+clean: ## remove caches of the tests (keeps data/, mlruns/ and .venv)
+	rm -rf .pytest_cache build *.egg-info

@@ -1,0 +1,5 @@
+import sys
+
+from mcgru.cli import main
+
+sys.exit(main())
