@@ -10,7 +10,7 @@ import importlib
 import sys
 
 # module name under mcgru.cli -> registers one or more sub-commands
-COMMAND_MODULES = ("data", "train", "tune", "bench")
+COMMAND_MODULES = ("records", "data", "column", "train", "tune", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
