@@ -1,0 +1,5 @@
+# MC-GRU (eq. 2-6): default keyword arguments of mcgru.models.build_model("mcgru", ...).
+# The paper does not state sizes; these are ours (the tuner searches them).
+hidden_size: 64
+num_layers: 2
+dropout: 0.0

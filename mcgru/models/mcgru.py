@@ -1,0 +1,177 @@
+"""MC-GRU network: stacked multi-channel GRU layers (paper eq. 2-6) and a linear displacement head.
+
+One layer, at time t (x_t its input, h_{t-1} its previous hidden state, k / m stiffness / mass):
+
+    r_t = σ(W_xr x_t + W_hr h_{t-1} + b_r)                       (eq. 2)
+    z_t = σ(W_xz x_t + W_hz h_{t-1} + b_z)                       (eq. 3)
+    S   = W_sh k + W_mh m + b_s                                  (eq. 4)
+    h̃_t = tanh(W_xh x_t + W_hh (r_t ⊙ h_{t-1}) + S + b_h)        (eq. 5)
+    h_t = (1 − z_t) ⊙ h_{t-1} + z_t ⊙ h̃_t                        (eq. 6)
+
+The reset gate acts *before* W_hh (unlike cuDNN's GRU) and S enters the candidate only. Each
+layer has its own W_sh, W_mh, b_s; layer l > 1 takes layer l − 1's hidden states as x_t.
+
+Implementation for speed: S is constant in time, so it is a per-sample bias of the candidate;
+the input projections of all time steps are one matrix product; only the two recurrent
+products stay inside the time loop, which runs in a custom autograd function with a
+hand-written backward (back-propagation through time) so autograd holds one node per layer
+instead of ~10 per time step. Weight gradients are summed over time in one product after the
+loop. Tensors inside a layer are time-major, [T, B, F].
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+def check_sizes(**sizes: int) -> None:
+    """Raise ValueError naming the first size argument that is not an integer >= 1."""
+    for name, value in sizes.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+
+
+def check_dropout(dropout: float) -> None:
+    """Raise ValueError unless 0 <= dropout < 1."""
+    if isinstance(dropout, bool) or not isinstance(dropout, (int, float)) or not 0 <= dropout < 1:
+        raise ValueError(f"dropout must be a number in [0, 1), got {dropout!r}")
+
+
+class _MCGRUScan(torch.autograd.Function):
+    """The recurrence of eq. 2, 3, 5, 6 given the precomputed input-side pre-activations.
+
+    forward(gates_x [T,B,3H], w_hrz [2H,H], w_hh [H,H]) -> hidden states [T,B,H], h_0 = 0.
+    gates_x[..., 0:H], [H:2H], [2H:3H] hold W_xr x + b_r, W_xz x + b_z and W_xh x + S + b_h;
+    w_hrz stacks W_hr over W_hz.
+    """
+
+    @staticmethod
+    def forward(ctx, gates_x, w_hrz, w_hh):
+        steps, batch, hidden3 = gates_x.shape
+        hidden = hidden3 // 3
+        states = gates_x.new_zeros(steps + 1, batch, hidden)  # states[t] = h_{t-1}
+        gates_rz = gates_x.new_empty(steps, batch, 2 * hidden)  # σ(·) of eq. 2-3: [r, z]
+        reset_state = gates_x.new_empty(steps, batch, hidden)  # r ⊙ h_{t-1}
+        candidate = gates_x.new_empty(steps, batch, hidden)  # h̃ of eq. 5
+        w_hrz_t, w_hh_t = w_hrz.t(), w_hh.t()
+        for t in range(steps):
+            h = states[t]
+            rz = torch.addmm(gates_x[t, :, : 2 * hidden], h, w_hrz_t, out=gates_rz[t]).sigmoid_()
+            torch.mul(rz[:, :hidden], h, out=reset_state[t])
+            n = torch.addmm(gates_x[t, :, 2 * hidden :], reset_state[t], w_hh_t, out=candidate[t])
+            n.tanh_()
+            torch.lerp(h, n, rz[:, hidden:], out=states[t + 1])  # eq. 6
+        ctx.save_for_backward(states, gates_rz, reset_state, candidate, w_hrz, w_hh)
+        return states[1:]
+
+    @staticmethod
+    def backward(ctx, grad_states):
+        states, gates_rz, reset_state, candidate, w_hrz, w_hh = ctx.saved_tensors
+        steps, batch, hidden = candidate.shape
+        previous = states[:-1]
+        reset, update = gates_rz[..., :hidden], gates_rz[..., hidden:]
+        # factors of the local derivatives that do not depend on the incoming gradient
+        d_zn = torch.stack(  # ∂h_t/∂(pre-activations of z, h̃) per unit of ∂L/∂h_t
+            ((candidate - previous) * update * (1 - update), update * (1 - candidate.square())),
+            dim=2,
+        )  # [T, B, 2, H]
+        d_r = previous * reset * (1 - reset)  # ∂(r ⊙ h)/∂(pre-activation of r) per unit
+        keep = 1 - update  # ∂h_t/∂h_{t-1}, direct path
+        grad_gates = grad_states.new_empty(steps, batch, 3 * hidden)  # ∂L/∂gates_x
+        grad_h = grad_states[-1].clone()
+        grad_reset_state = grad_states.new_empty(batch, hidden)
+        for t in range(steps - 1, -1, -1):
+            g = grad_gates[t]
+            torch.mul(grad_h.unsqueeze(1), d_zn[t], out=g[:, hidden:].view(batch, 2, hidden))
+            torch.mm(g[:, 2 * hidden :], w_hh, out=grad_reset_state)
+            torch.mul(grad_reset_state, d_r[t], out=g[:, :hidden])
+            if t == 0:
+                break
+            direct = torch.addcmul(grad_states[t - 1], grad_h, keep[t])
+            direct.addcmul_(grad_reset_state, reset[t])
+            grad_h = torch.addmm(direct, g[:, : 2 * hidden], w_hrz)
+        flat = grad_gates.view(steps * batch, 3 * hidden)
+        grad_w_hrz = flat[:, : 2 * hidden].t() @ previous.reshape(steps * batch, hidden)
+        grad_w_hh = flat[:, 2 * hidden :].t() @ reset_state.view(steps * batch, hidden)
+        return grad_gates, grad_w_hrz, grad_w_hh
+
+
+class MCGRULayer(nn.Module):
+    """One MC-GRU layer (eq. 2-6) over a whole sequence.
+
+    Parameters (packed, rows in the order reset, update, candidate):
+    ``weight_x`` [3H, I] = [W_xr; W_xz; W_xh], ``bias_x`` [3H] = [b_r; b_z; b_h],
+    ``weight_hrz`` [2H, H] = [W_hr; W_hz], ``weight_hh`` [H, H] = W_hh,
+    ``weight_s`` [H, structure_size] = [W_mh, W_sh] (columns follow the structure vector,
+    (mass, stiffness)), ``bias_s`` [H] = b_s. Initialised like ``nn.GRU``: U(±1/√H).
+    """
+
+    def __init__(self, input_size: int, hidden_size: int, structure_size: int = 2):
+        super().__init__()
+        check_sizes(input_size=input_size, hidden_size=hidden_size, structure_size=structure_size)
+        self.hidden_size = hidden_size
+        self.weight_x = nn.Parameter(torch.empty(3 * hidden_size, input_size))
+        self.bias_x = nn.Parameter(torch.empty(3 * hidden_size))
+        self.weight_hrz = nn.Parameter(torch.empty(2 * hidden_size, hidden_size))
+        self.weight_hh = nn.Parameter(torch.empty(hidden_size, hidden_size))
+        self.weight_s = nn.Parameter(torch.empty(hidden_size, structure_size))
+        self.bias_s = nn.Parameter(torch.empty(hidden_size))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        bound = 1.0 / math.sqrt(self.hidden_size)
+        for parameter in self.parameters():
+            nn.init.uniform_(parameter, -bound, bound)
+
+    def forward(self, x: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
+        """x [T, B, I] (time-major), structure [B, structure_size] -> hidden states [T, B, H]."""
+        hidden = self.hidden_size
+        s = nn.functional.linear(structure, self.weight_s, self.bias_s)  # eq. 4, [B, H]
+        gates_x = nn.functional.linear(x, self.weight_x, self.bias_x)  # all steps, [T, B, 3H]
+        zeros = s.new_zeros(s.shape[0], 2 * hidden)
+        gates_x = gates_x + torch.cat((zeros, s), dim=1)  # S enters the candidate only
+        return _MCGRUScan.apply(gates_x, self.weight_hrz, self.weight_hh)
+
+
+class MCGRU(nn.Module):
+    """MC-GRU network (paper Fig. 3): stacked MC-GRU layers, then a linear head per time step.
+
+    forward(ground_motion [B, T, input_size], structure [B, structure_size] (normalised mass,
+    stiffness)) -> displacement [B, T, output_size]. ``dropout`` acts between layers.
+    """
+
+    def __init__(
+        self,
+        hidden_size: int = 64,
+        num_layers: int = 2,
+        dropout: float = 0.0,
+        input_size: int = 1,
+        structure_size: int = 2,
+        output_size: int = 1,
+    ):
+        super().__init__()
+        check_sizes(
+            hidden_size=hidden_size,
+            num_layers=num_layers,
+            input_size=input_size,
+            structure_size=structure_size,
+            output_size=output_size,
+        )
+        check_dropout(dropout)
+        self.layers = nn.ModuleList(
+            MCGRULayer(input_size if i == 0 else hidden_size, hidden_size, structure_size)
+            for i in range(num_layers)
+        )
+        self.dropout = nn.Dropout(dropout)
+        self.head = nn.Linear(hidden_size, output_size)
+
+    def forward(self, ground_motion: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
+        h = ground_motion.transpose(0, 1)  # [T, B, I]
+        for i, layer in enumerate(self.layers):
+            if i > 0:
+                h = self.dropout(h)
+            h = layer(h, structure)
+        return self.head(h).transpose(0, 1)  # [B, T, output_size]

@@ -1,0 +1,152 @@
+"""Networks: MC-GRU against a literal step-by-step eq. 2-6, the registry, the shared interface."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from mcgru.models import MODELS, MCGRU, build_model, model_kwargs
+from mcgru.models.mcgru import _MCGRUScan
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs" / "models"
+
+
+def naive_mcgru(net: MCGRU, ground_motion: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
+    """Eq. 2-6 step by step, with the paper's weights unpacked from the documented layout."""
+    mass, stiffness = structure[:, 0:1], structure[:, 1:2]
+    inputs = ground_motion  # [B, T, I]
+    for layer in net.layers:
+        W_xr, W_xz, W_xh = layer.weight_x.chunk(3)
+        b_r, b_z, b_h = layer.bias_x.chunk(3)
+        W_hr, W_hz = layer.weight_hrz.chunk(2)
+        W_hh = layer.weight_hh
+        W_mh, W_sh = layer.weight_s[:, 0:1], layer.weight_s[:, 1:2]
+        b_s = layer.bias_s
+        h = torch.zeros(ground_motion.shape[0], layer.hidden_size, dtype=ground_motion.dtype)
+        outputs = []
+        for t in range(inputs.shape[1]):
+            x = inputs[:, t]
+            r = torch.sigmoid(x @ W_xr.T + h @ W_hr.T + b_r)  # eq. 2
+            z = torch.sigmoid(x @ W_xz.T + h @ W_hz.T + b_z)  # eq. 3
+            S = stiffness @ W_sh.T + mass @ W_mh.T + b_s  # eq. 4
+            candidate = torch.tanh(x @ W_xh.T + (r * h) @ W_hh.T + S + b_h)  # eq. 5
+            h = (1 - z) * h + z * candidate  # eq. 6
+            outputs.append(h)
+        inputs = torch.stack(outputs, dim=1)
+    return net.head(inputs)
+
+
+@pytest.mark.parametrize("num_layers", [1, 3])
+def test_mcgru_equals_naive_eq_2_to_6_outputs_and_gradients(num_layers):
+    torch.manual_seed(0)
+    net = MCGRU(hidden_size=5, num_layers=num_layers, input_size=2, output_size=3).double()
+    ground_motion = torch.randn(4, 11, 2, dtype=torch.float64, requires_grad=True)
+    structure = torch.randn(4, 2, dtype=torch.float64, requires_grad=True)
+    fast, reference = net(ground_motion, structure), naive_mcgru(net, ground_motion, structure)
+    assert fast.shape == (4, 11, 3)
+    torch.testing.assert_close(fast, reference, rtol=0, atol=1e-10)
+    weights = torch.randn_like(fast)  # a loss that weighs every output differently
+    wrt = [ground_motion, structure, *net.parameters()]
+    grads_fast = torch.autograd.grad((fast * weights).sum(), wrt)
+    grads_reference = torch.autograd.grad((reference * weights).sum(), wrt)
+    names = ["ground_motion", "structure", *(n for n, _ in net.named_parameters())]
+    for name, a, b in zip(names, grads_fast, grads_reference):
+        assert b.abs().max() > 0, name  # every input and parameter really matters
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-10, msg=name)
+
+
+def test_scan_backward_passes_gradcheck():
+    torch.manual_seed(1)
+    steps, batch, hidden = 5, 3, 4
+    gates_x = torch.randn(steps, batch, 3 * hidden, dtype=torch.float64, requires_grad=True)
+    w_hrz = torch.randn(2 * hidden, hidden, dtype=torch.float64, requires_grad=True)
+    w_hh = torch.randn(hidden, hidden, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(_MCGRUScan.apply, (gates_x, w_hrz, w_hh))
+
+
+def test_mcgru_structure_enters_only_the_candidate():
+    """With W_xh = W_hh = b_h = 0 and b_s = 0, S alone drives h̃ = tanh(S): a one-step check."""
+    net = MCGRU(hidden_size=3, num_layers=1).double()
+    layer = net.layers[0]
+    with torch.no_grad():
+        layer.weight_x.zero_()
+        layer.bias_x.zero_()  # r = z = σ(0) = 1/2 at h_0 = 0
+        layer.bias_s.zero_()
+        layer.weight_s.copy_(torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]))
+    structure = torch.tensor([[0.2, -0.5]], dtype=torch.float64)  # (mass, stiffness)
+    hidden = layer(torch.zeros(1, 1, 1, dtype=torch.float64), structure)  # [T=1, B=1, H]
+    expected = 0.5 * torch.tanh(torch.tensor([0.2, -0.5, -0.3], dtype=torch.float64))
+    torch.testing.assert_close(hidden[0, 0], expected, rtol=0, atol=1e-12)
+
+
+def test_mcgru_initialised_like_nn_gru():
+    hidden = 16
+    net = MCGRU(hidden_size=hidden, num_layers=2)
+    bound = 1 / math.sqrt(hidden)
+    for name, parameter in net.layers.named_parameters():
+        assert parameter.abs().max() <= bound, name
+        assert parameter.abs().max() > 0.5 * bound, name  # uniform over the range, not zeros
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_every_model_shapes_gradients_and_structure_use(name):
+    torch.manual_seed(2)
+    net = build_model(name, hidden_size=8, num_layers=2)
+    ground_motion = torch.randn(3, 20, 1)
+    structure = torch.randn(3, 2)
+    out = net(ground_motion, structure)
+    assert out.shape == (3, 20, 1)
+    out.square().mean().backward()
+    for parameter_name, parameter in net.named_parameters():
+        assert parameter.grad is not None and torch.isfinite(parameter.grad).all(), parameter_name
+    other = net(ground_motion, structure.flip(0))  # same records, structures swapped
+    uses_structure = name == "mcgru" or name.endswith("_static")
+    assert (not torch.allclose(out, other)) == uses_structure
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_sizes_change_the_network(name):
+    def count(**kwargs):
+        return sum(p.numel() for p in build_model(name, **kwargs).parameters())
+
+    assert count(hidden_size=8, num_layers=1) < count(hidden_size=16, num_layers=1)
+    assert count(hidden_size=8, num_layers=1) < count(hidden_size=8, num_layers=2)
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+@pytest.mark.parametrize("argument, value", [("hidden_size", 0), ("num_layers", 0),
+                                             ("hidden_size", 2.5), ("dropout", 1.0)])
+def test_impossible_sizes_raise_naming_the_argument(name, argument, value):
+    with pytest.raises(ValueError, match=argument):
+        build_model(name, **{argument: value})
+
+
+def test_registry_errors_list_valid_choices():
+    with pytest.raises(ValueError, match="valid: mcgru, gru, lstm, gru_static, lstm_static"):
+        build_model("transformer")
+    with pytest.raises(ValueError, match="hidden_units.*valid: hidden_size, num_layers, dropout"):
+        build_model("mcgru", hidden_units=8)
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_every_model_has_a_default_config_that_builds(name):
+    defaults = yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text())
+    assert set(defaults) <= set(model_kwargs(name))
+    assert {"hidden_size", "num_layers", "dropout"} <= set(defaults)
+    net = build_model(name, **defaults)
+    assert net(torch.zeros(1, 4, 1), torch.zeros(1, 2)).shape == (1, 4, 1)
+
+
+def test_mcgru_dropout_acts_between_layers_in_training_only():
+    torch.manual_seed(3)
+    net = MCGRU(hidden_size=8, num_layers=2, dropout=0.5)
+    x, s = torch.randn(2, 10, 1), torch.randn(2, 2)
+    assert not torch.allclose(net(x, s), net(x, s))
+    net.eval()
+    torch.testing.assert_close(net(x, s), net(x, s))
+    single = MCGRU(hidden_size=8, num_layers=1, dropout=0.5)  # nothing between layers
+    torch.testing.assert_close(single(x, s), single(x, s))
