@@ -220,6 +220,7 @@ def test_real_windows_start_at_5_percent_arias_and_hold_most_of_the_intensity():
         ({"acceleration": np.array([0.0, np.nan, 1.0]), "dt": 0.01}, "NaN"),
         ({"acceleration": np.ones(100), "dt": 0.0}, "dt must be a positive"),
         ({"acceleration": np.ones(100), "dt": -0.01}, "dt must be a positive"),
+        ({"acceleration": np.ones(100), "dt": None}, "dt must be a positive"),
         ({"acceleration": np.zeros(100), "dt": 0.01}, "zero everywhere"),
         ({"acceleration": np.ones(100), "dt": 1e-7}, "cannot be resampled"),
         ({"acceleration": np.ones(100), "dt": 0.01, "n_steps": 0}, "n_steps"),
