@@ -9,16 +9,21 @@ Preparation of one record (`prepare_record`), in this order:
 1. Anti-aliased resampling to ``dt_out`` with `scipy.signal.resample_poly` (polyphase FIR with a
    Kaiser window, cut-off at the new Nyquist frequency) at the rational ratio ``dt / dt_out``
    (e.g. 0.005 s -> 0.02 s is 1/4, 0.0024 s -> 0.02 s is 3/25). Decimating without the filter
-   would fold the 25-50 Hz content of a 0.005 s record onto 0-25 Hz.
+   would fold the 25-50 Hz content of a 0.005 s record onto 0-25 Hz. What the 0.02 s grid cannot
+   hold goes, and with it part of peaks made of > 25 Hz spikes: over the 88 FEMA components not
+   at 0.02 s the resampled PGA is within -7.6 % / +1.6 % of the PGA of their 0-25 Hz content,
+   and within 1 % (median) of the raw PGA, worst -26.5 % (Nahanni Site 2, 11 % of its energy
+   above 25 Hz; see tests/test_groundmotions.py).
 2. A window of ``n_steps`` samples that starts `ARIAS_LEAD_S` before the time the Arias intensity
    I_A(t) = pi / (2 g) * integral_0^t a(s)^2 ds reaches 5 % of its total (never before t = 0), so
    the quiet pre-event part of long records does not eat the 30 s. A record shorter than the
    window is zero-padded at its end.
 3. Where the window cuts a record (at its start when it begins after t = 0, at its end when the
-   record goes on after the window) the last / first `TAPER_S` seconds are multiplied by a half
+   record goes on after the window) its first / last `TAPER_S` seconds are multiplied by a half
    cosine (Hann) taper, so the sequence has no jump. The processed NGA records start and end at
    ~0 already, so their own ends are left as they are.
 4. Scaling to PGA = 1 g (`mcgru.units.G` m/s²); a record at another PGA is ``unit_record * pga_g``.
+   The window keeps the peak of every FEMA record, so each is scaled by its own PGA.
 """
 
 from __future__ import annotations
@@ -63,7 +68,7 @@ _MAX_RATIO_DENOMINATOR = 1000
 _RATIO_TOLERANCE = 1e-4  # relative error of up/down vs dt/dt_out: < 0.15 steps of drift over 1500
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class PreparedSet:
     """One record set prepared for the networks.
 
