@@ -1,0 +1,327 @@
+"""Case definitions: `configs/cases/<case>.yaml` read, validated and resolved into a `DatasetSpec`.
+
+A case names its simulator and parameters, its PGAs (g), where its structures come from
+(`configs/structures/<source>.yaml`, one table per split), its named fixed structures and its
+presets. A preset picks, per split, the structures (``all`` or a list of table row numbers
+``no``) and the records (``all`` or the first n components of the record split of
+`mcgru.groundmotions.load_split`), and may override ``pga_g``.
+
+`resolve` turns (case, preset, ground-motion set, fixed structure) into the exact list of
+structures, records and PGAs per split that a dataset holds. Two variants change the splits:
+
+* ``fixed_structure="baseline"``: every split uses that one structure with the split's records
+  (the paper's GRU/LSTM baselines, Tables 6 and 12).
+* ``ground_motion_set`` other than ``"farfield"``: an out-of-distribution test set, the case's
+  test structures (or the fixed structure) x every record of that set (``"nearfield"`` = pulse +
+  no-pulse). That dataset holds the test split only; training and validation keep using the
+  far-field dataset (`mcgru.data.datamodule.CaseDataModule` combines the two).
+
+Everything here reads YAML only (and `load_split` in `resolve`): no torch, no simulation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import importlib
+from pathlib import Path
+
+import yaml
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+CASES = ("linear", "bouc_wen", "column")
+PRESETS = ("paper", "quick", "smoke")
+SPLITS = ("train", "val", "test")
+GROUND_MOTION_SETS = ("farfield", "nearfield", "nearfield_pulse", "nearfield_no_pulse")
+"""Record sets a dataset can test on; ``"nearfield"`` is pulse + no-pulse together."""
+
+SIMULATORS = ("linear", "bouc_wen", "column")
+"""Modules under `mcgru.simulate`; ``column`` is parametrised by height and axial ratio."""
+
+_SELECT_ALL = "all"
+
+
+def check_choice(name: str, value, choices) -> None:
+    """Raise ValueError naming ``name`` and the valid ``choices`` unless ``value`` is one of them."""
+    if value not in choices:
+        raise ValueError(f"unknown {name} {value!r}; valid choices: {', '.join(map(str, choices))}")
+
+
+def case_config_path(case: str) -> Path:
+    check_choice("case", case, CASES)
+    return CONFIG_DIR / "cases" / f"{case}.yaml"
+
+
+def structure_config_path(source: str) -> Path:
+    return CONFIG_DIR / "structures" / f"{source}.yaml"
+
+
+def _fail(path: Path, key: str, problem: str):
+    raise ValueError(f"{path}: {key}: {problem}")
+
+
+def _check_selection(path, key, selection, valid_numbers=None):
+    """``all``, a positive count (records) or a list of table row numbers (structures)."""
+    if selection == _SELECT_ALL:
+        return
+    if valid_numbers is None:
+        if isinstance(selection, bool) or not isinstance(selection, int) or selection < 1:
+            _fail(path, key, f"must be 'all' or a count >= 1, got {selection!r}")
+        return
+    if not isinstance(selection, list) or not selection:
+        _fail(path, key, f"must be 'all' or a non-empty list of table row numbers, got {selection!r}")
+    unknown = [no for no in selection if no not in valid_numbers]
+    if unknown:
+        _fail(path, key, f"rows {unknown} are not in the table; valid: {min(valid_numbers)}..{max(valid_numbers)}")
+    if len(set(selection)) != len(selection):
+        _fail(path, key, f"lists a row twice: {selection}")
+
+
+def _check_pgas(path, key, pgas):
+    if not isinstance(pgas, list) or not pgas or not all(
+        isinstance(p, (int, float)) and not isinstance(p, bool) and p > 0 for p in pgas
+    ):
+        _fail(path, key, f"must be a non-empty list of PGAs > 0 in g, got {pgas!r}")
+    if len(set(pgas)) != len(pgas):
+        _fail(path, key, f"lists a PGA twice: {pgas}")
+
+
+@functools.lru_cache(maxsize=None)
+def load_structure_tables(source: str) -> dict[str, tuple[dict, ...]]:
+    """`configs/structures/<source>.yaml` -> {table name: rows}, each row with ``no`` added.
+
+    Rows are numbered by position from 1, as the paper's tables (a YAML key ``no`` would read
+    as the boolean False, so the files do not carry the number as a key).
+    """
+    path = structure_config_path(source)
+    if not path.is_file():
+        raise ValueError(f"structure source {source!r} has no file {path}")
+    tables = yaml.safe_load(path.read_text()) or {}
+    checked = {}
+    for table, rows in tables.items():
+        if not isinstance(rows, list) or not rows:
+            _fail(path, table, "must be a non-empty list of structures")
+        if not all(isinstance(row, dict) for row in rows):
+            _fail(path, table, "every row must be a mapping")
+        checked[table] = tuple({**row, "no": number} for number, row in enumerate(rows, start=1))
+    return checked
+
+
+@functools.lru_cache(maxsize=None)
+def load_case(case: str) -> dict:
+    """Read and validate `configs/cases/<case>.yaml`; raises ValueError naming file and key.
+
+    Returns the YAML as a dict with keys simulator {name, params}, pga_g, structures {source,
+    tables {split: table}}, fixed_structures {name: structure id "table/no"}, chunk_size,
+    presets {preset: {structures {split: selection}, records {split: selection}, pga_g?}}.
+    """
+    path = case_config_path(case)
+    config = yaml.safe_load(path.read_text()) or {}
+    required = ("simulator", "pga_g", "structures", "fixed_structures", "chunk_size", "presets")
+    for key in required:
+        if key not in config:
+            _fail(path, key, "missing")
+    unknown = set(config) - set(required)
+    if unknown:
+        _fail(path, ", ".join(sorted(unknown)), f"unknown keys; valid: {', '.join(required)}")
+    simulator = config["simulator"]
+    if not isinstance(simulator, dict) or simulator.get("name") not in SIMULATORS:
+        _fail(path, "simulator.name", f"must be one of {', '.join(SIMULATORS)}")
+    if not isinstance(simulator.get("params", {}), dict):
+        _fail(path, "simulator.params", "must be a mapping of keyword arguments")
+    _check_pgas(path, "pga_g", config["pga_g"])
+    if isinstance(config["chunk_size"], bool) or not isinstance(config["chunk_size"], int) or config["chunk_size"] < 1:
+        _fail(path, "chunk_size", f"must be an integer >= 1, got {config['chunk_size']!r}")
+
+    source = config["structures"].get("source")
+    tables = load_structure_tables(source)
+    split_tables = config["structures"].get("tables") or {}
+    for split in SPLITS:
+        if split_tables.get(split) not in tables:
+            _fail(path, f"structures.tables.{split}", f"must name a table of {source}: {', '.join(tables)}")
+    numbers = {split: {row["no"] for row in tables[split_tables[split]]} for split in SPLITS}
+
+    for name, structure_id in (config["fixed_structures"] or {}).items():
+        table, _, no = str(structure_id).partition("/")
+        if table not in tables or not no.isdigit() or int(no) not in {r["no"] for r in tables[table]}:
+            _fail(path, f"fixed_structures.{name}", f"{structure_id!r} is not a structure 'table/no' of {source}")
+
+    presets = config["presets"]
+    if set(presets) != set(PRESETS):
+        _fail(path, "presets", f"must define exactly {', '.join(PRESETS)}, got {', '.join(presets)}")
+    for preset, entry in presets.items():
+        for part in ("structures", "records"):
+            if not isinstance(entry.get(part), dict) or set(entry[part]) != set(SPLITS):
+                _fail(path, f"presets.{preset}.{part}", f"must give a selection for each of {', '.join(SPLITS)}")
+        for split in SPLITS:
+            _check_selection(path, f"presets.{preset}.structures.{split}", entry["structures"][split], numbers[split])
+            _check_selection(path, f"presets.{preset}.records.{split}", entry["records"][split])
+        if "pga_g" in entry:
+            _check_pgas(path, f"presets.{preset}.pga_g", entry["pga_g"])
+    return config
+
+
+def fixed_structure_names(case: str) -> tuple[str, ...]:
+    return tuple(load_case(case)["fixed_structures"] or ())
+
+
+def check_request(case: str, preset: str, ground_motion_set: str = "farfield", fixed_structure: str | None = None):
+    """Validate the names of a dataset request (cheap: YAML only); ValueError lists valid choices."""
+    check_choice("case", case, CASES)
+    check_choice("preset", preset, PRESETS)
+    check_choice("ground-motion set", ground_motion_set, GROUND_MOTION_SETS)
+    if fixed_structure is not None:
+        names = fixed_structure_names(case)
+        if fixed_structure not in names:
+            raise ValueError(
+                f"unknown fixed structure {fixed_structure!r} for case {case}; "
+                f"valid choices: {', '.join(names) or '(none)'}"
+            )
+
+
+def record_sets(ground_motion_set: str) -> tuple[str, ...]:
+    """`mcgru.groundmotions` set names behind a ground-motion set of `GROUND_MOTION_SETS`."""
+    check_choice("ground-motion set", ground_motion_set, GROUND_MOTION_SETS)
+    if ground_motion_set == "nearfield":
+        return ("nearfield_pulse", "nearfield_no_pulse")
+    return (ground_motion_set,)
+
+
+def variant_name(ground_motion_set: str = "farfield", fixed_structure: str | None = None) -> str:
+    """File-name tag of a dataset variant: "" (the case itself), "baseline", "nearfield", ..."""
+    parts = [fixed_structure] if fixed_structure else []
+    if ground_motion_set != "farfield":
+        parts.append(ground_motion_set)
+    return "-".join(parts)
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetSpec:
+    """Everything that generates one dataset, resolved from a case config.
+
+    structures: one dict per structure, ``id`` ("table1/3") plus ``mass`` (kg) and
+        ``stiffness`` (N/m) for SDOF cases or ``height`` (m) and ``axial_ratio`` for the column.
+    records: ground-motion ids ("farfield/12a") of every split, in split order.
+    splits: {split: {"structures": indices into structures, "records": indices into records}};
+        a split's samples are all (structure, record, PGA) of those lists.
+    pga_g: PGAs (g); dt (s) and n_steps of the records; chunk_size: analyses per saved chunk
+        (how a build is cut for resuming; not part of what generates the data).
+    """
+
+    case: str
+    preset: str
+    variant: str
+    simulator: str
+    simulator_params: dict
+    pga_g: tuple[float, ...]
+    dt: float
+    n_steps: int
+    structures: tuple[dict, ...]
+    records: tuple[str, ...]
+    splits: dict
+    chunk_size: int
+
+    def generating_inputs(self) -> dict:
+        """The JSON-able content that determines the data (hashed by `mcgru.data.cache`)."""
+        return {
+            "simulator": self.simulator,
+            "simulator_params": self.simulator_params,
+            "pga_g": list(self.pga_g),
+            "dt": self.dt,
+            "n_steps": self.n_steps,
+            "structures": list(self.structures),
+            "records": list(self.records),
+            "splits": {s: {k: list(v) for k, v in self.splits[s].items()} for s in SPLITS},
+        }
+
+    def sample_counts(self) -> dict[str, int]:
+        """Samples per split = structures x records x PGAs."""
+        return {
+            s: len(self.splits[s]["structures"]) * len(self.splits[s]["records"]) * len(self.pga_g)
+            for s in SPLITS
+        }
+
+    def simulator_module(self):
+        return importlib.import_module(f"mcgru.simulate.{self.simulator}")
+
+
+def _select(items: list, selection, key=None) -> list:
+    if selection == _SELECT_ALL:
+        return list(items)
+    if isinstance(selection, int):
+        return list(items[:selection])
+    by_key = {key(item): item for item in items}
+    return [by_key[k] for k in selection]
+
+
+def _structure_entry(source_table: str, row: dict, simulator: str) -> dict:
+    entry = {"id": f"{source_table}/{row['no']}"}
+    if simulator == "column":
+        entry.update(height=float(row["height_m"]), axial_ratio=float(row["axial_ratio"]))
+    else:
+        entry.update(mass=float(row["mass"]), stiffness=float(row["stiffness"]))
+    return entry
+
+
+def resolve(
+    case: str, preset: str = "paper", *, ground_motion_set: str = "farfield", fixed_structure: str | None = None
+) -> DatasetSpec:
+    """Resolve a dataset request into a `DatasetSpec` (validates names first)."""
+    check_request(case, preset, ground_motion_set, fixed_structure)
+    from mcgru import groundmotions
+
+    config = load_case(case)
+    entry = config["presets"][preset]
+    simulator = config["simulator"]["name"]
+    source = config["structures"]["source"]
+    tables = load_structure_tables(source)
+
+    def structure_rows(split):
+        if fixed_structure is not None:
+            table, _, no = config["fixed_structures"][fixed_structure].partition("/")
+            return [_structure_entry(table, r, simulator) for r in tables[table] if r["no"] == int(no)]
+        table = config["structures"]["tables"][split]
+        rows = _select(list(tables[table]), entry["structures"][split], key=lambda r: r["no"])
+        return [_structure_entry(table, r, simulator) for r in rows]
+
+    if ground_motion_set == "farfield":
+        split_ids = groundmotions.load_split("farfield")
+        split_records = {s: _select(split_ids[s], entry["records"][s]) for s in SPLITS}
+        split_structures = {s: structure_rows(s) for s in SPLITS}
+    else:  # out-of-distribution test split only (see the module docstring)
+        ids = [i for name in record_sets(ground_motion_set) for i in groundmotions.load_set(name).ids]
+        split_records = {"train": [], "val": [], "test": _select(ids, entry["records"]["test"])}
+        split_structures = {"train": [], "val": [], "test": structure_rows("test")}
+
+    structures, structure_index = [], {}
+    records, record_index = [], {}
+    splits = {}
+    for split in SPLITS:
+        s_idx = []
+        for s in split_structures[split]:
+            if s["id"] not in structure_index:
+                structure_index[s["id"]] = len(structures)
+                structures.append(s)
+            s_idx.append(structure_index[s["id"]])
+        r_idx = []
+        for r in split_records[split]:
+            if r not in record_index:
+                record_index[r] = len(records)
+                records.append(r)
+            r_idx.append(record_index[r])
+        splits[split] = {"structures": tuple(s_idx), "records": tuple(r_idx)}
+
+    return DatasetSpec(
+        case=case,
+        preset=preset,
+        variant=variant_name(ground_motion_set, fixed_structure),
+        simulator=simulator,
+        simulator_params=dict(config["simulator"].get("params") or {}),
+        pga_g=tuple(float(p) for p in entry.get("pga_g", config["pga_g"])),
+        dt=float(groundmotions.DT),
+        n_steps=int(groundmotions.N_STEPS),
+        structures=tuple(structures),
+        records=tuple(records),
+        splits=splits,
+        chunk_size=int(config["chunk_size"]),
+    )
