@@ -1,0 +1,409 @@
+"""OpenSees model of the Ang et al. (1981) No. 3 RC cantilever (paper Section 3.3) and its analyses.
+
+Everything here runs inside one process's global OpenSees domain: call it from a worker process
+(see `mcgru.simulate.column`), never from two threads. OpenSees is imported lazily by
+`import_opensees`, so importing this module loads nothing.
+
+Model (units inside OpenSees: N, m, s, Pa):
+
+* one force-based element (``forceBeamColumn``, 5 Gauss-Lobatto points) from the fixed base to the
+  top node, ``PDelta`` transformation; lumped mass m = P / g at the top (horizontal and vertical);
+* 2-D fibre section, 400 x 400 mm: confined core inside the hoop centre line and unconfined cover
+  (``Concrete04``, the Mander/Popovics curve with Karsan-Jirsa unloading, no tension), 12 Φ16 bars
+  (4 per face) in ``Steel02`` (Menegotto-Pinto);
+* gravity P = n · f'c · A_g applied first (10 load steps), then uniform horizontal excitation with
+  Rayleigh damping; Newmark average acceleration.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import functools
+import importlib.util
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mcgru.units import G
+
+
+@functools.cache
+def import_opensees():
+    """Return ``openseespy.opensees``, working around the Linux wheel's library lookup.
+
+    The ``openseespylinux`` wheel bundles ``liblapack.so.3`` next to ``libblas.so.3`` but the
+    former cannot find the latter, so the plain import fails with "Failed to import openseespy".
+    Loading the bundled BLAS globally first lets the dynamic linker resolve it; nothing for the
+    user to set. On other platforms (no ``openseespylinux``) this is a plain import.
+    """
+    spec = importlib.util.find_spec("openseespylinux")
+    if spec is not None and spec.submodule_search_locations:
+        blas = Path(next(iter(spec.submodule_search_locations))) / "lib" / "libblas.so.3"
+        if blas.exists():
+            ctypes.CDLL(str(blas), mode=ctypes.RTLD_GLOBAL)
+    import openseespy.opensees as ops
+
+    return ops
+
+
+@dataclasses.dataclass(frozen=True)
+class ColumnSection:
+    """Ang et al. (1981) No. 3 (paper Section 3.3); lengths m, stresses Pa.
+
+    ``cover`` (clear cover to the hoop) and ``hoop_yield`` are not given in the paper: 20 mm and
+    the longitudinal-bar yield stress are assumed.
+    """
+
+    width: float = 0.400
+    depth: float = 0.400
+    n_bars: int = 12  # 4 per face: corners + 2 intermediate
+    bar_diameter: float = 0.016
+    hoop_diameter: float = 0.012
+    hoop_spacing: float = 0.100
+    hoop_legs: int = 2  # perimeter hoop only, in each direction
+    cover: float = 0.020
+    fy: float = 427e6
+    fu: float = 670e6
+    steel_modulus: float = 200e9
+    steel_uniform_strain: float = 0.10  # strain at fu, for the Steel02 hardening ratio
+    hoop_yield: float = 427e6
+    fc: float = 23.6e6  # f'c (unconfined cylinder strength)
+    eps_c0: float = 0.002  # strain at f'c (unconfined)
+    eps_spall: float = 0.005  # unconfined cover crushes (stress -> 0) beyond this strain
+
+    @property
+    def gross_area(self) -> float:
+        return self.width * self.depth
+
+    @property
+    def bar_area(self) -> float:
+        return math.pi * self.bar_diameter**2 / 4
+
+    @property
+    def concrete_modulus(self) -> float:
+        """Mander et al. (1988): Ec = 5000 sqrt(f'c [MPa]) MPa."""
+        return 5000e6 * math.sqrt(self.fc / 1e6)
+
+    @property
+    def hardening_ratio(self) -> float:
+        """Steel02 b = (fu - fy) / (Es (eps_u - eps_y)), the bilinear fit from yield to fu."""
+        eps_y = self.fy / self.steel_modulus
+        return (self.fu - self.fy) / (self.steel_modulus * (self.steel_uniform_strain - eps_y))
+
+
+def mander_confined(section: ColumnSection) -> tuple[float, float, float]:
+    """Confined-core strength and strains by Mander, Priestley & Park (1988), rectangular hoops.
+
+    Effective lateral pressure f_l = k_e ρ f_yh with the arching factor
+    k_e = (1 - Σ w'² / (6 b_c d_c)) (1 - s' / 2b_c) (1 - s' / 2d_c) / (1 - ρ_cc);
+    f'cc = f'c (-1.254 + 2.254 sqrt(1 + 7.94 f_l / f'c) - 2 f_l / f'c) (equal pressure both ways);
+    ε_cc = ε_c0 (1 + 5 (f'cc / f'c - 1)); ultimate ε_cu = 0.004 + 1.4 ρ_s f_yh ε_su / f'cc
+    (Priestley et al. 1996).
+
+    Returns:
+        (f'cc Pa, ε_cc, ε_cu), positive numbers.
+    """
+    s = section
+    core = s.width - 2 * s.cover - s.hoop_diameter  # hoop centre line to centre line
+    bar_pitch = (s.width - 2 * (s.cover + s.hoop_diameter) - s.bar_diameter) / 3
+    clear_bar_spacing = bar_pitch - s.bar_diameter  # w', 3 per face, 4 faces
+    clear_hoop_spacing = s.hoop_spacing - s.hoop_diameter  # s'
+    rho_cc = s.n_bars * s.bar_area / core**2
+    k_e = (
+        (1 - 12 * clear_bar_spacing**2 / (6 * core * core))
+        * (1 - clear_hoop_spacing / (2 * core)) ** 2
+        / (1 - rho_cc)
+    )
+    rho_one_way = s.hoop_legs * math.pi * s.hoop_diameter**2 / 4 / (s.hoop_spacing * core)
+    pressure = k_e * rho_one_way * s.hoop_yield / s.fc
+    fcc = s.fc * (-1.254 + 2.254 * math.sqrt(1 + 7.94 * pressure) - 2 * pressure)
+    eps_cc = s.eps_c0 * (1 + 5 * (fcc / s.fc - 1))
+    eps_cu = 0.004 + 1.4 * (2 * rho_one_way) * s.hoop_yield * s.steel_uniform_strain / fcc
+    return fcc, eps_cc, eps_cu
+
+
+SECTION = ColumnSection()
+TOP = 2  # node tag of the column top
+N_INTEGRATION_POINTS = 5
+CORE_FIBRES = 20  # fibre layers through the depth of the core (2-D section: depth only)
+GRAVITY_STEPS = 10
+
+
+def axial_load(axial_ratio: float, section: ColumnSection = SECTION) -> float:
+    """P = n · f'c · A_g (N)."""
+    return axial_ratio * section.fc * section.gross_area
+
+
+def column_mass(axial_ratio: float, section: ColumnSection = SECTION) -> float:
+    """m = P / g (kg)."""
+    return axial_load(axial_ratio, section) / G
+
+
+def build(ops, height: float, axial_ratio: float, section: ColumnSection = SECTION) -> float:
+    """Wipe the domain, build the cantilever and apply the gravity load (held constant after).
+
+    Returns:
+        The top mass (kg).
+
+    Raises:
+        RuntimeError: when the gravity analysis does not converge.
+    """
+    s = section
+    mass = column_mass(axial_ratio, s)
+    ops.wipe()
+    ops.model("basic", "-ndm", 2, "-ndf", 3)
+    ops.node(1, 0.0, 0.0)
+    ops.node(TOP, 0.0, height)
+    ops.fix(1, 1, 1, 1)
+    ops.mass(TOP, mass, mass, 0.0)
+
+    core, cover, steel = 1, 2, 3
+    fcc, eps_cc, eps_cu = mander_confined(s)
+    ec = s.concrete_modulus
+    ops.uniaxialMaterial("Concrete04", core, -fcc, -eps_cc, -eps_cu, ec)
+    ops.uniaxialMaterial("Concrete04", cover, -s.fc, -s.eps_c0, -s.eps_spall, ec)
+    ops.uniaxialMaterial("Steel02", steel, s.fy, s.steel_modulus, s.hardening_ratio, 18.0, 0.925, 0.15)
+
+    y_edge, z_edge = s.depth / 2, s.width / 2
+    y_core = y_edge - s.cover - s.hoop_diameter / 2
+    z_core = z_edge - s.cover - s.hoop_diameter / 2
+    ops.section("Fiber", 1)
+    ops.patch("rect", core, CORE_FIBRES, 1, -y_core, -z_core, y_core, z_core)
+    ops.patch("rect", cover, 2, 1, y_core, -z_edge, y_edge, z_edge)  # top and bottom cover
+    ops.patch("rect", cover, 2, 1, -y_edge, -z_edge, -y_core, z_edge)
+    ops.patch("rect", cover, CORE_FIBRES, 1, -y_core, z_core, y_core, z_edge)  # side cover
+    ops.patch("rect", cover, CORE_FIBRES, 1, -y_core, -z_edge, y_core, -z_core)
+    y_bar = y_edge - s.cover - s.hoop_diameter - s.bar_diameter / 2
+    z_bar = z_edge - s.cover - s.hoop_diameter - s.bar_diameter / 2
+    for y, n in ((y_bar, 4), (-y_bar, 4), (y_bar / 3, 2), (-y_bar / 3, 2)):
+        ops.layer("straight", steel, n, s.bar_area, y, z_bar, y, -z_bar)
+
+    ops.geomTransf("PDelta", 1)
+    ops.beamIntegration("Lobatto", 1, 1, N_INTEGRATION_POINTS)
+    ops.element("forceBeamColumn", 1, 1, TOP, 1, 1)
+
+    ops.timeSeries("Linear", 1)
+    ops.pattern("Plain", 1, 1)
+    ops.load(TOP, 0.0, -axial_load(axial_ratio, s), 0.0)
+    ops.constraints("Plain")
+    ops.numberer("Plain")
+    ops.system("BandGeneral")
+    ops.test("NormDispIncr", 1e-10, 50)
+    ops.algorithm("Newton")
+    ops.integrator("LoadControl", 1.0 / GRAVITY_STEPS)
+    ops.analysis("Static")
+    if ops.analyze(GRAVITY_STEPS) != 0:
+        raise RuntimeError(f"gravity analysis did not converge (H={height} m, n={axial_ratio})")
+    ops.loadConst("-time", 0.0)
+    ops.wipeAnalysis()
+    return mass
+
+
+def tangent_lateral_stiffness(ops, mass: float) -> float:
+    """Initial lateral stiffness (N/m) of the built model: k = m ω₁², rotation free (condensed).
+
+    ω₁² is the first eigenvalue of the tangent stiffness after gravity (P-Delta and the concrete's
+    tangent under the axial stress included) with the lumped top mass; with one lateral mass this
+    is the lateral stiffness with the top rotation condensed out. Nothing is committed.
+    """
+    return mass * ops.eigen(1)[0]
+
+
+def properties(height: float, axial_ratio: float) -> tuple[float, float, float]:
+    """(mass kg, initial lateral stiffness N/m, natural frequency Hz) after gravity."""
+    ops = import_opensees()
+    mass = build(ops, height, axial_ratio)
+    stiffness = tangent_lateral_stiffness(ops, mass)
+    ops.wipe()
+    return mass, stiffness, math.sqrt(stiffness / mass) / (2 * math.pi)
+
+
+# --- transient analysis ------------------------------------------------------------------------
+
+DAMPING_RATIO = 0.05
+DAMPING_SECOND_FREQUENCY = 5.0
+"""Rayleigh damping is anchored at ω₁ and this multiple of ω₁ (both at `DAMPING_RATIO`)."""
+
+SUBSTEPS = 2
+"""Newmark steps per record step: dt = 0.02 s / 2 keeps the period error of the stiffest column
+(10.4 Hz) below 1 % ((π²/12)(Δt/T)², Chopra Table 5.3.1... for average acceleration)."""
+
+DEFAULT_TOLERANCE = 1e-8
+"""NormDispIncr tolerance of the transient Newton iterations, m."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Rung:
+    """One rung of the retry ladder: sub-steps per record step, algorithm, test."""
+
+    substeps: int
+    algorithm: tuple
+    test: str
+    tolerance_factor: float
+    max_iterations: int
+
+
+RETRY_LADDER = (
+    Rung(1, ("Newton",), "NormDispIncr", 1.0, 20),  # the regular step
+    Rung(2, ("Newton",), "NormDispIncr", 1.0, 50),
+    Rung(4, ("NewtonLineSearch", "-type", "Bisection"), "NormDispIncr", 1.0, 50),
+    Rung(8, ("KrylovNewton",), "NormDispIncr", 1.0, 100),
+    Rung(16, ("ModifiedNewton", "-initial"), "NormDispIncr", 10.0, 200),
+    Rung(32, ("Newton",), "EnergyIncr", 1.0, 100),
+)
+"""Tried in order on a record step that failed; the next step starts again from the first rung.
+A step is split into ``substeps`` equal parts (the excitation is interpolated linearly);
+``tolerance_factor`` relaxes the test's tolerance (for EnergyIncr the tolerance is used as
+given, in J, squared displacement tolerance times the stiffness being the same scale)."""
+
+
+def rayleigh_coefficients(omega1: float, zeta: float = DAMPING_RATIO) -> tuple[float, float]:
+    """(a0, a1) with C = a0 M + a1 K_init, damping ζ at ω₁ and at 5 ω₁ (Chopra eq. 11.4.9)."""
+    omega2 = DAMPING_SECOND_FREQUENCY * omega1
+    return 2 * zeta * omega1 * omega2 / (omega1 + omega2), 2 * zeta / (omega1 + omega2)
+
+
+def _set_rung(ops, rung: Rung, tolerance: float) -> None:
+    ops.algorithm(*rung.algorithm)
+    ops.test(rung.test, tolerance * rung.tolerance_factor, rung.max_iterations)
+
+
+def _advance_to(ops, t_target: float, substeps: int, dt: float, deadline: float) -> bool:
+    """Integrate from the current (committed) time to ``t_target`` in steps of about dt/substeps."""
+    while True:
+        remaining = t_target - ops.getTime()
+        if remaining <= 1e-9 * dt:
+            return True
+        if time.monotonic() > deadline:
+            return False
+        n = max(1, round(remaining / (dt / substeps)))
+        if ops.analyze(1, remaining / n) != 0:
+            return False
+
+
+def transient(
+    ops,
+    ground_acceleration: np.ndarray,
+    dt: float,
+    height: float,
+    axial_ratio: float,
+    *,
+    time_limit_s: float,
+    collapse_drift: float,
+    tolerance: float = DEFAULT_TOLERANCE,
+    substeps: int = SUBSTEPS,
+) -> tuple[np.ndarray, str, str]:
+    """Build, apply gravity, then integrate the top's response to one horizontal record.
+
+    Args:
+        ground_acceleration: [T] m/s², sample k at t = k·dt (linear between samples).
+        dt: s. height: m. axial_ratio: n.
+        time_limit_s: wall-clock limit of this analysis, s.
+        collapse_drift: |u| / H beyond which the analysis stops as "collapsed".
+        tolerance: NormDispIncr tolerance, m.
+        substeps: integration steps per record step (the excitation is linear in between).
+
+    Returns:
+        (displacement [T] m relative to the base, x[0] = 0; NaN unless status is "ok",
+        status "ok" | "collapsed" | "failed" | "timeout", reason, "" when ok).
+    """
+    deadline = time.monotonic() + time_limit_s
+    n_steps = ground_acceleration.shape[0]
+    nan = np.full(n_steps, np.nan)
+    try:
+        build(ops, height, axial_ratio)
+    except RuntimeError as err:
+        return nan, "failed", str(err)
+    mass = column_mass(axial_ratio)
+    k0 = tangent_lateral_stiffness(ops, mass)
+    a0, a1 = rayleigh_coefficients(math.sqrt(k0 / mass))
+
+    ops.timeSeries("Path", 2, "-dt", dt, "-values", *ground_acceleration.tolist())
+    ops.pattern("UniformExcitation", 2, 1, "-accel", 2)
+    ops.rayleigh(a0, 0.0, a1, 0.0)  # mass- and initial-stiffness-proportional
+    ops.constraints("Plain")
+    ops.numberer("Plain")
+    ops.system("BandGeneral")
+    regular = RETRY_LADDER[0]
+    _set_rung(ops, regular, tolerance)
+    ops.integrator("Newmark", 0.5, 0.25)
+    ops.analysis("Transient")
+
+    displacement = np.zeros(n_steps)
+    step = dt / substeps
+    for k in range(1, n_steps):
+        if time.monotonic() > deadline:
+            return nan, "timeout", f"wall-clock limit {time_limit_s:g} s reached at step {k}/{n_steps - 1}"
+        if ops.analyze(substeps, step) != 0:
+            t_target = k * dt
+            for rung in RETRY_LADDER[1:]:
+                _set_rung(ops, rung, tolerance)
+                if _advance_to(ops, t_target, substeps * rung.substeps, dt, deadline):
+                    break
+            else:
+                if time.monotonic() > deadline:
+                    return nan, "timeout", f"wall-clock limit {time_limit_s:g} s reached at step {k}/{n_steps - 1}"
+                return nan, "failed", (
+                    f"no convergence at step {k} (t = {t_target:.3f} s) after the retry ladder "
+                    f"(down to dt / {substeps * RETRY_LADDER[-1].substeps})"
+                )
+            _set_rung(ops, regular, tolerance)
+        u = ops.nodeDisp(TOP, 1)
+        if not math.isfinite(u):
+            return nan, "failed", f"non-finite displacement at step {k}"
+        if abs(u) > collapse_drift * height:
+            return nan, "collapsed", (
+                f"drift {abs(u) / height:.1%} > collapse limit {collapse_drift:.1%} at t = {k * dt:.2f} s"
+            )
+        displacement[k] = u
+    return displacement, "ok", ""
+
+
+# --- cyclic pushover ---------------------------------------------------------------------------
+
+def cyclic_pushover(
+    height: float, axial_ratio: float, drift_amplitudes=(0.0025, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04),
+    cycles: int = 2, drift_increment: float = 0.0005,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Quasi-static displacement-controlled cycles at the top under constant gravity.
+
+    Args:
+        drift_amplitudes: peak drift ratios u/H, each run ``cycles`` times (+ then -).
+        drift_increment: drift per step.
+
+    Returns:
+        (drift ratio [N], base shear N [N]) with base shear = -horizontal base reaction.
+    """
+    ops = import_opensees()
+    build(ops, height, axial_ratio)
+    ops.timeSeries("Linear", 3)
+    ops.pattern("Plain", 3, 3)
+    ops.load(TOP, 1.0, 0.0, 0.0)
+    ops.constraints("Plain")
+    ops.numberer("Plain")
+    ops.system("BandGeneral")
+    ops.test("NormDispIncr", 1e-9, 50)
+    ops.algorithm("Newton")
+    targets = [sign * a for a in drift_amplitudes for _ in range(cycles) for sign in (1, -1)] + [0.0]
+    drifts, shears = [0.0], [0.0]
+    for target in targets:
+        start = ops.nodeDisp(TOP, 1) / height
+        n = max(1, math.ceil(abs(target - start) / drift_increment))
+        du = (target - start) * height / n
+        ops.integrator("DisplacementControl", TOP, 1, du)
+        ops.analysis("Static")
+        for _ in range(n):
+            if ops.analyze(1) != 0:
+                ops.algorithm("NewtonLineSearch")
+                ok = ops.analyze(1)
+                ops.algorithm("Newton")
+                if ok != 0:
+                    raise RuntimeError(f"cyclic pushover did not converge at drift {drifts[-1]:.2%}")
+            ops.reactions()
+            drifts.append(ops.nodeDisp(TOP, 1) / height)
+            shears.append(-ops.nodeReaction(1, 1))
+    ops.wipe()
+    return np.asarray(drifts), np.asarray(shears)

@@ -1,0 +1,281 @@
+"""Case 3 (paper Section 3.3): the Ang et al. (1981) No. 3 RC cantilever column in OpenSees.
+
+The model (fibre section, Mander-confined core, Steel02 bars, one force-based element, P-Delta,
+gravity first, 5 % Rayleigh damping) is described in `mcgru.simulate._column_model` and
+docs/column.md. This module is the public, batch interface:
+
+* `properties(height, axial_ratio)` -> (mass kg, initial lateral stiffness N/m, frequency Hz);
+* `simulate(ground_acceleration [n, T], dt, height [n], axial_ratio [n])` -> `ColumnResult`;
+* `simulate_iter(...)` yields each analysis as it completes (for resumable dataset builds);
+* `cyclic_pushover(height, axial_ratio)` -> (drift ratio [N], base shear N [N]).
+
+OpenSees keeps one global model per process, so analyses run in worker processes
+(``ProcessPoolExecutor``, "spawn" context), one analysis per task, each with a wall-clock limit.
+OpenSees is imported only in those workers (and by `properties` / `cyclic_pushover`, which build
+one model in the calling process): ``import mcgru`` never loads it.
+
+Statuses: "ok"; "collapsed" (|drift| > ``collapse_drift``); "failed" (no convergence after the
+retry ladder `_column_model.RETRY_LADDER`, gravity not converging, or the worker process dying);
+"timeout" (``time_limit_s`` reached). Rows of non-ok analyses are NaN, never zeros.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import functools
+import math
+import multiprocessing
+import os
+import signal
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+
+from mcgru.simulate import _column_model as model
+from mcgru.simulate._inputs import check_batch
+
+CODE_VERSION = "1"
+"""Enters the dataset hash: bump when the model or the analysis changes its numbers."""
+
+STATUSES = ("ok", "collapsed", "failed", "timeout")
+
+COLLAPSE_DRIFT = 0.10
+"""Default collapse limit: |top displacement| / height."""
+
+TIME_LIMIT_S = 60.0
+"""Default wall-clock limit per analysis, s."""
+
+WATCHDOG_GRACE_S = 30.0
+"""A worker still busy with one analysis this long after its time limit is killed (a hang inside
+OpenSees that the per-step clock check cannot see); the analysis is reported as "timeout"."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ColumnResult:
+    """Batch result. displacement [n, T] float64 m (NaN rows unless ok); status, reason [n] str."""
+
+    displacement: np.ndarray
+    status: np.ndarray
+    reason: np.ndarray
+
+    @property
+    def ok(self) -> np.ndarray:
+        """[n] bool, True where status == "ok"."""
+        return self.status == "ok"
+
+
+@functools.lru_cache(maxsize=None)
+def _properties(height: float, axial_ratio: float) -> tuple[float, float, float]:
+    return model.properties(height, axial_ratio)
+
+
+def properties(height: float, axial_ratio: float) -> tuple[float, float, float]:
+    """Mass, initial lateral stiffness and natural frequency of one column, from the model.
+
+    Args:
+        height: column height H (m), > 0. axial_ratio: n = P / (f'c A_g), in (0, 1).
+
+    Returns:
+        (mass = P / g in kg, k = m ω₁² in N/m from the tangent after gravity, f = ω₁ / 2π in Hz).
+        Cached: the model build is deterministic.
+    """
+    height, axial_ratio = _check_column(height, axial_ratio)
+    return _properties(height, axial_ratio)
+
+
+def _check_column(height, axial_ratio) -> tuple[float, float]:
+    height, axial_ratio = float(height), float(axial_ratio)
+    if not (math.isfinite(height) and height > 0):
+        raise ValueError(f"height must be a finite length > 0 (m), got {height!r}")
+    if not (0 < axial_ratio < 1):
+        raise ValueError(f"axial_ratio must lie in (0, 1) (P / (f'c A_g)), got {axial_ratio!r}")
+    return height, axial_ratio
+
+
+def cyclic_pushover(height: float = 1.6, axial_ratio: float = 0.38, **cycles) -> tuple[np.ndarray, np.ndarray]:
+    """Quasi-static cyclic pushover (paper Fig. 'hysteresis curves'); see
+    `_column_model.cyclic_pushover` for ``drift_amplitudes``, ``cycles``, ``drift_increment``.
+
+    Returns:
+        (drift ratio u/H [N], base shear N [N]).
+    """
+    height, axial_ratio = _check_column(height, axial_ratio)
+    return model.cyclic_pushover(height, axial_ratio, **cycles)
+
+
+# --- worker side -------------------------------------------------------------------------------
+
+_started = None  # per worker: SimpleQueue announcing (pid, index, monotonic start time)
+
+
+def _init_worker(started) -> None:
+    global _started
+    _started = started
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is handled by the parent
+    model.import_opensees()
+
+
+def _run_one(index: int, ag: np.ndarray, dt: float, height: float, axial_ratio: float, options: dict):
+    _started.put((os.getpid(), index, time.monotonic()))
+    displacement, status, reason = model.transient(
+        model.import_opensees(), ag, dt, height, axial_ratio, **options
+    )
+    return index, displacement, status, reason
+
+
+# --- parent side -------------------------------------------------------------------------------
+
+def _check_inputs(ground_acceleration, dt, height, axial_ratio, time_limit_s, collapse_drift,
+                  tolerance, workers):
+    ag, dt, params = check_batch(ground_acceleration, dt, height=height, axial_ratio=axial_ratio)
+    if np.any(params["axial_ratio"] >= 1):
+        raise ValueError(f"axial_ratio must lie in (0, 1), got max {params['axial_ratio'].max()!r}")
+    if not (time_limit_s >= 0):
+        raise ValueError(f"time_limit_s must be >= 0 (s), got {time_limit_s!r}")
+    if not (collapse_drift > 0):
+        raise ValueError(f"collapse_drift must be > 0 (drift ratio, e.g. 0.10), got {collapse_drift!r}")
+    if not (tolerance > 0):
+        raise ValueError(f"tolerance must be > 0 (m), got {tolerance!r}")
+    if workers is not None and (int(workers) != workers or workers < 1):
+        raise ValueError(f"workers must be None (all cores) or an integer >= 1, got {workers!r}")
+    return ag, dt, params["height"], params["axial_ratio"]
+
+
+def simulate_iter(
+    ground_acceleration,
+    dt: float,
+    height,
+    axial_ratio,
+    *,
+    workers: int | None = None,
+    time_limit_s: float = TIME_LIMIT_S,
+    collapse_drift: float = COLLAPSE_DRIFT,
+    tolerance: float = model.DEFAULT_TOLERANCE,
+) -> Iterator[tuple[int, np.ndarray, str, str]]:
+    """Run the analyses in worker processes; the iterator yields each as it completes (any order).
+
+    Args: as `simulate`.
+
+    Returns:
+        An iterator of (row index, displacement [T] m, status, reason), exactly once per row.
+        Inputs are checked (ValueError) when this is called, before any analysis starts.
+    """
+    ag, dt, heights, ratios = _check_inputs(
+        ground_acceleration, dt, height, axial_ratio, time_limit_s, collapse_drift, tolerance, workers
+    )
+    options = dict(time_limit_s=float(time_limit_s), collapse_drift=float(collapse_drift),
+                   tolerance=float(tolerance))
+    n_workers = min(int(workers or os.cpu_count() or 1), ag.shape[0])
+    return _iterate(ag, dt, heights, ratios, n_workers, options)
+
+
+def _iterate(ag, dt, heights, ratios, n_workers, options):
+    time_limit_s = options["time_limit_s"]
+    n = ag.shape[0]
+    context = multiprocessing.get_context("spawn")
+    pending = list(range(n))
+    while pending:
+        started = context.SimpleQueue()
+        pool = cf.ProcessPoolExecutor(n_workers, mp_context=context, initializer=_init_worker,
+                                      initargs=(started,))
+        futures = {pool.submit(_run_one, i, ag[i], dt, heights[i], ratios[i], options): i for i in pending}
+        running: dict[int, tuple[int, float]] = {}  # index -> (worker pid, start time)
+        killed: set[int] = set()
+        done_indices: set[int] = set()
+        broken = False
+        try:
+            not_done = set(futures)
+            while not_done:
+                done, not_done = cf.wait(not_done, timeout=1.0, return_when=cf.FIRST_COMPLETED)
+                while not started.empty():
+                    pid, index, t0 = started.get()
+                    running[index] = (pid, t0)
+                for future in done:
+                    try:
+                        index, displacement, status, reason = future.result()
+                    except cf.process.BrokenProcessPool:
+                        broken = True
+                        continue
+                    done_indices.add(index)
+                    running.pop(index, None)
+                    yield index, displacement, status, reason
+                if broken:
+                    break
+                now = time.monotonic()
+                for index, (pid, t0) in running.items():
+                    if index not in killed and now - t0 > time_limit_s + WATCHDOG_GRACE_S:
+                        killed.add(index)
+                        os.kill(pid, signal.SIGKILL)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+        pending = [i for i in pending if i not in done_indices]
+        if broken:
+            # Analyses a dead worker had started are reported; the rest run in a fresh pool.
+            while not started.empty():
+                pid, index, t0 = started.get()
+                running[index] = (pid, t0)
+            for index in sorted(set(running) & set(pending)):
+                pending.remove(index)
+                if index in killed:
+                    status, reason = "timeout", (
+                        f"killed: still running {time_limit_s + WATCHDOG_GRACE_S:g} s after start"
+                    )
+                else:
+                    status, reason = "failed", "worker process died during the analysis"
+                yield index, np.full(ag.shape[1], np.nan), status, reason
+        started.close()
+
+
+def simulate(
+    ground_acceleration,
+    dt: float,
+    height,
+    axial_ratio,
+    *,
+    workers: int | None = None,
+    time_limit_s: float = TIME_LIMIT_S,
+    progress: bool | Callable[[int, int], None] | None = None,
+    collapse_drift: float = COLLAPSE_DRIFT,
+    tolerance: float = model.DEFAULT_TOLERANCE,
+) -> ColumnResult:
+    """Top displacement of RC columns under horizontal ground motion, one analysis per row.
+
+    Args:
+        ground_acceleration: [n, T] m/s², sample k at t = k·dt (linear in between).
+        dt: s. height: [n] or scalar, m. axial_ratio: [n] or scalar, n = P / (f'c A_g) in (0, 1).
+        workers: worker processes (default all cores, ``os.cpu_count()``; at most n).
+        time_limit_s: wall-clock limit per analysis (s); 0 makes every analysis "timeout".
+        progress: None -> a tqdm bar with ETA when n >= 4; False -> none; or a callable
+            ``progress(done, total)`` called after each analysis.
+        collapse_drift: |u| / H beyond which an analysis stops as "collapsed".
+        tolerance: NormDispIncr tolerance of the Newton iterations (m); the retry ladder relaxes
+            it at most tenfold, so an unreachable value (e.g. 1e-300) plants a "failed" case.
+
+    Returns:
+        ColumnResult(displacement [n, T] float64 m relative to the base with x[:, 0] = 0, NaN rows
+        where status != "ok"; status [n] in `STATUSES`; reason [n], "" when ok).
+    """
+    ag = np.asarray(ground_acceleration, dtype=np.float64)
+    results = simulate_iter(ag, dt, height, axial_ratio, workers=workers, time_limit_s=time_limit_s,
+                            collapse_drift=collapse_drift, tolerance=tolerance)
+    n = ag.shape[0]
+    displacement = np.full(ag.shape, np.nan)
+    status = np.empty(n, dtype=object)
+    reason = np.empty(n, dtype=object)
+    bar = None
+    if progress is None and n >= 4:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n, unit="analysis", desc="column")
+    for done, (index, row, row_status, row_reason) in enumerate(results, start=1):
+        displacement[index] = row
+        status[index], reason[index] = row_status, row_reason
+        if bar is not None:
+            bar.update()
+        elif callable(progress):
+            progress(done, n)
+    if bar is not None:
+        bar.close()
+    return ColumnResult(displacement, status.astype(str), reason.astype(str))
