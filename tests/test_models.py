@@ -150,3 +150,14 @@ def test_mcgru_dropout_acts_between_layers_in_training_only():
     torch.testing.assert_close(net(x, s), net(x, s))
     single = MCGRU(hidden_size=8, num_layers=1, dropout=0.5)  # nothing between layers
     torch.testing.assert_close(single(x, s), single(x, s))
+
+
+def test_mcgru_without_gradients_gives_the_same_outputs():
+    """Inference keeps only the hidden states (gates overwritten per step): same numbers."""
+    torch.manual_seed(4)
+    net = MCGRU(hidden_size=6, num_layers=2).double()
+    x, s = torch.randn(3, 15, 1, dtype=torch.float64), torch.randn(3, 2, dtype=torch.float64)
+    with_graph = net(x, s)
+    with torch.no_grad():
+        without = net(x, s)
+    torch.testing.assert_close(without, with_graph.detach(), rtol=0, atol=0)

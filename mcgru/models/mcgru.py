@@ -52,19 +52,22 @@ class _MCGRUScan(torch.autograd.Function):
     def forward(ctx, gates_x, w_hrz, w_hh):
         steps, batch, hidden3 = gates_x.shape
         hidden = hidden3 // 3
+        training = any(ctx.needs_input_grad)
+        kept = steps if training else 1  # without gradients, gates are overwritten each step
         states = gates_x.new_zeros(steps + 1, batch, hidden)  # states[t] = h_{t-1}
-        gates_rz = gates_x.new_empty(steps, batch, 2 * hidden)  # σ(·) of eq. 2-3: [r, z]
-        reset_state = gates_x.new_empty(steps, batch, hidden)  # r ⊙ h_{t-1}
-        candidate = gates_x.new_empty(steps, batch, hidden)  # h̃ of eq. 5
+        gates_rz = gates_x.new_empty(kept, batch, 2 * hidden)  # σ(·) of eq. 2-3: [r, z]
+        reset_state = gates_x.new_empty(kept, batch, hidden)  # r ⊙ h_{t-1}
+        candidate = gates_x.new_empty(kept, batch, hidden)  # h̃ of eq. 5
         w_hrz_t, w_hh_t = w_hrz.t(), w_hh.t()
         for t in range(steps):
-            h = states[t]
-            rz = torch.addmm(gates_x[t, :, : 2 * hidden], h, w_hrz_t, out=gates_rz[t]).sigmoid_()
-            torch.mul(rz[:, :hidden], h, out=reset_state[t])
-            n = torch.addmm(gates_x[t, :, 2 * hidden :], reset_state[t], w_hh_t, out=candidate[t])
+            h, i = states[t], t if training else 0
+            rz = torch.addmm(gates_x[t, :, : 2 * hidden], h, w_hrz_t, out=gates_rz[i]).sigmoid_()
+            torch.mul(rz[:, :hidden], h, out=reset_state[i])
+            n = torch.addmm(gates_x[t, :, 2 * hidden :], reset_state[i], w_hh_t, out=candidate[i])
             n.tanh_()
             torch.lerp(h, n, rz[:, hidden:], out=states[t + 1])  # eq. 6
-        ctx.save_for_backward(states, gates_rz, reset_state, candidate, w_hrz, w_hh)
+        if training:
+            ctx.save_for_backward(states, gates_rz, reset_state, candidate, w_hrz, w_hh)
         return states[1:]
 
     @staticmethod

@@ -1,0 +1,283 @@
+"""`make bench`: training-step time of MC-GRU vs `torch.nn.GRU`, surrogate vs simulator per response.
+
+Training step = forward + MSE backward + Adam step on one batch [B, T, 1] (paper: B = 64,
+T = 1500), median of several repeats after warm-up, for
+- `mcgru` (this package's fused implementation of eq. 2-6),
+- `gru` (`torch.nn.GRU` of the same hidden size and layers: C++ loop on CPU, cuDNN on GPU),
+- `naive_mcgru` (eq. 2-6 as a per-step cell with per-step concatenation under autograd, the
+  straightforward formulation; the reference the fused version is measured against).
+On CPU it runs with torch's default thread count and with one thread.
+
+Inference per response: the surrogate's forward pass over a batch divided by its size, against
+each case's simulator (`mcgru.simulate.linear`, `.bouc_wen`, `.column`) on random structures of
+the paper's validation/test ranges; a simulator module that is missing is reported "unavailable".
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from mcgru.models import build_model
+from mcgru.units import G
+
+DT = 0.02
+"""Sample interval of the paper's sequences, s."""
+SDOF_MASS_RANGE = (80.0, 300.0)
+"""kg, paper Table 2 (validation/test structures of cases 1-2)."""
+SDOF_STIFFNESS_RANGE = (20e3, 100e3)
+"""N/m, paper Table 2."""
+COLUMN_HEIGHT_RANGE = (1.0, 2.1)
+"""m, paper Table 10 (test columns)."""
+COLUMN_AXIAL_RATIO_RANGE = (0.1, 0.65)
+"""paper Table 10."""
+PGA_G = 0.5
+"""PGA of the benchmark's ground motions, g."""
+
+FULL = dict(batch=64, steps=1500, hidden=64, layers=2, repeats=5, warmup=1,
+            sdof_responses=1000, column_analyses=2, surrogate_batch=256)
+QUICK = dict(batch=8, steps=100, hidden=16, layers=2, repeats=3, warmup=1,
+             sdof_responses=20, column_analyses=1, surrogate_batch=20)
+"""Sizes of a full (paper-sized) and a quick (seconds-long) run."""
+
+
+class NaiveMCGRU(nn.Module):
+    """Eq. 2-6 as a per-step cell: [x_t, h] concatenated each step, autograd through every step.
+
+    The speed reference only (same maths as `mcgru.models.MCGRU`, which tests prove exactly).
+    forward(ground_motion [B, T, I], structure [B, 2]) -> [B, T, 1].
+    """
+
+    def __init__(self, hidden_size: int, num_layers: int, input_size: int = 1):
+        super().__init__()
+        sizes = [input_size] + [hidden_size] * (num_layers - 1)
+        self.gates = nn.ModuleList(nn.Linear(i + hidden_size, 2 * hidden_size) for i in sizes)
+        self.candidates = nn.ModuleList(nn.Linear(i + hidden_size, hidden_size) for i in sizes)
+        self.structures = nn.ModuleList(nn.Linear(2, hidden_size) for _ in sizes)
+        self.head = nn.Linear(hidden_size, 1)
+
+    def forward(self, ground_motion: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
+        inputs = ground_motion
+        for gates, candidates, structures in zip(self.gates, self.candidates, self.structures):
+            h = inputs.new_zeros(inputs.shape[0], gates.out_features // 2)
+            s = structures(structure)  # eq. 4
+            outputs = []
+            for t in range(inputs.shape[1]):
+                x = inputs[:, t]
+                r, z = torch.sigmoid(gates(torch.cat((x, h), dim=1))).chunk(2, dim=1)  # eq. 2-3
+                candidate = torch.tanh(candidates(torch.cat((x, r * h), dim=1)) + s)  # eq. 5
+                h = (1 - z) * h + z * candidate  # eq. 6
+                outputs.append(h)
+            inputs = torch.stack(outputs, dim=1)
+        return self.head(inputs)
+
+
+def _synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _median_seconds(run: Callable[[], object], repeats: int, warmup: int,
+                    device: torch.device) -> float:
+    for _ in range(warmup):
+        run()
+    times = []
+    for _ in range(repeats):
+        _synchronize(device)
+        start = time.perf_counter()
+        run()
+        _synchronize(device)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def training_step_seconds(sizes: dict, device: torch.device, seed: int = 0) -> dict[str, float]:
+    """Median seconds of one Adam training step for mcgru, gru and naive_mcgru."""
+    generator = torch.Generator().manual_seed(seed)
+    shape = (sizes["batch"], sizes["steps"], 1)
+    ground_motion = torch.rand(shape, generator=generator).mul(2).sub(1).to(device)
+    structure = torch.rand(sizes["batch"], 2, generator=generator).mul(2).sub(1).to(device)
+    target = torch.rand(shape, generator=generator).mul(2).sub(1).to(device)
+    networks = {
+        "mcgru": build_model("mcgru", hidden_size=sizes["hidden"], num_layers=sizes["layers"]),
+        "gru": build_model("gru", hidden_size=sizes["hidden"], num_layers=sizes["layers"]),
+        "naive_mcgru": NaiveMCGRU(sizes["hidden"], sizes["layers"]),
+    }
+    seconds = {}
+    for name, network in networks.items():
+        network.to(device).train()
+        optimizer = torch.optim.Adam(network.parameters(), lr=1e-3)
+
+        def step():
+            optimizer.zero_grad(set_to_none=True)
+            loss = nn.functional.mse_loss(network(ground_motion, structure), target)
+            loss.backward()
+            optimizer.step()
+
+        seconds[name] = _median_seconds(step, sizes["repeats"], sizes["warmup"], device)
+    return seconds
+
+
+def surrogate_seconds_per_response(sizes: dict, device: torch.device) -> float:
+    """Seconds per response of MC-GRU inference (no gradients) on one batch of T steps."""
+    network = build_model("mcgru", hidden_size=sizes["hidden"], num_layers=sizes["layers"])
+    network.to(device).eval()
+    batch = sizes["surrogate_batch"]
+    ground_motion = torch.zeros(batch, sizes["steps"], 1, device=device).uniform_(-1, 1)
+    structure = torch.zeros(batch, 2, device=device).uniform_(-1, 1)
+
+    def infer():
+        with torch.inference_mode():
+            network(ground_motion, structure)
+
+    return _median_seconds(infer, sizes["repeats"], sizes["warmup"], device) / batch
+
+
+def ground_motions(n: int, steps: int, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+    """[n, steps] accelerations (m/s²) at PGA_G: far-field records if available, else noise."""
+    try:
+        from mcgru.groundmotions import load_set
+
+        records = load_set("farfield").acceleration  # [n_records, 1500] at 1 g
+        source = "FEMA P695 far-field records"
+        if records.shape[1] < steps:
+            raise ValueError("records shorter than the benchmark's sequences")
+        rows = records[np.arange(n) % records.shape[0], :steps] * PGA_G
+        return rows, source
+    except (ImportError, OSError, ValueError) as err:
+        from scipy.signal import butter, sosfiltfilt
+
+        sos = butter(4, (0.1, 10.0), btype="bandpass", fs=1 / DT, output="sos")
+        noise = sosfiltfilt(sos, rng.standard_normal((n, steps)), axis=1)
+        noise *= PGA_G * G / np.abs(noise).max(axis=1, keepdims=True)
+        return noise, f"band-limited noise 0.1-10 Hz ({type(err).__name__}: {err})"
+
+
+def _simulator(module: str):
+    """The module `mcgru.simulate.<module>`, or the reason it cannot be used."""
+    try:
+        return importlib.import_module(f"mcgru.simulate.{module}"), None
+    except Exception as err:  # noqa: BLE001 — any import failure means "unavailable"
+        return None, f"{type(err).__name__}: {err}"
+
+
+def simulator_seconds_per_response(sizes: dict, seed: int = 0) -> dict[str, dict]:
+    """Per case: seconds per response of its simulator (or status "unavailable")."""
+    rng = np.random.default_rng(seed)
+    results = {}
+    n = sizes["sdof_responses"]
+    ag, source = ground_motions(n, sizes["steps"], rng)
+    mass = rng.uniform(*SDOF_MASS_RANGE, n)
+    stiffness = rng.uniform(*SDOF_STIFFNESS_RANGE, n)
+    for case in ("linear", "bouc_wen"):
+        module, reason = _simulator(case)
+        if module is None:
+            results[case] = {"status": "unavailable", "reason": reason}
+            continue
+        start = time.perf_counter()
+        module.simulate(ag, DT, mass, stiffness)
+        elapsed = time.perf_counter() - start
+        results[case] = {"status": "ok", "simulator_s_per_response": elapsed / n,
+                         "responses": n, "steps": sizes["steps"], "ground_motions": source}
+    module, reason = _simulator("column")
+    if module is None:
+        results["column"] = {"status": "unavailable", "reason": reason}
+        return results
+    n = sizes["column_analyses"]
+    ag, source = ground_motions(n, sizes["steps"], rng)
+    height = rng.uniform(*COLUMN_HEIGHT_RANGE, n)
+    axial_ratio = rng.uniform(*COLUMN_AXIAL_RATIO_RANGE, n)
+    start = time.perf_counter()
+    result = module.simulate(ag, DT, height, axial_ratio, workers=1)
+    elapsed = time.perf_counter() - start
+    results["column"] = {"status": "ok", "simulator_s_per_response": elapsed / n,
+                         "responses": n, "steps": sizes["steps"], "ground_motions": source,
+                         "analysis_status": [str(s) for s in result.status]}
+    return results
+
+
+def run(out: str | Path = "bench.json", *, quick: bool = False, device: str | None = None) -> dict:
+    """Run every benchmark, print a side-by-side table, write the results to `out` (JSON).
+
+    Args:
+        out: path of the JSON file written.
+        quick: small sizes (seconds) instead of the paper's B = 64, T = 1500.
+        device: "cpu" or "cuda"; default cuda when available.
+
+    Raises:
+        ValueError: unknown device, or cuda requested without a CUDA device.
+    """
+    if device is None:
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"device must be one of cpu, cuda, got {device!r}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but torch.cuda.is_available() is False; valid: cpu")
+    sizes = QUICK if quick else FULL
+    torch_device = torch.device(device)
+    default_threads = torch.get_num_threads()
+    thread_counts = [default_threads, 1] if device == "cpu" and default_threads > 1 else [default_threads]
+    training = []
+    try:
+        for threads in thread_counts:
+            torch.set_num_threads(threads)
+            seconds = training_step_seconds(sizes, torch_device)
+            training.append({"threads": threads, **{f"{k}_s": v for k, v in seconds.items()},
+                             "mcgru_over_gru": seconds["mcgru"] / seconds["gru"],
+                             "naive_mcgru_over_gru": seconds["naive_mcgru"] / seconds["gru"]})
+        torch.set_num_threads(default_threads)
+        surrogate = surrogate_seconds_per_response(sizes, torch_device)
+    finally:
+        torch.set_num_threads(default_threads)
+    cases = simulator_seconds_per_response(sizes)
+    for entry in cases.values():
+        entry["surrogate_s_per_response"] = surrogate
+        if entry["status"] == "ok":
+            entry["speedup"] = entry["simulator_s_per_response"] / surrogate
+    results = {
+        "device": device,
+        "device_name": torch.cuda.get_device_name(torch_device) if device == "cuda" else platform.processor() or platform.machine(),
+        "torch": torch.__version__,
+        "quick": quick,
+        "sizes": {k: sizes[k] for k in ("batch", "steps", "hidden", "layers", "repeats")},
+        "training_step": training,
+        "inference": cases,
+    }
+    print(format_table(results))
+    Path(out).write_text(json.dumps(results, indent=2) + "\n")
+    print(f"\nwritten {out}")
+    return results
+
+
+def format_table(results: dict) -> str:
+    """The benchmark results as a readable text table."""
+    s = results["sizes"]
+    lines = [f"training step (forward + backward + Adam), B = {s['batch']}, T = {s['steps']}, "
+             f"hidden {s['hidden']}, {s['layers']} layers, {results['device']} "
+             f"({results['device_name']}), torch {results['torch']}, median of {s['repeats']}",
+             f"  {'threads':>7}  {'mcgru [s]':>10}  {'nn.GRU [s]':>10}  {'naive [s]':>10}  "
+             f"{'mcgru/GRU':>9}  {'naive/GRU':>9}"]
+    for row in results["training_step"]:
+        lines.append(f"  {row['threads']:>7}  {row['mcgru_s']:>10.4f}  {row['gru_s']:>10.4f}  "
+                     f"{row['naive_mcgru_s']:>10.4f}  {row['mcgru_over_gru']:>9.2f}  "
+                     f"{row['naive_mcgru_over_gru']:>9.2f}")
+    lines += ["", "inference per response (surrogate = MC-GRU forward on a batch / batch size)",
+              f"  {'case':<9}  {'simulator [s]':>13}  {'surrogate [s]':>13}  {'speed-up':>9}  notes"]
+    for case, entry in results["inference"].items():
+        if entry["status"] != "ok":
+            lines.append(f"  {case:<9}  {'unavailable':>13}  {entry['surrogate_s_per_response']:>13.3e}"
+                         f"  {'-':>9}  {entry['reason']}")
+            continue
+        lines.append(f"  {case:<9}  {entry['simulator_s_per_response']:>13.3e}  "
+                     f"{entry['surrogate_s_per_response']:>13.3e}  {entry['speedup']:>9.1f}  "
+                     f"{entry['responses']} responses x {entry['steps']} steps, {entry['ground_motions']}")
+    return "\n".join(lines)

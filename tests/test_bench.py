@@ -1,0 +1,52 @@
+"""`mcgru bench --quick`: runs end to end and writes the JSON with every timing positive."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mcgru import bench
+from mcgru.cli import main
+
+
+def test_quick_bench_writes_positive_timings(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--device", "cpu", "--out", str(out)]) == 0
+    results = json.loads(out.read_text())
+    assert results["device"] == "cpu" and results["quick"] is True
+    rows = results["training_step"]
+    assert rows and rows[-1]["threads"] >= 1
+    for row in rows:
+        for key in ("mcgru_s", "gru_s", "naive_mcgru_s"):
+            assert row[key] > 0, key
+        assert row["mcgru_over_gru"] == row["mcgru_s"] / row["gru_s"]
+    assert set(results["inference"]) == {"linear", "bouc_wen", "column"}
+    for case, entry in results["inference"].items():
+        assert entry["status"] == "ok", (case, entry.get("reason"))
+        assert entry["surrogate_s_per_response"] > 0 and entry["simulator_s_per_response"] > 0
+        assert entry["speedup"] == entry["simulator_s_per_response"] / entry["surrogate_s_per_response"]
+    assert results["inference"]["column"]["analysis_status"] == ["ok"]
+    printed = capsys.readouterr().out
+    assert "mcgru/GRU" in printed and "bouc_wen" in printed
+
+
+def test_a_missing_simulator_is_reported_unavailable(monkeypatch):
+    real = bench._simulator
+
+    def without_bouc_wen_and_column(module):
+        if module in ("bouc_wen", "column"):
+            return None, "ModuleNotFoundError: not built"
+        return real(module)
+
+    monkeypatch.setattr(bench, "_simulator", without_bouc_wen_and_column)
+    results = bench.simulator_seconds_per_response({**bench.QUICK, "sdof_responses": 3})
+    assert results["linear"]["status"] == "ok" and results["linear"]["responses"] == 3
+    for case in ("bouc_wen", "column"):
+        assert results[case] == {"status": "unavailable", "reason": "ModuleNotFoundError: not built"}
+
+
+def test_bench_refuses_an_unknown_device(tmp_path):
+    with pytest.raises(ValueError, match="cpu, cuda"):
+        bench.run(tmp_path / "x.json", quick=True, device="tpu")
+    assert not (tmp_path / "x.json").exists()
