@@ -1,0 +1,10 @@
+# Case 3 (OpenSees RC column): overrides of configs/train.yaml. 3000 training samples of large,
+# residual-laden responses: smaller batches, clipping and a plateau schedule.
+data:
+  batch_size: 32
+optim:
+  scheduler: plateau
+  gradient_clip_val: 1.0
+trainer:
+  max_epochs: 400
+  patience: 40

@@ -1,0 +1,10 @@
+# Seconds, for tests: tiny network, two epochs.
+model:
+  hidden_size: 8
+  num_layers: 1
+data:
+  batch_size: 4
+trainer:
+  max_epochs: 2
+  patience: 2
+  log_every_n_steps: 1

@@ -1,0 +1,146 @@
+"""Final evaluation on one process, and the portable checkpoint.
+
+Test metrics are computed once, over every test sample exactly once: a plain loop over the test
+dataloader (no DistributedSampler, which pads and duplicates samples under DDP). The portable
+checkpoint is a plain dict of tensors and Python containers, loadable with
+`torch.load(path, weights_only=True)`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torchmetrics.functional import pearson_corrcoef
+
+from mcgru.data import Scalers
+from mcgru.lightning_module import displacement_metrics
+from mcgru.models import build_model
+
+
+@dataclasses.dataclass
+class Evaluation:
+    """Predictions of a whole test set in metres, one row per sample.
+
+    Attributes:
+        metrics: `<prefix>/mse` (m²), `<prefix>/mae` (m), `<prefix>/r2` pooled over all samples
+            and steps, `<prefix>/ci_mean`, `<prefix>/ci_median` (the paper's correlation index CI,
+            Pearson per sample, section 3.2) and `<prefix>/n_samples`.
+        prediction, target: [N, T] displacement (m).
+        ci: [N] correlation index of each sample.
+        structure_id, record_id: [N] int; pga: [N] (g).
+    """
+
+    metrics: dict[str, float]
+    prediction: np.ndarray
+    target: np.ndarray
+    ci: np.ndarray
+    structure_id: np.ndarray
+    record_id: np.ndarray
+    pga: np.ndarray
+
+
+def pick_device(accelerator: str = "auto") -> torch.device:
+    """The device of a one-process evaluation: CUDA when asked for (or "auto") and present."""
+    if accelerator in ("auto", "gpu", "cuda") and torch.cuda.is_available():
+        return torch.device("cuda")
+    return torch.device("cpu")
+
+
+@torch.no_grad()
+def evaluate(network: nn.Module, dataloader, scalers: dict[str, torch.Tensor], *,
+             prefix: str = "test", device: torch.device | str = "cpu") -> Evaluation:
+    """Predict every batch of `dataloader` and score it in metres.
+
+    Args:
+        network: forward(ground_motion [B,T,1], structure [B,2]) -> normalised [B,T,1].
+        dataloader: yields the datamodule's batches (normalised, with ids and pga).
+        scalers: scaler state of the data the network was trained on.
+        prefix: metric key prefix ("test", or e.g. "nearfield").
+    """
+    device = torch.device(device)
+    network = network.to(device).eval()
+    metres = Scalers.from_state(scalers).denormalize
+    metrics = displacement_metrics(prefix).to(device)
+    parts: dict[str, list] = {k: [] for k in ("prediction", "target", "ci", "structure_id",
+                                              "record_id", "pga")}
+    for batch in dataloader:
+        normalised = network(batch["ground_motion"].to(device), batch["structure"].to(device))
+        prediction = metres("response", normalised.float().cpu())[..., 0]  # [B, T] m
+        target = metres("response", batch["response"].float())[..., 0]
+        metrics.update(prediction.flatten().to(device), target.flatten().to(device))
+        ci = pearson_corrcoef(prediction.T.double(), target.T.double()).reshape(-1)  # [B]
+        for key, value in (("prediction", prediction), ("target", target), ("ci", ci),
+                           ("structure_id", batch["structure_id"]),
+                           ("record_id", batch["record_id"]), ("pga", batch["pga"])):
+            parts[key].append(torch.as_tensor(value).cpu().numpy())
+    if not parts["prediction"]:
+        raise ValueError("the test dataloader yielded no samples")
+    arrays = {k: np.concatenate(v) for k, v in parts.items()}
+    scores = {k: float(v) for k, v in metrics.compute().items()}
+    scores[f"{prefix}/ci_mean"] = float(np.nanmean(arrays["ci"]))
+    scores[f"{prefix}/ci_median"] = float(np.nanmedian(arrays["ci"]))
+    scores[f"{prefix}/n_samples"] = float(len(arrays["ci"]))
+    return Evaluation(metrics=scores, **arrays)
+
+
+def save_checkpoint(path: str | Path, network: nn.Module, *, config: dict,
+                    scalers: dict[str, torch.Tensor], train_ranges: dict[str, list[float]],
+                    metrics: dict[str, float], model_name: str, model_kwargs: dict) -> Path:
+    """Write the portable checkpoint (a dict of tensors and plain containers) to `path`.
+
+    Args:
+        train_ranges: {"mass": [min, max] kg, "stiffness": [min, max] N/m, "pga": [min, max] g}
+            of the training data (predict refuses inputs outside unless told otherwise).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({
+        "state_dict": {k: v.detach().cpu() for k, v in network.state_dict().items()},
+        "config": config,
+        "scalers": {k: v.detach().cpu() for k, v in scalers.items()},
+        "model_name": model_name,
+        "model_kwargs": dict(model_kwargs),
+        "train_ranges": {k: [float(a) for a in v] for k, v in train_ranges.items()},
+        "metrics": {k: float(v) for k, v in metrics.items()},
+    }, path)
+    return path
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The portable checkpoint's dict, loaded with `weights_only=True`."""
+    return torch.load(Path(path), map_location="cpu", weights_only=True)
+
+
+def load_checkpoint(path: str | Path) -> tuple[nn.Module, dict, dict[str, torch.Tensor]]:
+    """(network in eval mode, config, scalers) from a portable checkpoint."""
+    content = read_checkpoint(path)
+    network = build_model(content["model_name"], **content["model_kwargs"])
+    network.load_state_dict(content["state_dict"])
+    return network.eval(), content["config"], content["scalers"]
+
+
+def outside_training(train_ranges: dict[str, list[float]], **values: float) -> list[str]:
+    """Which of `values` (mass kg, stiffness N/m, pga g) lie outside the training ranges."""
+    problems = []
+    for name, value in values.items():
+        low, high = train_ranges[name]
+        if not low <= value <= high:
+            problems.append(f"{name} = {value:g} outside the training range [{low:g}, {high:g}]")
+    return problems
+
+
+@torch.no_grad()
+def predict_response(network: nn.Module, scalers: dict[str, torch.Tensor],
+                     ground_acceleration: np.ndarray, structure: np.ndarray) -> np.ndarray:
+    """Displacement (m) [n, T] of structures [n, 2] (mass kg, stiffness N/m) under ground
+    accelerations [n, T] (m/s², prepared at dt 0.02 s)."""
+    scaler = Scalers.from_state(scalers)
+    ground_motion = scaler.normalize(
+        "ground_motion", torch.as_tensor(ground_acceleration, dtype=torch.float32)[..., None])
+    structure = scaler.normalize("structure", torch.as_tensor(structure, dtype=torch.float32))
+    normalised = network.eval()(ground_motion, structure)
+    return scaler.denormalize("response", normalised)[..., 0].numpy()

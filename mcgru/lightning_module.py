@@ -1,0 +1,162 @@
+"""The one LightningModule of mcgru: loss, optimiser and metrics around an injected network.
+
+The network (any `mcgru.models` entry) maps ground motion [B, T, 1] and structure [B, 2] to the
+normalised displacement [B, T, 1]. The loss is the MSE on normalised data and the optimiser is
+Adam, as in the paper (section 2.3); metrics are computed on the de-normalised displacement in
+metres. Every metric key of the project is defined here, once.
+"""
+
+from __future__ import annotations
+
+import lightning.pytorch as pl
+import torch
+from lightning.pytorch.loggers import MLFlowLogger
+from torch import nn
+from torchmetrics import MeanAbsoluteError, MeanSquaredError, MetricCollection, R2Score
+
+from mcgru.data import Scalers
+
+TRAIN_LOSS = "train/loss"
+VAL_LOSS = "val/loss"
+VAL_MSE = "val/mse"
+VAL_MAE = "val/mae"
+VAL_R2 = "val/r2"
+TEST_MSE = "test/mse"
+TEST_MAE = "test/mae"
+TEST_R2 = "test/r2"
+TEST_CI_MEAN = "test/ci_mean"
+TEST_CI_MEDIAN = "test/ci_median"
+TEST_SAMPLES = "test/n_samples"
+"""Metric keys (MLflow names, `train()`'s return keys)."""
+
+STOP_REASON_TAG = "mcgru.stop_reason"
+"""MLflow tag that `StopOnNonFiniteLoss` sets on the run when it stops training."""
+
+SCHEDULERS = ("none", "cosine", "plateau")
+
+
+def displacement_metrics(prefix: str) -> MetricCollection:
+    """MSE (m²), MAE (m) and R² pooled over every time step of every sample.
+
+    Update with flat tensors: predicted and true displacement in metres, shape [N].
+    """
+    return MetricCollection(
+        {"mse": MeanSquaredError(), "mae": MeanAbsoluteError(), "r2": R2Score()},
+        prefix=f"{prefix}/",
+    )
+
+
+class SurrogateModule(pl.LightningModule):
+    """Trains a response network with MSE on normalised displacement and Adam.
+
+    Args:
+        network: nn.Module, forward(ground_motion [B,T,1], structure [B,2]) -> [B,T,1].
+        scalers: scaler state of the data (`dm.scalers`), to report metrics in metres; None
+            takes it from the trainer's datamodule at `setup`. It travels in every checkpoint.
+        lr: Adam learning rate.
+        weight_decay: Adam weight decay (L2).
+        scheduler: one of `SCHEDULERS`; "cosine" anneals over `max_epochs`, "plateau" halves the
+            rate when `val/loss` stops improving for `plateau_patience` epochs.
+        max_epochs: length of the cosine schedule.
+        plateau_patience: epochs without improvement before "plateau" lowers the rate.
+    """
+
+    def __init__(
+        self,
+        network: nn.Module,
+        scalers: dict[str, torch.Tensor] | None = None,
+        *,
+        lr: float = 1e-3,
+        weight_decay: float = 0.0,
+        scheduler: str = "none",
+        max_epochs: int = 1,
+        plateau_patience: int = 5,
+    ):
+        super().__init__()
+        if scheduler not in SCHEDULERS:
+            raise ValueError(f"scheduler {scheduler!r} unknown; valid: {', '.join(SCHEDULERS)}")
+        self.network = network
+        self.scaler_state = scalers
+        self.lr, self.weight_decay = lr, weight_decay
+        self.scheduler, self.max_epochs, self.plateau_patience = (
+            scheduler,
+            max_epochs,
+            plateau_patience,
+        )
+        self.val_metrics = displacement_metrics("val")
+
+    def setup(self, stage: str) -> None:
+        if self.scaler_state is None:
+            self.scaler_state = dict(self.trainer.datamodule.scalers)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["scalers"] = {k: v.detach().cpu() for k, v in self.scaler_state.items()}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self.scaler_state = checkpoint["scalers"]
+
+    def _metres(self, response: torch.Tensor) -> torch.Tensor:
+        """Normalised displacement [B, T, 1] -> metres, flattened to [B*T] on this device."""
+        return Scalers.from_state(self.scaler_state).denormalize("response", response.float()).flatten()
+
+    def forward(self, ground_motion: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
+        """Normalised displacement [B, T, 1] from normalised inputs [B, T, 1] and [B, 2]."""
+        return self.network(ground_motion, structure)
+
+    def _loss(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        prediction = self(batch["ground_motion"], batch["structure"])
+        return nn.functional.mse_loss(prediction, batch["response"]), prediction
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        loss, _ = self._loss(batch)
+        self.log(TRAIN_LOSS, loss, on_step=False, on_epoch=True, sync_dist=True,
+                 batch_size=len(batch["response"]))
+        return loss
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        loss, prediction = self._loss(batch)
+        batch_size = len(batch["response"])
+        self.log(VAL_LOSS, loss, on_epoch=True, sync_dist=True, prog_bar=True,
+                 batch_size=batch_size)
+        self.val_metrics.update(self._metres(prediction), self._metres(batch["response"]))
+        self.log_dict(self.val_metrics, on_epoch=True, batch_size=batch_size)
+
+    def configure_optimizers(self):
+        optimizer = torch.optim.Adam(self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+        if self.scheduler == "cosine":
+            cosine = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=self.max_epochs)
+            return {"optimizer": optimizer, "lr_scheduler": cosine}
+        if self.scheduler == "plateau":
+            plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(
+                optimizer, factor=0.5, patience=self.plateau_patience
+            )
+            return {"optimizer": optimizer,
+                    "lr_scheduler": {"scheduler": plateau, "monitor": VAL_LOSS}}
+        return optimizer
+
+
+class StopOnNonFiniteLoss(pl.Callback):
+    """Stops training cleanly when `train/loss` becomes NaN or inf on any rank.
+
+    The decision is reduced over ranks (no rank is left waiting in a collective); the
+    ModelCheckpoint files written so far stay, so the best checkpoint survives. `message` holds
+    the reason once it has fired, and the run's MLflow tag `STOP_REASON_TAG` carries it back to
+    the caller (also from spawned DDP processes).
+    """
+
+    def __init__(self):
+        self.message: str | None = None
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        loss = outputs["loss"] if isinstance(outputs, dict) else outputs
+        bad = not bool(torch.isfinite(loss.detach()).all())
+        if trainer.strategy.reduce_boolean_decision(bad, all=False):
+            self.message = (
+                f"{TRAIN_LOSS} became non-finite ({float(loss):g}) at epoch "
+                f"{trainer.current_epoch}, batch {batch_idx}; training stopped, the best "
+                f"checkpoint so far is kept (lower optim.lr or set optim.gradient_clip_val)"
+            )
+            trainer.should_stop = True
+            logger = trainer.logger
+            if trainer.is_global_zero and isinstance(logger, MLFlowLogger):
+                logger.experiment.set_tag(logger.run_id, STOP_REASON_TAG, self.message)

@@ -1,0 +1,116 @@
+"""Per-subset tables and figures of an evaluation (matplotlib, Agg backend, files out).
+
+A subset is one structure of the test set with all its records (the paper's 64 subsets of
+cases 1-2, 5 test columns of case 3), ranked by MAE as in the paper's "MAE distribution" figures.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+import torch  # noqa: E402
+from torchmetrics.functional import mean_absolute_error, mean_squared_error, r2_score  # noqa: E402
+
+from mcgru.evaluation import Evaluation  # noqa: E402
+
+DT = 0.02
+"""Time step of every prepared record (s)."""
+
+
+def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame:
+    """One row per test structure: its parameters, n_samples, mse (m²), mae (m), r2, rank_mae.
+
+    Args:
+        structures: `dm.structure_table("test")` rows (structure_id, mass, stiffness,
+            frequency, ...), one per structure.
+    """
+    rows = []
+    for structure in structures:
+        mask = evaluation.structure_id == structure["structure_id"]
+        if not mask.any():
+            continue
+        prediction = torch.from_numpy(evaluation.prediction[mask]).double().flatten()
+        target = torch.from_numpy(evaluation.target[mask]).double().flatten()
+        rows.append({**structure, "n_samples": int(mask.sum()),
+                     "mse": float(mean_squared_error(prediction, target)),
+                     "mae": float(mean_absolute_error(prediction, target)),
+                     "r2": float(r2_score(prediction, target))})
+    table = pd.DataFrame(rows)
+    table["rank_mae"] = table["mae"].rank(method="first").astype(int)
+    return table.sort_values("rank_mae").reset_index(drop=True)
+
+
+def plot_mae_ranking(table: pd.DataFrame, path: str | Path) -> Path:
+    """Bar chart of the subsets' MAE in ascending order (the paper's "MAE distribution")."""
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.15 * len(table)), 3.5))
+    ax.bar(np.arange(1, len(table) + 1), table["mae"] * 1e3, color="tab:blue")
+    ax.set_xlabel("subset (rank by MAE)")
+    ax.set_ylabel("MAE (mm)")
+    ax.set_title("MAE distribution across test subsets")
+    return _save(fig, path)
+
+
+def representative_subsets(table: pd.DataFrame) -> dict[str, int]:
+    """structure_id of the best, median and worst subset by MAE."""
+    ordered = table.sort_values("rank_mae")["structure_id"].tolist()
+    return {"best": ordered[0], "median": ordered[len(ordered) // 2], "worst": ordered[-1]}
+
+
+def plot_time_histories(evaluation: Evaluation, table: pd.DataFrame, path: str | Path,
+                        n_records: int = 2) -> Path:
+    """Prediction vs ground truth of the best, median and worst subsets under the same records.
+
+    The records are the `n_records` (record, PGA) pairs shared by the three subsets with the
+    largest PGA, so each column of the figure shows one excitation on three structures.
+    """
+    chosen = representative_subsets(table)
+    keys = [set(zip(evaluation.record_id[evaluation.structure_id == s].tolist(),
+                    evaluation.pga[evaluation.structure_id == s].tolist()))
+            for s in chosen.values()]
+    shared = sorted(set.intersection(*keys), key=lambda k: (-k[1], k[0]))[:n_records]
+    fig, axes = plt.subplots(len(chosen), len(shared), figsize=(5 * len(shared), 2.4 * len(chosen)),
+                             squeeze=False, sharex=True)
+    for row, (label, structure) in enumerate(chosen.items()):
+        for col, (record, pga) in enumerate(shared):
+            index = np.flatnonzero((evaluation.structure_id == structure)
+                                   & (evaluation.record_id == record) & (evaluation.pga == pga))[0]
+            time = np.arange(evaluation.target.shape[1]) * DT
+            ax = axes[row, col]
+            ax.plot(time, evaluation.target[index] * 1e3, "k-", lw=1.0, label="ground truth")
+            ax.plot(time, evaluation.prediction[index] * 1e3, "r--", lw=1.0, label="prediction")
+            ax.set_title(f"{label} subset (structure {structure}), record {record} at {pga:g} g",
+                         fontsize=8)
+            ax.set_ylabel("displacement (mm)")
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    axes[0, 0].legend(fontsize=7)
+    return _save(fig, path)
+
+
+def plot_ci_histogram(ci_by_label: dict[str, np.ndarray], path: str | Path) -> Path:
+    """Distribution of the per-sample correlation index CI, one histogram per label."""
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    finite = [ci[np.isfinite(ci)] for ci in ci_by_label.values()]
+    low = min([0.0, *(c.min() for c in finite if len(c))])
+    bins = np.linspace(low, 1.0, 41)
+    for (label, _), ci in zip(ci_by_label.items(), finite):
+        ax.hist(ci, bins=bins, alpha=0.5, density=True, label=f"{label} (mean {ci.mean():.3f})")
+    ax.set_xlabel("CI (Pearson correlation per sample)")
+    ax.set_ylabel("density")
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def _save(fig, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,142 @@
+"""MLflow: the store, one run per training (named, tagged), params, evaluation artifacts.
+
+Default store: `sqlite:///mlruns/mlflow.db` with artifacts under `mlruns/artifacts` (MLflow >= 3.14
+refuses a plain `./mlruns` file store); `tracking.tracking_uri` may name a remote server instead.
+All calls go through an explicit `MlflowClient(tracking_uri)`, never the global MLflow state, so
+runs of different stores can be made in one process.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import subprocess
+import tempfile
+from pathlib import Path
+
+import mlflow
+import yaml
+from mlflow.tracking import MlflowClient
+from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_GIT_COMMIT
+
+from mcgru import reports
+from mcgru.config import flatten
+from mcgru.evaluation import Evaluation
+
+_SQLITE = "sqlite:///"
+CHECKPOINT_ARTIFACT = "checkpoint/best.pt"
+CONFIG_ARTIFACT = "config.yaml"
+TAG_CHECKPOINT_DIR = "mcgru.checkpoint_dir"
+
+
+@dataclasses.dataclass(frozen=True)
+class Store:
+    """Where runs go: tracking URI, experiments' artifact root (URI or None for the server's
+    default) and the local folder of Lightning's resumable checkpoints."""
+
+    tracking_uri: str
+    artifact_root: str | None
+    checkpoint_dir: Path
+
+    @classmethod
+    def from_config(cls, config: dict) -> "Store":
+        tracking = config["tracking"]
+        uri = tracking["tracking_uri"]
+        local = Path(uri[len(_SQLITE):]).parent if uri.startswith(_SQLITE) else None
+        if local is not None:
+            local.mkdir(parents=True, exist_ok=True)
+        artifacts = tracking["artifact_location"]
+        if artifacts is None and local is not None:
+            artifacts = str(local / "artifacts")
+        if artifacts is not None and "://" not in artifacts:
+            artifacts = Path(artifacts).resolve().as_uri()
+        checkpoints = tracking["checkpoint_dir"] or (local or Path("mlruns")) / "checkpoints"
+        return cls(uri, artifacts, Path(checkpoints).resolve())
+
+    def client(self) -> MlflowClient:
+        return MlflowClient(self.tracking_uri)
+
+    def experiment_id(self, name: str) -> str:
+        """Id of experiment `name`, created with artifacts under `<artifact_root>/<name>`."""
+        client = self.client()
+        experiment = client.get_experiment_by_name(name)
+        if experiment is not None:
+            if experiment.lifecycle_stage == "deleted":
+                client.restore_experiment(experiment.experiment_id)
+            return experiment.experiment_id
+        location = f"{self.artifact_root}/{name}" if self.artifact_root else None
+        return client.create_experiment(name, artifact_location=location)
+
+
+def git_commit() -> str:
+    """The commit of the checkout mcgru runs from ("unknown" outside a git checkout)."""
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent,
+                              capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def run_name(config: dict) -> str:
+    """`<case>-<model>-<UTC time>`, e.g. `column-mcgru-20250101-120000`."""
+    now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    return f"{config['case']}-{config['model']['name']}-{now}"
+
+
+def open_run(store: Store, config: dict, *, name: str | None = None,
+             parent_run_id: str | None = None, extra_tags: dict | None = None) -> str:
+    """Create the run of one training (a child of `parent_run_id` if given), log the whole
+    flattened config as params and the resolved config as `config.yaml`; returns the run id."""
+    client = store.client()
+    tags = {MLFLOW_RUN_NAME: name or run_name(config), "case": config["case"],
+            "model": config["model"]["name"], "preset": config["data"]["preset"],
+            "git_commit": git_commit(), **(extra_tags or {})}
+    tags[MLFLOW_GIT_COMMIT] = tags["git_commit"]
+    if parent_run_id is not None:
+        tags[MLFLOW_PARENT_RUN_ID] = parent_run_id
+    run = client.create_run(store.experiment_id(config["tracking"]["experiment"]), tags=tags,
+                            run_name=tags[MLFLOW_RUN_NAME])
+    run_id = run.info.run_id
+    params = [mlflow.entities.Param(k, str(v)) for k, v in flatten(config).items()]
+    for start in range(0, len(params), 100):
+        client.log_batch(run_id, params=params[start:start + 100])
+    log_yaml(client, run_id, config, CONFIG_ARTIFACT)
+    return run_id
+
+
+def log_yaml(client: MlflowClient, run_id: str, content: dict, artifact_file: str) -> None:
+    client.log_text(run_id, yaml.safe_dump(content, sort_keys=False), artifact_file)
+
+
+def log_metrics(client: MlflowClient, run_id: str, metrics: dict[str, float], step: int = 0):
+    client.log_batch(run_id, metrics=[
+        mlflow.entities.Metric(k, float(v), int(datetime.datetime.now().timestamp() * 1000), step)
+        for k, v in metrics.items()])
+
+
+def log_evaluation(client: MlflowClient, run_id: str, evaluation: Evaluation,
+                   structures: list[dict], *, folder: str = "test") -> None:
+    """Metrics, per-subset table (CSV + MLflow table), MAE ranking, time histories of the best,
+    median and worst subsets and the CI histogram, under artifact folder `folder`."""
+    log_metrics(client, run_id, evaluation.metrics)
+    table = reports.subset_table(evaluation, structures)
+    client.log_table(run_id, data=table, artifact_file=f"{folder}/subsets.json")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        table.to_csv(tmp / "subsets.csv", index=False)
+        reports.plot_mae_ranking(table, tmp / "mae_ranking.png")
+        reports.plot_time_histories(evaluation, table, tmp / "time_histories.png")
+        reports.plot_ci_histogram({"CI": evaluation.ci}, tmp / "ci_histogram.png")
+        client.log_artifacts(run_id, str(tmp), folder)
+
+
+def download(store: Store, run_id: str, artifact_path: str) -> Path:
+    """Local path of a run's artifact (downloaded to a temporary folder when remote)."""
+    return Path(mlflow.artifacts.download_artifacts(
+        run_id=run_id, artifact_path=artifact_path, tracking_uri=store.tracking_uri,
+        dst_path=tempfile.mkdtemp(prefix="mcgru-")))
+
+
+def run_config(store: Store, run_id: str) -> dict:
+    """The resolved config a run was trained with."""
+    return yaml.safe_load(download(store, run_id, CONFIG_ARTIFACT).read_text())
