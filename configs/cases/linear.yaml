@@ -25,3 +25,4 @@ presets:
     structures: {train: [1, 25], val: [53], test: [8, 53]}
     records: {train: 2, val: 2, test: 2}
     pga_g: [0.2, 1.0]
+    chunk_size: 4           # several chunks even here, so the tests can interrupt a build

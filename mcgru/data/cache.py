@@ -21,10 +21,10 @@ Every numeric dataset carries an HDF5 fletcher32 checksum. `verify` reads everyt
 truncated or damaged file fails on open or on read and is rebuilt with a message.
 
 Builds are resumable: the triples are cut into fixed chunks (``chunk_size`` of the case
-config); each simulated chunk is saved atomically as ``<file>.parts/chunk-NNNNN.npz``; an
+config); each simulated chunk is saved atomically as ``<file>.parts/part-NNNNN.npz``; an
 interrupted build (Ctrl-C, kill, an exception) leaves those parts, and the next call
-simulates only the missing chunks. Because the cut is fixed, the result equals an
-uninterrupted build bit for bit. The HDF5 file is written to ``<file>.tmp`` and renamed when
+simulates only what is missing. Because the SDOF cut is fixed (and column analyses are
+independent runs), the result equals an uninterrupted build bit for bit. The HDF5 file is written to ``<file>.tmp`` and renamed when
 complete, so a final name never holds a partial file.
 
 Finding an existing dataset must be fast (well under a second), without importing the
@@ -192,8 +192,8 @@ def build_dataset(
             out-of-distribution test dataset (test split only, see `mcgru.data.cases`).
         fixed_structure: a name of the case's ``fixed_structures`` or None.
         progress: show a tqdm progress bar while simulating.
-        on_chunk: called as ``on_chunk(chunks_done, chunks_total)`` after each saved chunk;
-            an exception it raises interrupts the build like Ctrl-C (the build stays resumable).
+        on_chunk: called as ``on_chunk(analyses_saved, analyses_total)`` after each saved
+            part; an exception it raises interrupts the build like Ctrl-C (it stays resumable).
 
     Raises:
         ValueError: unknown names (listing the valid choices), before any work.
@@ -287,81 +287,127 @@ def _cells(spec: DatasetSpec) -> dict[str, np.ndarray]:
     return out
 
 
-def _run_chunk(spec, simulator, records, structures, properties, chunk):
-    """Simulate the triples ``chunk`` [n, 3] -> (displacement [n, T] float32, status [n], reason [n])."""
-    pga = np.asarray(spec.pga_g)[chunk[:, 2]]
-    ground = records[chunk[:, 1]] * pga[:, None]  # unit-PGA records are at 1 g already
-    s = chunk[:, 0]
-    if spec.simulator == "column":
-        result = simulator.simulate(ground, spec.dt, properties["height"][s], properties["axial_ratio"][s],
-                                    **spec.simulator_params)
-        displacement = np.asarray(result.displacement, dtype=np.float32)
-        status, reason = np.asarray(result.status, dtype=object), np.asarray(result.reason, dtype=object)
-    else:
-        displacement = simulator.simulate(ground, spec.dt, structures[s, 0], structures[s, 1],
-                                          **spec.simulator_params).astype(np.float32)
-        status = np.full(len(chunk), "ok", dtype=object)
-        reason = np.full(len(chunk), "", dtype=object)
-    bad = (status == "ok") & ~np.all(np.isfinite(displacement), axis=1)
-    status[bad], reason[bad] = "failed", "non-finite displacement"
-    displacement[status != "ok"] = np.nan
+def _checked(spec, displacement, status, reason):
+    """float32 displacement [n, T] with NaN rows where not "ok"; non-finite "ok" rows -> "failed"."""
+    displacement = np.asarray(displacement, dtype=np.float32)
+    status, reason = np.array(status, dtype=object), np.array(reason, dtype=object)
     unknown = set(status) - set(STATUS)
     if unknown:
         raise ValueError(f"simulator {spec.simulator} returned unknown statuses {sorted(unknown)}; valid: {STATUS}")
+    bad = (status == "ok") & ~np.all(np.isfinite(displacement), axis=1)
+    status[bad], reason[bad] = "failed", "non-finite displacement"
+    displacement[status != "ok"] = np.nan
     return displacement, status.astype(str), reason.astype(str)
 
 
-def _simulate_resumable(spec, simulator, records, structures, properties, cells, parts_dir, progress, on_chunk):
-    """Simulate all triples in fixed chunks, saving each; reuse chunks saved by an earlier run.
+def _ground_motions(spec, records, cells):
+    """Ground accelerations [n, T] (m/s²) of index triples [n, 3]: unit records (at 1 g) x PGA (g)."""
+    return records[cells[:, 1]] * np.asarray(spec.pga_g)[cells[:, 2], None]
 
-    Returns {split: responses [n, T] float32}, {split: status codes [n] int8}, {split: reasons [n]}.
+
+def _load_parts(parts_dir: Path, n_rows: int) -> dict[int, tuple]:
+    """Saved analyses {row: (displacement [T], status, reason)}; unreadable parts are dropped."""
+    saved = {}
+    for part in sorted(parts_dir.glob("part-*.npz")):
+        try:
+            with np.load(part) as data:
+                rows, disp, status, reason = data["rows"], data["displacement"], data["status"], data["reason"]
+            if rows.min() < 0 or rows.max() >= n_rows or not len(rows) == len(disp) == len(status) == len(reason):
+                raise ValueError("rows outside the dataset")
+        except (OSError, ValueError, KeyError) as err:
+            logger.warning("dropping unreadable partial result %s (%s)", part, err)
+            part.unlink()
+            continue
+        saved.update({int(r): (disp[i], str(status[i]), str(reason[i])) for i, r in enumerate(rows)})
+    return saved
+
+
+def _simulate_resumable(spec, simulator, records, structures, properties, cells, parts_dir, progress, on_chunk):
+    """Simulate every triple, saving results in parts; reuse the parts of an interrupted run.
+
+    SDOF simulators run fixed chunks of ``spec.chunk_size`` rows (vectorised); the column runs
+    all missing analyses in worker processes and saves every ``chunk_size`` completions (and
+    what finished when interrupted). Returns per split: responses [n, T] float32, status codes
+    [n] int8, reasons [n].
     """
     from tqdm.auto import tqdm
 
-    split_of = np.concatenate([np.full(len(cells[s]), i, dtype=np.int8) for i, s in enumerate(SPLITS)])
     everything = np.concatenate([cells[s] for s in SPLITS])
-    bounds = list(range(0, len(everything), spec.chunk_size))
+    split_of = np.concatenate([np.full(len(cells[s]), i, dtype=np.int8) for i, s in enumerate(SPLITS)])
+    n = len(everything)
     parts_dir.mkdir(parents=True, exist_ok=True)
-    results = [None] * len(bounds)
-    for i, start in enumerate(bounds):
-        part = parts_dir / f"chunk-{i:05d}.npz"
-        if part.is_file():
-            try:
-                with np.load(part) as saved:
-                    if np.array_equal(saved["cells"], everything[start:start + spec.chunk_size]):
-                        results[i] = (saved["displacement"], saved["status"], saved["reason"])
-            except (OSError, ValueError, KeyError):
-                part.unlink()  # unreadable: simulate that chunk again
-    done = sum(r is not None for r in results)
-    bar = tqdm(total=len(everything), initial=sum(len(r[0]) for r in results if r is not None),
-               desc=f"simulating {spec.case} {spec.preset}", unit="analysis", disable=not progress)
+    saved = _load_parts(parts_dir, n)
+    bar = tqdm(total=n, initial=len(saved), desc=f"simulating {spec.case} {spec.preset}", unit="analysis",
+               disable=not progress)
+
+    numbers = [int(p.stem.split("-")[1]) for p in parts_dir.glob("part-*.npz")]
+    next_number = iter(range(max(numbers, default=-1) + 1, 10**9))
+
+    def save(rows, displacement, status, reason):
+        displacement, status, reason = _checked(spec, displacement, status, reason)
+        rows = np.asarray(rows, dtype=np.int64)
+        part = parts_dir / f"part-{next(next_number):05d}.npz"
+        tmp = part.with_name(part.stem + ".tmp.npz")
+        np.savez(tmp, rows=rows, displacement=displacement, status=status, reason=reason)
+        os.replace(tmp, part)
+        saved.update({int(r): (displacement[i], status[i], reason[i]) for i, r in enumerate(rows)})
+        bar.update(len(rows))
+        if on_chunk is not None:
+            on_chunk(len(saved), n)
+
     try:
-        for i, start in enumerate(bounds):
-            if results[i] is not None:
-                continue
-            chunk = everything[start:start + spec.chunk_size]
-            results[i] = _run_chunk(spec, simulator, records, structures, properties, chunk)
-            tmp = parts_dir / f"chunk-{i:05d}.tmp.npz"
-            np.savez(tmp, cells=chunk, displacement=results[i][0], status=results[i][1], reason=results[i][2])
-            os.replace(tmp, parts_dir / f"chunk-{i:05d}.npz")
-            done += 1
-            bar.update(len(chunk))
-            if on_chunk is not None:
-                on_chunk(done, len(bounds))
+        missing = np.array([r for r in range(n) if r not in saved], dtype=np.int64)
+        if spec.simulator == "column":
+            _simulate_columns(spec, simulator, records, properties, everything, missing, save)
+        else:
+            for start in range(0, n, spec.chunk_size):
+                rows = np.arange(start, min(n, start + spec.chunk_size))
+                if all(int(r) in saved for r in rows):
+                    continue
+                chunk = everything[rows]
+                s = chunk[:, 0]
+                displacement = simulator.simulate(_ground_motions(spec, records, chunk), spec.dt, structures[s, 0],
+                                                  structures[s, 1], **spec.simulator_params)
+                save(rows, displacement, ["ok"] * len(rows), [""] * len(rows))
     except BaseException:
-        bar.close()
-        logger.warning("build of %s %s interrupted after %d of %d chunks; run it again to resume",
-                       spec.case, spec.preset, done, len(bounds))
+        logger.warning("build of %s %s interrupted with %d of %d analyses saved in %s; run it again to resume",
+                       spec.case, spec.preset, len(saved), n, parts_dir)
         raise
-    bar.close()
-    n_steps = spec.n_steps
-    displacement = np.concatenate([r[0] for r in results]) if results else np.zeros((0, n_steps), np.float32)
-    status = np.concatenate([r[1] for r in results]) if results else np.zeros(0, str)
-    reason = np.concatenate([r[2] for r in results]) if results else np.zeros(0, str)
-    codes = np.array([STATUS.index(s) for s in status], dtype=np.int8)
+    finally:
+        bar.close()
+    displacement = np.stack([saved[r][0] for r in range(n)]) if n else np.zeros((0, spec.n_steps), np.float32)
+    codes = np.array([STATUS.index(saved[r][1]) for r in range(n)], dtype=np.int8)
+    reason = np.array([saved[r][2] for r in range(n)], dtype=object)
     return ({s: displacement[split_of == i] for i, s in enumerate(SPLITS)},
             {s: codes[split_of == i] for i, s in enumerate(SPLITS)},
             {s: reason[split_of == i] for i, s in enumerate(SPLITS)})
+
+
+def _simulate_columns(spec, simulator, records, properties, everything, missing, save):
+    """Run the missing column analyses (`mcgru.simulate.column.simulate_iter`), saving every
+    ``spec.chunk_size`` completions and, on any interruption, those already finished."""
+    if not len(missing):
+        return
+    chunk = everything[missing]
+    s = chunk[:, 0]
+    results = simulator.simulate_iter(_ground_motions(spec, records, chunk), spec.dt, properties["height"][s],
+                                      properties["axial_ratio"][s], **spec.simulator_params)
+    buffer = []
+
+    def flush():
+        if buffer:
+            rows, displacement, status, reason = zip(*buffer)
+            buffer.clear()
+            save(rows, np.stack(displacement), status, reason)
+
+    try:
+        for local, displacement, status, reason in results:
+            buffer.append((missing[local], displacement, status, reason))
+            if len(buffer) >= spec.chunk_size:
+                flush()
+    finally:
+        results.close()
+        flush()
 
 
 def _write(f, spec, records, metadata, structures, properties, cells, responses, status, reason):

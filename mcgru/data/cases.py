@@ -4,7 +4,7 @@ A case names its simulator and parameters, its PGAs (g), where its structures co
 (`configs/structures/<source>.yaml`, one table per split), its named fixed structures and its
 presets. A preset picks, per split, the structures (``all`` or a list of table row numbers
 ``no``) and the records (``all`` or the first n components of the record split of
-`mcgru.groundmotions.load_split`), and may override ``pga_g``.
+`mcgru.groundmotions.load_split`), and may override ``pga_g`` and ``chunk_size``.
 
 `resolve` turns (case, preset, ground-motion set, fixed structure) into the exact list of
 structures, records and PGAs per split that a dataset holds. Two variants change the splits:
@@ -77,6 +77,11 @@ def _check_selection(path, key, selection, valid_numbers=None):
         _fail(path, key, f"lists a row twice: {selection}")
 
 
+def _check_count(path, key, value):
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        _fail(path, key, f"must be an integer >= 1, got {value!r}")
+
+
 def _check_pgas(path, key, pgas):
     if not isinstance(pgas, list) or not pgas or not all(
         isinstance(p, (int, float)) and not isinstance(p, bool) and p > 0 for p in pgas
@@ -130,8 +135,7 @@ def load_case(case: str) -> dict:
     if not isinstance(simulator.get("params", {}), dict):
         _fail(path, "simulator.params", "must be a mapping of keyword arguments")
     _check_pgas(path, "pga_g", config["pga_g"])
-    if isinstance(config["chunk_size"], bool) or not isinstance(config["chunk_size"], int) or config["chunk_size"] < 1:
-        _fail(path, "chunk_size", f"must be an integer >= 1, got {config['chunk_size']!r}")
+    _check_count(path, "chunk_size", config["chunk_size"])
 
     source = config["structures"].get("source")
     tables = load_structure_tables(source)
@@ -158,6 +162,8 @@ def load_case(case: str) -> dict:
             _check_selection(path, f"presets.{preset}.records.{split}", entry["records"][split])
         if "pga_g" in entry:
             _check_pgas(path, f"presets.{preset}.pga_g", entry["pga_g"])
+        if "chunk_size" in entry:
+            _check_count(path, f"presets.{preset}.chunk_size", entry["chunk_size"])
     return config
 
 
@@ -323,5 +329,5 @@ def resolve(
         structures=tuple(structures),
         records=tuple(records),
         splits=splits,
-        chunk_size=int(config["chunk_size"]),
+        chunk_size=int(entry.get("chunk_size", config["chunk_size"])),
     )

@@ -1,0 +1,31 @@
+# Case 3 of the paper (Section 3.3): RC column (Ang et al. 1981 No. 3) in OpenSees.
+# Structures are (height, axial ratio) of Tables 8-10; the network's structural inputs are the
+# model's mass and initial lateral stiffness (mcgru.simulate.column.properties).
+# Read and validated by mcgru.data.cases; `mcgru data column --preset ...` builds the dataset.
+simulator:
+  name: column              # mcgru.simulate.column (analyses in worker processes)
+  params:
+    time_limit_s: 60.0      # wall-clock limit per analysis -> status "timeout"
+    collapse_drift: 0.10    # |top displacement| / height beyond which an analysis "collapsed"
+pga_g: [0.1, 0.2, 0.3, 0.4, 0.5]
+structures:
+  source: column            # configs/structures/column.yaml
+  tables: {train: train, val: val, test: test}
+fixed_structures:           # one structure in every split, for the GRU/LSTM baselines
+  baseline: test/2          # H = 2.1 m, n = 0.65: "column 2" of Tables 10-12
+chunk_size: 8               # completed analyses per saved part (what an interruption can lose)
+presets:
+  paper:                    # the paper's protocol: 3000 / 240 / 150 samples
+    structures: {train: all, val: all, test: all}
+    records: {train: all, val: all, test: all}
+  quick:                    # 300 / 60 / 150 analyses: minutes to build and to train on a CPU
+    structures:
+      train: [1, 6, 15, 16, 25, 30]   # Table 8: the corners of the grid and two inside
+      val: all
+      test: all
+    records: {train: 10, val: 4, test: all}
+  smoke:                    # 2 / 1 / 1 analyses: seconds, for tests
+    structures: {train: [7], val: [1], test: [1]}
+    records: {train: 2, val: 1, test: 1}
+    pga_g: [0.2]
+    chunk_size: 1

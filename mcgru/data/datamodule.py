@@ -1,0 +1,242 @@
+"""The one LightningDataModule of every case: batches of (ground motion, structure) -> response.
+
+A sample is an index triple (structure, record, PGA) into arrays held once per split file:
+the unit-PGA records [n_gm, T] and the structures [n_s, 2]; only the responses [N, T] are per
+sample (each is distinct). A ground motion is scaled to its PGA when a sample is read.
+Analyses that did not end "ok" (column: collapsed / failed / timeout) are left out, with a
+logged count; `mcgru.data.cache.summarize` reports them per structure.
+
+Batch (default collate of `CaseDataset` items), normalised by `Scalers` fitted on the
+training split only:
+``ground_motion`` [B, T, 1], ``structure`` [B, 2] (mass, stiffness), ``response`` [B, T, 1]
+float32; ``structure_id`` [B] and ``record_id`` [B] long (rows of `structure_table` /
+`record_table` of the batch's split); ``pga`` [B] float32 in g.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import h5py
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from mcgru.data import cases
+from mcgru.data.cache import STATUS, build_dataset, frequency_hz
+from mcgru.data.cases import SPLITS
+from mcgru.data.scaling import Scalers
+
+logger = logging.getLogger(__name__)
+
+
+class CaseDataset(Dataset):
+    """One split: samples = ``cells`` [N, 3] (structure, record, PGA) into shared arrays.
+
+    Args:
+        records: [n_gm, T] float32 ground motions at PGA 1 g, divided by the ground-motion scale.
+        structures: [n_s, 2] float32 normalised (mass, stiffness).
+        pga_g: [n_pga] PGAs (g).
+        cells: [N, 3] index triples.
+        responses: [N, T] float32 normalised displacement of each triple.
+    """
+
+    def __init__(self, records, structures, pga_g, cells, responses):
+        self.records, self.structures, self.pga_g = records, structures, np.asarray(pga_g, np.float32)
+        self.cells, self.responses = cells, responses
+
+    def __len__(self) -> int:
+        return len(self.cells)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        s, r, p = (int(i) for i in self.cells[index])
+        pga = self.pga_g[p]
+        return {
+            "ground_motion": torch.from_numpy(self.records[r] * pga)[:, None],  # [T, 1]
+            "structure": torch.from_numpy(self.structures[s]),  # [2]
+            "response": torch.from_numpy(self.responses[index])[:, None],  # [T, 1]
+            "structure_id": torch.tensor(s, dtype=torch.long),
+            "record_id": torch.tensor(r, dtype=torch.long),
+            "pga": torch.tensor(pga, dtype=torch.float32),
+        }
+
+
+def _read_split(path, split: str) -> dict:
+    """Arrays of one split of a dataset file; only "ok" analyses are kept."""
+    with h5py.File(path, "r") as f:
+        status = f[split]["status"][...]
+        ok = status == STATUS.index("ok")
+        return {
+            "path": path,
+            "records": f["ground_motions"][...],
+            "record_ids": list(f["record_ids"].asstr()[...]),
+            "record_metadata": json.loads(f.attrs["record_metadata"]),
+            "structures": f["structures"][...],
+            "structure_ids": list(f["structure_ids"].asstr()[...]),
+            "properties": {name: d[...] for name, d in f["structure_properties"].items()},
+            "pga_g": f["pga_g"][...],
+            "cells": f[split]["cells"][...][ok],
+            "responses": f[split]["responses"][...][ok],
+            "excluded": int(np.sum(~ok)),
+            "dt": float(f.attrs["dt"]),
+            "n_steps": int(f.attrs["n_steps"]),
+        }
+
+
+class CaseDataModule(pl.LightningDataModule):
+    """Train / val / test loaders of a case's cached dataset (built in `prepare_data`).
+
+    Args:
+        case, preset: see `mcgru.data.CASES`, `mcgru.data.PRESETS`.
+        batch_size, num_workers: of every loader.
+        data_dir: dataset directory (`mcgru.data.cache.resolve_data_dir`).
+        ground_motion_set: "farfield" or an out-of-distribution test set: the test split is then
+            the case's test structures x all records of that set (train/val stay far-field).
+        fixed_structure: name of a case's fixed structure ("baseline"): one structure in
+            every split (the paper's GRU/LSTM baselines).
+        scalers: a `Scalers` or its state dict (from a checkpoint) instead of fitting.
+        seed: seed of the training loader's shuffling.
+    """
+
+    def __init__(
+        self,
+        case: str,
+        preset: str = "paper",
+        *,
+        batch_size: int = 64,
+        num_workers: int = 0,
+        data_dir=None,
+        ground_motion_set: str = "farfield",
+        fixed_structure: str | None = None,
+        scalers=None,
+        seed: int = 0,
+    ):
+        super().__init__()
+        cases.check_request(case, preset, ground_motion_set, fixed_structure)
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 0:
+            raise ValueError(f"num_workers must be an integer >= 0, got {num_workers!r}")
+        self.case, self.preset = case, preset
+        self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
+        self.data_dir, self.ground_motion_set, self.fixed_structure = data_dir, ground_motion_set, fixed_structure
+        self._given_scalers = None if scalers is None else (
+            scalers if isinstance(scalers, Scalers) else Scalers.from_state(scalers))
+        self._splits: dict[str, dict] = {}
+        self._datasets: dict[str, CaseDataset] = {}
+        self.dataset_path = self.test_dataset_path = None
+        self.fitted_scalers: Scalers | None = None
+
+    def _build(self, ground_motion_set: str, progress: bool):
+        return build_dataset(self.case, self.preset, data_dir=self.data_dir, ground_motion_set=ground_motion_set,
+                             fixed_structure=self.fixed_structure, progress=progress)
+
+    def prepare_data(self) -> None:
+        """Build (or find) the dataset files; Lightning calls this on one process."""
+        self._build("farfield", progress=True)
+        if self.ground_motion_set != "farfield":
+            self._build(self.ground_motion_set, progress=True)
+
+    def setup(self, stage: str | None = None) -> None:
+        """Open the dataset(s), load every split and fit the scalers on the training split."""
+        if self._datasets:
+            return
+        self.dataset_path = self._build("farfield", progress=False)
+        self.test_dataset_path = (self.dataset_path if self.ground_motion_set == "farfield"
+                                  else self._build(self.ground_motion_set, progress=False))
+        for split in SPLITS:
+            self._splits[split] = _read_split(self.test_dataset_path if split == "test" else self.dataset_path, split)
+            if self._splits[split]["excluded"]:
+                logger.warning("%s %s: %d %s analyses did not end 'ok' and are excluded",
+                               self.case, self.preset, self._splits[split]["excluded"], split)
+        train = self._splits["train"]
+        if self._given_scalers is not None:
+            self.fitted_scalers = self._given_scalers
+        else:
+            peaks = np.max(np.abs(train["records"]), axis=1)[train["cells"][:, 1]] * train["pga_g"][train["cells"][:, 2]]
+            self.fitted_scalers = Scalers.fit(peaks, train["structures"][np.unique(train["cells"][:, 0])],
+                                              train["responses"])
+        sc = self.fitted_scalers
+        for split, data in self._splits.items():
+            self._datasets[split] = CaseDataset(
+                records=sc.normalize("ground_motion", data["records"]).astype(np.float32),
+                structures=sc.normalize("structure", data["structures"]).astype(np.float32),
+                pga_g=data["pga_g"],
+                cells=data["cells"],
+                responses=sc.normalize("response", data["responses"]).astype(np.float32),
+            )
+
+    @property
+    def scalers(self) -> dict[str, torch.Tensor]:
+        """The fitted (or given) scalers as plain tensors, for checkpoints."""
+        self._require_setup()
+        return self.fitted_scalers.state_dict()
+
+    @property
+    def dt(self) -> float:
+        self._require_setup()
+        return self._splits["train"]["dt"]
+
+    @property
+    def n_steps(self) -> int:
+        self._require_setup()
+        return self._splits["train"]["n_steps"]
+
+    def excluded(self, split: str) -> int:
+        """Analyses of ``split`` left out because they did not end "ok"."""
+        self._require_setup()
+        return self._splits[split]["excluded"]
+
+    def dataset(self, split: str) -> CaseDataset:
+        self._split_data(split)
+        return self._datasets[split]
+
+    def _split_data(self, split: str) -> dict:
+        self._require_setup()
+        cases.check_choice("split", split, SPLITS)
+        return self._splits[split]
+
+    def _require_setup(self):
+        if not self._datasets:
+            raise RuntimeError("call setup() first")
+
+    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+        generator = torch.Generator().manual_seed(self.seed) if shuffle else None
+        return DataLoader(self.dataset(split), batch_size=self.batch_size, shuffle=shuffle, generator=generator,
+                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)
+
+    def structure_table(self, split: str) -> list[dict]:
+        """Structures of ``split``: structure_id, name, mass (kg), stiffness (N/m), frequency
+        (Hz, sqrt(k/m)/2 pi) and case-specific inputs (column: height m, axial_ratio)."""
+        data = self._split_data(split)
+        rows = []
+        for s in dict.fromkeys(data["cells"][:, 0].tolist()):
+            mass, stiffness = (float(v) for v in data["structures"][s])
+            rows.append({"structure_id": s, "name": data["structure_ids"][s], "mass": mass, "stiffness": stiffness,
+                         "frequency": float(frequency_hz(mass, stiffness)),
+                         **{k: float(v[s]) for k, v in data["properties"].items()}})
+        return rows
+
+    def record_table(self, split: str) -> list[dict]:
+        """Records of ``split``: record_id, name ("farfield/12a"), their metadata (earthquake,
+        station, ...; the FEMA P695 record ID as fema_record_id, None for user records) and
+        pga_g, the PGAs (g) the split uses them at."""
+        data = self._split_data(split)
+        rows = []
+        for r in dict.fromkeys(data["cells"][:, 1].tolist()):
+            pgas = sorted({float(data["pga_g"][p]) for p in data["cells"][data["cells"][:, 1] == r, 2]})
+            metadata = dict(data["record_metadata"][r])
+            metadata["fema_record_id"] = metadata.pop("record_id", None)
+            rows.append({**metadata, "record_id": r, "name": data["record_ids"][r], "pga_g": pgas})
+        return rows
