@@ -6,7 +6,7 @@ Everything here runs inside one process's global OpenSees domain: call it from a
 
 Model (units inside OpenSees: N, m, s, Pa):
 
-* one force-based element (``forceBeamColumn``, 5 Gauss-Lobatto points) from the fixed base to the
+* one force-based element (``forceBeamColumn``, 3 Gauss-Lobatto points) from the fixed base to the
   top node, ``PDelta`` transformation; lumped mass m = P / g at the top (horizontal and vertical);
 * 2-D fibre section, 400 x 400 mm: confined core inside the hoop centre line and unconfined cover
   (``Concrete04``, the Mander/Popovics curve with Karsan-Jirsa unloading, no tension), 12 Φ16 bars
@@ -127,7 +127,12 @@ def mander_confined(section: ColumnSection) -> tuple[float, float, float]:
 
 SECTION = ColumnSection()
 TOP = 2  # node tag of the column top
-N_INTEGRATION_POINTS = 5
+N_INTEGRATION_POINTS = 3
+"""Gauss-Lobatto points of the force-based element. With 3, the base point's weight is H/6
+(0.13-0.35 m for H = 0.8-2.1 m), close to the Paulay-Priestley plastic-hinge length
+0.08 H + 0.022 fy[MPa] d_b (0.21-0.32 m), which limits the softening localisation of
+force-based elements (Coleman & Spacone 2001); 5 points (base weight H/20) crush the core at
+~2.5 % drift in the cyclic pushover instead of degrading gradually."""
 CORE_FIBRES = 20  # fibre layers through the depth of the core (2-D section: depth only)
 GRAVITY_STEPS = 10
 
@@ -229,7 +234,7 @@ DAMPING_SECOND_FREQUENCY = 5.0
 
 SUBSTEPS = 2
 """Newmark steps per record step: dt = 0.02 s / 2 keeps the period error of the stiffest column
-(10.4 Hz) below 1 % ((π²/12)(Δt/T)², Chopra Table 5.3.1... for average acceleration)."""
+(10.4 Hz) near 1 % (average acceleration: ΔT/T ≈ (π²/12)(Δt/T)², Chopra 2012 Fig. 5.5.2)."""
 
 DEFAULT_TOLERANCE = 1e-8
 """NormDispIncr tolerance of the transient Newton iterations, m."""
@@ -364,6 +369,9 @@ def transient(
 
 # --- cyclic pushover ---------------------------------------------------------------------------
 
+PUSHOVER_FALLBACK = (("NewtonLineSearch", "-type", "Bisection"), ("KrylovNewton",), ("ModifiedNewton", "-initial"))
+
+
 def cyclic_pushover(
     height: float, axial_ratio: float, drift_amplitudes=(0.0025, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04),
     cycles: int = 2, drift_increment: float = 0.0005,
@@ -385,7 +393,7 @@ def cyclic_pushover(
     ops.constraints("Plain")
     ops.numberer("Plain")
     ops.system("BandGeneral")
-    ops.test("NormDispIncr", 1e-9, 50)
+    ops.test("NormDispIncr", DEFAULT_TOLERANCE, 50)
     ops.algorithm("Newton")
     targets = [sign * a for a in drift_amplitudes for _ in range(cycles) for sign in (1, -1)] + [0.0]
     drifts, shears = [0.0], [0.0]
@@ -397,8 +405,11 @@ def cyclic_pushover(
         ops.analysis("Static")
         for _ in range(n):
             if ops.analyze(1) != 0:
-                ops.algorithm("NewtonLineSearch")
-                ok = ops.analyze(1)
+                for algorithm in PUSHOVER_FALLBACK:
+                    ops.algorithm(*algorithm)
+                    ok = ops.analyze(1)
+                    if ok == 0:
+                        break
                 ops.algorithm("Newton")
                 if ok != 0:
                     raise RuntimeError(f"cyclic pushover did not converge at drift {drifts[-1]:.2%}")
