@@ -173,7 +173,12 @@ def find_dataset(
     return None
 
 
-def build_dataset(
+def build_dataset(case: str, preset: str = "paper", **options) -> Path:
+    """Find or build (resuming) the dataset of a case -> path of its HDF5 file (`find_or_build`)."""
+    return find_or_build(case, preset, **options)[0]
+
+
+def find_or_build(
     case: str,
     preset: str = "paper",
     *,
@@ -182,8 +187,8 @@ def build_dataset(
     fixed_structure: str | None = None,
     progress: bool = True,
     on_chunk=None,
-) -> Path:
-    """Find or build (resuming) the dataset of a case -> path of its HDF5 file.
+) -> tuple[Path, bool]:
+    """Find or build (resuming) the dataset of a case -> (path of its HDF5 file, built now).
 
     Args:
         case, preset: names in `cases.CASES`, `cases.PRESETS`.
@@ -201,7 +206,7 @@ def build_dataset(
     found = find_dataset(case, preset, data_dir=data_dir, ground_motion_set=ground_motion_set,
                          fixed_structure=fixed_structure)
     if found is not None:
-        return found
+        return found, False
     key = input_key(case, preset, ground_motion_set, fixed_structure)
     spec = cases.resolve(case, preset, ground_motion_set=ground_motion_set, fixed_structure=fixed_structure)
     records, metadata = _load_records(spec)
@@ -221,7 +226,7 @@ def build_dataset(
         problem = verify(path)
         if problem is None:
             _write_atomic(_sidecar(path, ".inputs"), key)
-            return path
+            return path, False
         logger.warning("dataset %s is damaged: %s; rebuilding it", path, problem)
         path.unlink()
 
@@ -240,7 +245,7 @@ def build_dataset(
     _write_atomic(_sidecar(path, ".summary.json"), json.dumps(summarize(path), indent=1))
     _write_atomic(_sidecar(path, ".inputs"), key)
     shutil.rmtree(_sidecar(path, ".parts"), ignore_errors=True)
-    return path
+    return path, True
 
 
 def _write_atomic(path: Path, text: str) -> None:
