@@ -162,3 +162,20 @@ def test_cli_properties_table_lists_all_38_columns(capsys):
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| train")
              or line.startswith("| val") or line.startswith("| test")]
     assert len(lines) == 38
+
+
+def test_worker_killed_mid_run_is_reported_and_pool_recreated():
+    """SIGKILL one worker after the first result: the pool dies, a fresh one reruns what was
+    unfinished (a row running at a single break is retried), every row comes back once, ok."""
+    import multiprocessing
+    import os
+    import signal
+
+    records = np.stack([_noise_record(1500, 0.05, seed) for seed in range(6)])
+    results = {}
+    for index, x, status, reason in column.simulate_iter(records, DT, 1.6, 0.38, workers=2):
+        if not results:
+            os.kill(multiprocessing.active_children()[0].pid, signal.SIGKILL)
+        results[index] = (status, reason)
+    assert sorted(results) == list(range(6))
+    assert all(status == "ok" for status, _ in results.values())

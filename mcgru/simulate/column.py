@@ -172,22 +172,23 @@ def simulate_iter(
 
 
 def _iterate(ag, dt, heights, ratios, n_workers, options):
-    time_limit_s = options["time_limit_s"]
-    n = ag.shape[0]
+    """Pool rounds: a round ends when all its analyses are done or a worker process dies."""
+    deadline_s = options["time_limit_s"] + WATCHDOG_GRACE_S
     context = multiprocessing.get_context("spawn")
-    pending = list(range(n))
+    pending = set(range(ag.shape[0]))
+    in_flight_at_break: dict[int, int] = {}  # index -> pool breaks it was running during
     while pending:
         started = context.SimpleQueue()
         pool = cf.ProcessPoolExecutor(n_workers, mp_context=context, initializer=_init_worker,
                                       initargs=(started,))
-        futures = {pool.submit(_run_one, i, ag[i], dt, heights[i], ratios[i], options): i for i in pending}
+        futures = [pool.submit(_run_one, i, ag[i], dt, heights[i], ratios[i], options)
+                   for i in sorted(pending)]
         running: dict[int, tuple[int, float]] = {}  # index -> (worker pid, start time)
         killed: set[int] = set()
-        done_indices: set[int] = set()
         broken = False
         try:
             not_done = set(futures)
-            while not_done:
+            while not_done and not broken:
                 done, not_done = cf.wait(not_done, timeout=1.0, return_when=cf.FIRST_COMPLETED)
                 while not started.empty():
                     pid, index, t0 = started.get()
@@ -198,34 +199,35 @@ def _iterate(ag, dt, heights, ratios, n_workers, options):
                     except cf.process.BrokenProcessPool:
                         broken = True
                         continue
-                    done_indices.add(index)
+                    pending.discard(index)
                     running.pop(index, None)
                     yield index, displacement, status, reason
-                if broken:
-                    break
                 now = time.monotonic()
                 for index, (pid, t0) in running.items():
-                    if index not in killed and now - t0 > time_limit_s + WATCHDOG_GRACE_S:
+                    if index not in killed and now - t0 > deadline_s:
                         killed.add(index)
                         os.kill(pid, signal.SIGKILL)
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
-        pending = [i for i in pending if i not in done_indices]
-        if broken:
-            # Analyses a dead worker had started are reported; the rest run in a fresh pool.
-            while not started.empty():
-                pid, index, t0 = started.get()
-                running[index] = (pid, t0)
-            for index in sorted(set(running) & set(pending)):
-                pending.remove(index)
-                if index in killed:
-                    status, reason = "timeout", (
-                        f"killed: still running {time_limit_s + WATCHDOG_GRACE_S:g} s after start"
-                    )
-                else:
-                    status, reason = "failed", "worker process died during the analysis"
-                yield index, np.full(ag.shape[1], np.nan), status, reason
+        while not started.empty():
+            pid, index, t0 = started.get()
+            running[index] = (pid, t0)
         started.close()
+        if not broken:
+            continue
+        # A dead worker takes the whole pool down: analyses the watchdog killed are "timeout";
+        # others that were running are retried once (the dead worker may have been a neighbour's),
+        # and "failed" if a pool dies while they run a second time; queued ones simply rerun.
+        for index in sorted(set(running) & pending):
+            in_flight_at_break[index] = in_flight_at_break.get(index, 0) + 1
+            if index in killed:
+                status, reason = "timeout", f"killed: still running {deadline_s:g} s after its start"
+            elif in_flight_at_break[index] >= 2:
+                status, reason = "failed", "a worker process died twice while this analysis ran"
+            else:
+                continue
+            pending.discard(index)
+            yield index, np.full(ag.shape[1], np.nan), status, reason
 
 
 def simulate(
