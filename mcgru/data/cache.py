@@ -108,7 +108,7 @@ def input_key(case: str, preset: str, ground_motion_set: str, fixed_structure: s
         {
             "format": FORMAT_VERSION,
             "request": [case, preset, ground_motion_set, fixed_structure],
-            "files": {str(f.relative_to(_PACKAGE_ROOT.parent)): hashlib.sha256(f.read_bytes()).hexdigest() for f in files},
+            "files": {f"{f.parent.name}/{f.name}": hashlib.sha256(f.read_bytes()).hexdigest() for f in files},
             "packages": versions,
         }
     )
@@ -432,7 +432,7 @@ def _write(f, spec, records, metadata, structures, properties, cells, responses,
         n = len(cells[split])
         g.create_dataset("cells", data=cells[split], **checked)
         g.create_dataset("responses", data=responses[split], chunks=(max(1, min(n, 64)), spec.n_steps),
-                         **checked)
+                         maxshape=(None, spec.n_steps), **checked)  # maxshape: a split may be empty
         g.create_dataset("status", data=status[split], **checked)
         g.create_dataset("reason", data=np.asarray(reason[split], dtype=object), dtype=text)
 

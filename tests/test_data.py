@@ -1,0 +1,446 @@
+"""Case configs, the HDF5 dataset cache, Scalers, the CaseDataModule and `mcgru data` / `mcgru simulate`.
+
+Everything runs on smoke presets in temporary data directories.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import pickle
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from scipy.signal import lsim
+
+from mcgru import groundmotions
+from mcgru.cli import main
+from mcgru.data import CaseDataModule, Scalers, build_dataset, cache, cases
+from mcgru.simulate import linear
+from mcgru.units import G
+
+SMOKE_COUNTS = {"train": 8, "val": 4, "test": 8}  # configs/cases/linear.yaml, smoke preset
+
+
+def lsim_response(unit_record, pga_g, mass, stiffness, zeta=0.05, dt=0.02):
+    """Independent reference: scipy's state-space lsim of m x'' + c x' + k x = -m a_g (linear input)."""
+    omega = math.sqrt(stiffness / mass)
+    a = [[0.0, 1.0], [-(omega**2), -2 * zeta * omega]]
+    t = np.arange(len(unit_record)) * dt
+    _, x, _ = lsim((a, [[0.0], [-1.0]], [[1.0, 0.0]], [[0.0]]), unit_record * pga_g, t)
+    return x
+
+
+@pytest.fixture(scope="module")
+def smoke_dir(tmp_path_factory):
+    """A data directory holding the linear smoke dataset."""
+    directory = tmp_path_factory.mktemp("data")
+    build_dataset("linear", "smoke", data_dir=directory, progress=False)
+    return directory
+
+
+@pytest.fixture(scope="module")
+def smoke_dm(smoke_dir):
+    dm = CaseDataModule("linear", "smoke", data_dir=smoke_dir, batch_size=5)
+    dm.prepare_data()
+    dm.setup("fit")
+    return dm
+
+
+def _no_simulation(monkeypatch):
+    def refuse(*args, **kwargs):
+        raise AssertionError("the simulator ran although the dataset exists")
+
+    monkeypatch.setattr(linear, "simulate", refuse)
+
+
+# --- case definitions -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("case", ["linear", "bouc_wen"])
+def test_paper_preset_has_the_papers_sample_counts(case):
+    spec = cases.resolve(case, "paper")
+    assert spec.sample_counts() == {"train": 2500, "val": 5120, "test": 1920}
+    assert [len(spec.splits[s]["structures"]) for s in cases.SPLITS] == [25, 64, 64]
+    assert [len(spec.splits[s]["records"]) for s in cases.SPLITS] == [20, 16, 6]
+    assert spec.pga_g == (0.2, 0.4, 0.6, 0.8, 1.0)
+    records = [set(spec.splits[s]["records"]) for s in cases.SPLITS]
+    assert not (records[0] & records[1] or records[0] & records[2] or records[1] & records[2])
+
+
+def test_column_paper_preset_counts_and_fixed_baselines():
+    assert cases.resolve("column", "paper").sample_counts() == {"train": 3000, "val": 240, "test": 150}
+    column = cases.resolve("column", "paper", fixed_structure="baseline")
+    assert column.structures == ({"id": "test/2", "height": 2.1, "axial_ratio": 0.65},)
+    bouc_wen = cases.resolve("bouc_wen", "paper", fixed_structure="baseline")
+    assert bouc_wen.structures == ({"id": "table2/53", "mass": 220.0, "stiffness": 90000.0},)
+    assert bouc_wen.sample_counts() == {"train": 100, "val": 80, "test": 30}
+
+
+def test_structure_tables_are_the_papers_in_si_units():
+    tables = cases.load_structure_tables("sdof")
+    assert [len(tables["table1"]), len(tables["table2"])] == [25, 64]
+    for table, (m_range, k_range) in {"table1": ((120, 240), (30e3, 65e3)),
+                                      "table2": ((80, 300), (20e3, 100e3))}.items():
+        rows = tables[table]
+        assert (min(r["mass"] for r in rows), max(r["mass"] for r in rows)) == m_range
+        assert (min(r["stiffness"] for r in rows), max(r["stiffness"] for r in rows)) == k_range
+        for row in rows:  # the printed natural frequency is sqrt(k/m)/2pi, rounded to 0.01 Hz
+            assert abs(math.sqrt(row["stiffness"] / row["mass"]) / (2 * math.pi) - row["frequency_Hz"]) <= 0.0101
+
+
+@pytest.mark.parametrize(
+    "kwargs, named",
+    [
+        ({"case": "shear_frame"}, "linear, bouc_wen, column"),
+        ({"case": "linear", "preset": "huge"}, "paper, quick, smoke"),
+        ({"case": "linear", "preset": "smoke", "fixed_structure": "table9"}, "baseline"),
+        ({"case": "linear", "preset": "smoke", "ground_motion_set": "mars"}, "nearfield_pulse"),
+    ],
+)
+def test_unknown_names_raise_listing_the_valid_choices(kwargs, named, tmp_path):
+    with pytest.raises(ValueError, match=named):
+        build_dataset(**kwargs, data_dir=tmp_path)
+    with pytest.raises(ValueError, match=named):
+        CaseDataModule(**kwargs, data_dir=tmp_path)
+    assert not any(tmp_path.iterdir())  # nothing was built
+
+
+# --- the cache --------------------------------------------------------------------------------------
+
+
+def test_smoke_build_is_found_again_without_simulating(smoke_dir, monkeypatch):
+    path = build_dataset("linear", "smoke", data_dir=smoke_dir)
+    assert path.parent == smoke_dir and path.name.startswith("linear-smoke-") and path.suffix == ".h5"
+    _no_simulation(monkeypatch)
+    assert cache.find_or_build("linear", "smoke", data_dir=smoke_dir) == (path, False)
+    monkeypatch.setenv(cache.DATA_DIR_ENV, str(smoke_dir))
+    assert build_dataset("linear", "smoke") == path
+    with h5py.File(path) as f:
+        assert f.attrs["complete"] and f["ground_motions"].shape == (6, 1500)
+        assert {s: f[s]["cells"].shape[0] for s in cases.SPLITS} == SMOKE_COUNTS
+        assert f["train"]["responses"].dtype == np.float32
+
+
+def test_summary_reports_each_structure_from_the_data(smoke_dir):
+    path = build_dataset("linear", "smoke", data_dir=smoke_dir)
+    summary = cache.load_summary(path)
+    assert path.with_name(path.name + ".summary.json").is_file()
+    assert {k: v["samples"] for k, v in summary["splits"].items()} == SMOKE_COUNTS
+    test_rows = [s for s in summary["structures"] if s["split"] == "test"]
+    assert [s["structure"] for s in test_rows] == ["table2/8", "table2/53"]
+    with h5py.File(path) as f:
+        cells, responses = f["test"]["cells"][...], f["test"]["responses"][...]
+    soft = cells[:, 0] == cells[0, 0]
+    peaks = np.abs(responses[soft]).max(axis=1)
+    assert test_rows[0]["peak_displacement_m"] == pytest.approx([peaks.min(), peaks.max()])
+    assert test_rows[0]["analyses"] == test_rows[0]["ok"] == 4
+    assert test_rows[0]["frequency_Hz"] == pytest.approx(math.sqrt(20e3 / 300) / (2 * math.pi))
+    assert "table2/53" in cache.format_summary(summary)
+
+
+def test_changed_parameter_makes_a_new_dataset_and_a_comment_does_not(tmp_path, monkeypatch):
+    configs = tmp_path / "configs"
+    shutil.copytree(cases.CONFIG_DIR, configs)
+    monkeypatch.setattr(cases, "CONFIG_DIR", configs)
+    for cached in (cases.load_case, cases.load_structure_tables):
+        cached.cache_clear()
+        monkeypatch.setattr(cases, cached.__name__, cached)
+    try:
+        first = build_dataset("linear", "smoke", data_dir=tmp_path, progress=False)
+        config = configs / "cases" / "linear.yaml"
+        config.write_text(config.read_text() + "# a comment changes no data\n")
+        cases.load_case.cache_clear()
+        with monkeypatch.context() as patch:
+            _no_simulation(patch)
+            assert build_dataset("linear", "smoke", data_dir=tmp_path) == first
+        config.write_text(config.read_text().replace("damping_ratio: 0.05", "damping_ratio: 0.10"))
+        cases.load_case.cache_clear()
+        second = build_dataset("linear", "smoke", data_dir=tmp_path, progress=False)
+    finally:
+        cases.load_case.cache_clear()
+        cases.load_structure_tables.cache_clear()
+    assert second != first and second.exists() and first.exists()
+    with h5py.File(first) as a, h5py.File(second) as b:
+        assert np.abs(b["test"]["responses"][...]).max() < np.abs(a["test"]["responses"][...]).max()
+
+
+def _flip_response_byte(path):
+    with h5py.File(path) as f:
+        offset = f["val"]["responses"].id.get_chunk_info(0).byte_offset + 100
+    with open(path, "r+b") as raw:
+        raw.seek(offset)
+        byte = raw.read(1)
+        raw.seek(offset)
+        raw.write(bytes([byte[0] ^ 0xFF]))
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip"])
+def test_damaged_file_is_detected_and_rebuilt(tmp_path, damage, caplog):
+    path = build_dataset("linear", "smoke", data_dir=tmp_path, progress=False)
+    with h5py.File(path) as f:
+        original = f["val"]["responses"][...]
+    if damage == "truncate":
+        with open(path, "r+b") as raw:
+            raw.truncate(path.stat().st_size // 2)
+    else:
+        _flip_response_byte(path)
+    assert cache.verify(path) is not None
+    with caplog.at_level(logging.WARNING, logger="mcgru.data.cache"):
+        rebuilt, built = cache.find_or_build("linear", "smoke", data_dir=tmp_path, progress=False)
+    assert built and rebuilt == path and cache.verify(path) is None
+    assert str(path) in caplog.text
+    with h5py.File(path) as f:
+        np.testing.assert_array_equal(f["val"]["responses"][...], original)
+
+
+@pytest.mark.parametrize("interruption", [KeyboardInterrupt, RuntimeError])
+def test_interrupted_build_resumes_to_the_same_data(tmp_path, monkeypatch, interruption):
+    clean = build_dataset("linear", "smoke", data_dir=tmp_path / "clean", progress=False)
+
+    def stop_after_two_chunks(saved, total):
+        if saved >= 8:  # smoke chunks hold 4 analyses
+            raise interruption("stop")
+
+    with pytest.raises(interruption):
+        build_dataset("linear", "smoke", data_dir=tmp_path / "resumed", progress=False, on_chunk=stop_after_two_chunks)
+    assert not list((tmp_path / "resumed").glob("*.h5"))  # no partial file under the final name
+    assert len(list((tmp_path / "resumed").glob("*.parts/part-*.npz"))) == 2
+
+    simulated_rows = []
+    original = linear.simulate
+
+    def counting(ground, *args, **kwargs):
+        simulated_rows.append(len(ground))
+        return original(ground, *args, **kwargs)
+
+    monkeypatch.setattr(linear, "simulate", counting)
+    resumed = build_dataset("linear", "smoke", data_dir=tmp_path / "resumed", progress=False)
+    assert sum(simulated_rows) == 20 - 8
+    assert resumed.name == clean.name and not list((tmp_path / "resumed").glob("*.parts"))
+    with h5py.File(clean) as a, h5py.File(resumed) as b:
+        for split in cases.SPLITS:
+            for name in ("cells", "responses", "status"):
+                np.testing.assert_array_equal(a[split][name][...], b[split][name][...])
+
+
+def test_failed_analyses_are_recorded_and_excluded_not_zero_filled(tmp_path, monkeypatch, caplog):
+    original = linear.simulate
+
+    def blow_up_soft_structures(ground, dt, mass, stiffness, **kwargs):
+        x = original(ground, dt, mass, stiffness, **kwargs)
+        x[np.asarray(stiffness) < 25e3] = np.inf  # table2/8 (20 kN/m) "diverges"
+        return x
+
+    monkeypatch.setattr(linear, "simulate", blow_up_soft_structures)
+    path = build_dataset("linear", "smoke", data_dir=tmp_path, progress=False)
+    with h5py.File(path) as f:
+        status, reason = f["test"]["status"][...], f["test"]["reason"].asstr()[...]
+        responses = f["test"]["responses"][...]
+    failed = status == cache.STATUS.index("failed")
+    assert failed.sum() == 4 and set(reason[failed]) == {"non-finite displacement"}
+    assert np.isnan(responses[failed]).all() and np.isfinite(responses[~failed]).all()
+    summary = cache.load_summary(path)
+    assert summary["splits"]["test"] == {"samples": 8, "excluded": 4}
+    assert [s["failed"] for s in summary["structures"] if s["split"] == "test"] == [4, 0]
+    dm = CaseDataModule("linear", "smoke", data_dir=tmp_path)
+    with caplog.at_level(logging.WARNING, logger="mcgru.data.datamodule"):
+        dm.setup("test")
+    assert len(dm.dataset("test")) == 4 and dm.excluded("test") == 4
+    assert "4 test analyses" in caplog.text
+    assert [row["name"] for row in dm.structure_table("test")] == ["table2/53"]
+
+
+# --- Scalers --------------------------------------------------------------------------------------
+
+
+def test_scalers_map_training_data_into_unit_range_and_invert():
+    rng = np.random.default_rng(0)
+    responses = rng.normal(size=(7, 50)) * 0.03
+    structures = np.array([[120.0, 30e3], [240.0, 65e3], [160.0, 40e3]])
+    scalers = Scalers.fit(np.array([2.0, -9.5, 4.0]), structures, responses)
+    normalized = scalers.normalize("response", responses)
+    assert np.abs(normalized).max() == pytest.approx(1.0) and np.sign(normalized).tolist() == np.sign(responses).tolist()
+    np.testing.assert_allclose(scalers.normalize("structure", structures),
+                               [[-1.0, -1.0], [1.0, 1.0], [-1 / 3, -1 + 2 * 10 / 35]])
+    assert scalers.normalize("ground_motion", np.array([9.5, 0.0]))[0] == pytest.approx(1.0)
+    rebuilt = Scalers.from_state(scalers.state_dict())
+    for name, x in (("response", responses), ("structure", structures)):
+        np.testing.assert_allclose(rebuilt.denormalize(name, rebuilt.normalize(name, x)), x, rtol=1e-12)
+        tensor = torch.tensor(x, dtype=torch.float32)
+        back = rebuilt.denormalize(name, rebuilt.normalize(name, tensor))
+        assert back.dtype == torch.float32
+        torch.testing.assert_close(back, tensor, rtol=1e-5, atol=1e-7)
+
+
+def test_degenerate_structure_column_maps_to_zero_and_back():
+    scalers = Scalers.fit(np.array([1.0]), np.array([[220.0, 90e3]]), np.ones((1, 3)))
+    assert scalers.normalize("structure", np.array([[220.0, 90e3]])).tolist() == [[0.0, 0.0]]
+    assert scalers.denormalize("structure", torch.zeros(1, 2)).tolist() == [[220.0, 90e3]]
+
+
+def test_scaler_state_survives_a_weights_only_checkpoint(tmp_path, smoke_dm):
+    torch.save({"scalers": smoke_dm.scalers}, tmp_path / "c.ckpt")
+    state = torch.load(tmp_path / "c.ckpt", weights_only=True)["scalers"]
+    assert all(isinstance(v, torch.Tensor) for v in state.values())
+    x = torch.rand(3, 2)
+    torch.testing.assert_close(Scalers.from_state(state).normalize("structure", x),
+                               smoke_dm.fitted_scalers.normalize("structure", x))
+
+
+# --- the DataModule -------------------------------------------------------------------------------
+
+
+def test_scalers_are_fitted_on_the_training_split_only(smoke_dm, smoke_dir):
+    with h5py.File(smoke_dm.dataset_path) as f:
+        train_peak = np.abs(f["train"]["responses"][...]).max()
+        test_peak = np.abs(f["test"]["responses"][...]).max()
+    assert smoke_dm.scalers["response_scale"].item() == pytest.approx(train_peak)
+    assert test_peak > train_peak  # the test split holds the softer table2/8: outside [-1, 1]
+    assert smoke_dm.scalers["structure_min"].tolist() == [120.0, 30e3]
+    assert smoke_dm.scalers["structure_max"].tolist() == [240.0, 65e3]
+    assert smoke_dm.scalers["ground_motion_scale"].item() == pytest.approx(1.0 * G)  # max train PGA 1 g
+    train = torch.cat([b["response"] for b in smoke_dm.train_dataloader()])
+    assert train.abs().max().item() == pytest.approx(1.0)
+
+
+def test_batches_hold_the_simulated_response_of_their_triple(smoke_dm):
+    batch = next(iter(smoke_dm.test_dataloader()))
+    assert set(batch) == {"ground_motion", "structure", "response", "structure_id", "record_id", "pga"}
+    assert batch["ground_motion"].shape == batch["response"].shape == (5, 1500, 1)
+    assert batch["structure"].shape == (5, 2) and batch["ground_motion"].dtype == torch.float32
+    assert batch["structure_id"].dtype == batch["record_id"].dtype == torch.long
+    assert smoke_dm.dt == 0.02 and smoke_dm.n_steps == 1500 and smoke_dm.case == "linear"
+    scalers = Scalers.from_state(smoke_dm.scalers)
+    structures = {row["structure_id"]: row for row in smoke_dm.structure_table("test")}
+    records = {row["record_id"]: row for row in smoke_dm.record_table("test")}
+    farfield = groundmotions.load_set("farfield")
+    for i in range(5):
+        structure = structures[int(batch["structure_id"][i])]
+        name, pga = records[int(batch["record_id"][i])]["name"], float(batch["pga"][i])
+        mass, stiffness = scalers.denormalize("structure", batch["structure"][i].double()).tolist()
+        assert (mass, stiffness) == pytest.approx((structure["mass"], structure["stiffness"]))
+        unit = farfield.acceleration[farfield.ids.index(name)]
+        ground = scalers.denormalize("ground_motion", batch["ground_motion"][i, :, 0]).numpy()
+        np.testing.assert_allclose(ground, unit * pga, rtol=1e-5, atol=1e-5 * np.abs(unit * pga).max())
+        expected = lsim_response(unit, pga, structure["mass"], structure["stiffness"])
+        response = scalers.denormalize("response", batch["response"][i, :, 0]).numpy()
+        np.testing.assert_allclose(response, expected, atol=1e-4 * np.abs(expected).max())
+
+
+def test_loaders_shuffle_train_only_and_work_in_worker_processes(smoke_dm):
+    val_ids = torch.cat([b["record_id"] for b in smoke_dm.val_dataloader()])
+    assert val_ids.tolist() == sorted(val_ids.tolist())  # in file order
+    clone = pickle.loads(pickle.dumps(smoke_dm))
+    clone.num_workers = 1
+    workers = next(iter(clone.val_dataloader()))
+    inline = next(iter(smoke_dm.val_dataloader()))
+    for key in inline:
+        torch.testing.assert_close(workers[key], inline[key])
+    loader = smoke_dm.train_dataloader()
+    epochs = [torch.cat([b["response"][:, 500, 0] for b in loader]) for _ in range(2)]
+    assert not torch.equal(epochs[0], epochs[1]) and torch.equal(epochs[0].sort().values, epochs[1].sort().values)
+    again = torch.cat([b["response"][:, 500, 0] for b in smoke_dm.train_dataloader()])
+    assert torch.equal(again, epochs[0])  # seeded: a new run sees the same order
+
+
+def test_fixed_structure_mode_uses_one_structure_in_every_split(smoke_dir):
+    dm = CaseDataModule("linear", "smoke", data_dir=smoke_dir, fixed_structure="baseline")
+    dm.prepare_data()
+    dm.setup()
+    assert "-baseline-" in dm.dataset_path.name
+    for split in cases.SPLITS:
+        assert [(r["name"], r["mass"], r["stiffness"]) for r in dm.structure_table(split)] == [
+            ("table2/53", 220.0, 90e3)]
+        assert len(dm.dataset(split)) == 2 * 2  # 2 records x 2 PGAs
+    batch = next(iter(dm.train_dataloader()))
+    assert torch.equal(batch["structure"], torch.zeros_like(batch["structure"]))
+
+
+def test_nearfield_test_split_keeps_farfield_training(smoke_dir, smoke_dm):
+    dm = CaseDataModule("linear", "smoke", data_dir=smoke_dir, ground_motion_set="nearfield_pulse",
+                        scalers=smoke_dm.scalers)
+    dm.prepare_data()
+    dm.setup()
+    assert dm.dataset_path == smoke_dm.dataset_path and "-nearfield_pulse-" in dm.test_dataset_path.name
+    assert [r["name"] for r in dm.record_table("test")] == list(groundmotions.load_set("nearfield_pulse").ids[:2])
+    assert [r["name"] for r in dm.structure_table("test")] == ["table2/8", "table2/53"]
+    assert len(dm.dataset("train")) == 8 and dm.scalers["response_scale"] == smoke_dm.scalers["response_scale"]
+
+
+# --- command line ---------------------------------------------------------------------------------
+
+
+def test_mcgru_data_prints_path_and_summary(smoke_dir, capsys):
+    assert main(["data", "linear", "--preset", "smoke", "--data-dir", str(smoke_dir)]) == 0
+    out = capsys.readouterr().out
+    path = build_dataset("linear", "smoke", data_dir=smoke_dir)
+    assert f"found {path}" in out and "train 8 (0 excluded)" in out and "table1/25" in out
+
+
+def test_mcgru_simulate_writes_the_response_csv(tmp_path):
+    out = tmp_path / "response.csv"
+    assert main(["simulate", "linear", "--record", "farfield/12a", "--pga", "0.4", "--mass", "150",
+                 "--stiffness", "38000", "--out", str(out)]) == 0
+    table = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert out.read_text().splitlines()[0] == "time_s,ground_acceleration_m_s2,displacement_m"
+    farfield = groundmotions.load_set("farfield")
+    unit = farfield.acceleration[farfield.ids.index("farfield/12a")]
+    np.testing.assert_allclose(table[:, 0], np.arange(1500) * 0.02)
+    np.testing.assert_allclose(table[:, 1], unit * 0.4, rtol=1e-9)
+    assert np.abs(table[:, 1]).max() == pytest.approx(0.4 * 9.80665)
+    expected = lsim_response(unit, 0.4, 150, 38000)
+    np.testing.assert_allclose(table[:, 2], expected, atol=1e-4 * np.abs(expected).max())
+
+    at2 = groundmotions.write_at2(tmp_path / "mine.AT2", np.sin(np.arange(3000) * 0.05) * 2.0, 0.01)
+    from_file = tmp_path / "from_file.csv"
+    assert main(["simulate", "linear", "--record", str(at2), "--pga", "0.4", "--mass", "150",
+                 "--stiffness", "38000", "--out", str(from_file)]) == 0
+    user_unit = groundmotions.prepare_record(*groundmotions.read_at2(at2)[:2])
+    user_table = np.loadtxt(from_file, delimiter=",", skiprows=1)
+    np.testing.assert_allclose(user_table[:, 1], user_unit * 0.4, rtol=1e-9)
+    expected = lsim_response(user_unit, 0.4, 150, 38000)
+    np.testing.assert_allclose(user_table[:, 2], expected, atol=1e-4 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["column", "--mass", "100", "--stiffness", "1e5"], "--height and --axial-ratio"),
+        (["linear", "--mass", "100"], "--stiffness must be a finite number > 0"),
+        (["linear", "--mass", "100", "--stiffness", "1e5", "--height", "2"], "--mass and --stiffness"),
+        (["linear", "--mass", "100", "--stiffness", "-5"], "--stiffness must be"),
+    ],
+)
+def test_mcgru_simulate_rejects_bad_arguments(argv, message, tmp_path, capsys):
+    case, *rest = argv
+    assert main(["simulate", case, "--record", "farfield/12a", "--pga", "0.4", *rest,
+                 "--out", str(tmp_path / "x.csv")]) == 2
+    assert message in capsys.readouterr().err and not (tmp_path / "x.csv").exists()
+
+
+def test_mcgru_simulate_lists_valid_record_ids(tmp_path, capsys):
+    assert main(["simulate", "linear", "--record", "farfield/99z", "--pga", "0.4", "--mass", "100",
+                 "--stiffness", "1e5", "--out", str(tmp_path / "x.csv")]) == 2
+    assert "farfield/12a" in capsys.readouterr().err
+
+
+def test_column_smoke_dataset_feeds_the_datamodule(tmp_path):
+    from mcgru.simulate import column
+
+    dm = CaseDataModule("column", "smoke", data_dir=tmp_path, batch_size=2)
+    dm.prepare_data()
+    dm.setup()
+    table = dm.structure_table("train")
+    assert [r["name"] for r in table] == ["train/7"] and table[0]["height"] == 0.8
+    mass, stiffness, frequency = column.properties(0.8, 0.3)
+    assert (table[0]["mass"], table[0]["stiffness"]) == pytest.approx((mass, stiffness))
+    assert table[0]["frequency"] == pytest.approx(frequency, rel=1e-3)
+    summary = cache.load_summary(dm.dataset_path)
+    row = next(s for s in summary["structures"] if s["split"] == "train")
+    assert row["analyses"] == row["ok"] + row["collapsed"] + row["failed"] + row["timeout"] == 2
+    assert row["peak_drift_pct"] == pytest.approx([100 * v / 0.8 for v in row["peak_displacement_m"]])
+    assert sum(len(dm.dataset(s)) + dm.excluded(s) for s in cases.SPLITS) == 4
