@@ -1,0 +1,69 @@
+"""`mcgru tune`: Optuna study of a case x model (see tuning/README.md)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "tune",
+        help="Optuna study of network size and training settings (MLflow parent + child runs)",
+        description="Add --trials trials to an Optuna study (created, or resumed when the "
+        "--study name exists in --storage), run by --workers processes on this machine; "
+        "writes the best parameters to <tuned-dir>/<case>-<model>.yaml for `mcgru train "
+        "--tuned`. Workers on other machines join by using the same --storage (PostgreSQL) "
+        "and --study.",
+    )
+    parser.add_argument("case", help="linear | bouc_wen | column")
+    parser.add_argument("--model", required=True, help="mcgru | gru | lstm | gru_static | lstm_static")
+    parser.add_argument("--preset", default="paper", help="data size and epochs: paper | quick | smoke")
+    parser.add_argument("--trials", type=int, help="trials this call adds (all workers together)")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument(
+        "--storage", default="sqlite:///mlruns/optuna.db",
+        help="Optuna RDB storage URL (default sqlite:///mlruns/optuna.db; "
+        "e.g. postgresql://user:pw@host/optuna to share a study across machines)",
+    )
+    parser.add_argument("--study", help="study name (default <case>-<model>-<preset>)")
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+        help="config override applied to every trial, e.g. --set trainer.max_epochs=50",
+    )
+    parser.add_argument(
+        "--search-space", help="search-space YAML (default tuning/search_space.yaml)"
+    )
+    parser.add_argument(
+        "--tuned-dir",
+        help="folder of the best-parameters YAML (default configs/tuned)",
+    )
+    parser.add_argument(
+        "--summary", action="store_true",
+        help="print the study's best trials and exit, running nothing",
+    )
+    parser.add_argument("--top", type=int, default=10, help="rows of --summary (default 10)")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mcgru import tuning
+
+    study_name = args.study or tuning.default_study_name(args.case, args.model, args.preset)
+    if args.summary:
+        print(tuning.summary_table(study_name, args.storage, top=args.top))
+        return 0
+    if args.trials is None:
+        raise ValueError("--trials N is required (or --summary to print an existing study)")
+    result = tuning.tune(
+        args.case, args.model, n_trials=args.trials, workers=args.workers, preset=args.preset,
+        storage=args.storage, study_name=study_name, overrides=args.overrides,
+        search_space=args.search_space, tuned_dir=args.tuned_dir,
+    )
+    print(tuning.summary_table(result.study_name, args.storage, top=args.top))
+    print(f"MLflow parent run: {result.parent_run_id}")
+    if result.tuned_path is None:
+        print("no trial completed: no tuned config written")
+        return 1
+    print(f"best parameters: {result.tuned_path} "
+          f"(use: mcgru train {args.case} --model {args.model} --tuned)")
+    return 0
