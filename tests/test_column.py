@@ -146,7 +146,7 @@ def test_bad_input_raises_before_any_analysis(kwargs, match):
         column.simulate_iter(**args, **options)
 
 
-def test_cli_pushover_plot_shows_hysteresis(tmp_path, capsys):
+def test_cli_pushover_plot_shows_hysteresis(tmp_path):
     drift, shear = column.cyclic_pushover(1.6, 0.38, drift_amplitudes=(0.005, 0.02), cycles=1)
     # Backbone: yields between 100 and 300 kN; cycles dissipate energy (loop area > 0).
     assert 100e3 < shear.max() < 300e3 and 100e3 < -shear.min() < 300e3

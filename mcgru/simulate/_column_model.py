@@ -259,10 +259,10 @@ RETRY_LADDER = (
     Rung(16, ("ModifiedNewton", "-initial"), "NormDispIncr", 10.0, 200),
     Rung(32, ("Newton",), "EnergyIncr", 1.0, 100),
 )
-"""Tried in order on a record step that failed; the next step starts again from the first rung.
-A step is split into ``substeps`` equal parts (the excitation is interpolated linearly);
-``tolerance_factor`` relaxes the test's tolerance (for EnergyIncr the tolerance is used as
-given, in J, squared displacement tolerance times the stiffness being the same scale)."""
+"""Tried in order on a record step that failed, from where the failed attempt stopped; the next
+record step starts again from the first rung. A rung integrates in steps of
+dt / (`SUBSTEPS` · ``substeps``) (the excitation is interpolated linearly); ``tolerance_factor``
+scales the tolerance (EnergyIncr reads the same number in N·m)."""
 
 
 def rayleigh_coefficients(omega1: float, zeta: float = DAMPING_RATIO) -> tuple[float, float]:

@@ -29,7 +29,7 @@ import multiprocessing
 import os
 import signal
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -114,7 +114,9 @@ def _init_worker(started) -> None:
     global _started
     _started = started
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is handled by the parent
-    model.import_opensees()
+    # OpenSees' warnings (one per failed Newton attempt) would bury the progress bar; the status
+    # and reason of each analysis say what happened.
+    model.import_opensees().logFile(os.devnull, "-noEcho")
 
 
 def _run_one(index: int, ag: np.ndarray, dt: float, height: float, axial_ratio: float, options: dict):
@@ -238,7 +240,7 @@ def simulate(
     *,
     workers: int | None = None,
     time_limit_s: float = TIME_LIMIT_S,
-    progress: bool | Callable[[int, int], None] | None = None,
+    progress=None,
     collapse_drift: float = COLLAPSE_DRIFT,
     tolerance: float = model.DEFAULT_TOLERANCE,
 ) -> ColumnResult:
@@ -249,8 +251,8 @@ def simulate(
         dt: s. height: [n] or scalar, m. axial_ratio: [n] or scalar, n = P / (f'c A_g) in (0, 1).
         workers: worker processes (default all cores, ``os.cpu_count()``; at most n).
         time_limit_s: wall-clock limit per analysis (s); 0 makes every analysis "timeout".
-        progress: None -> a tqdm bar with ETA when n >= 4; False -> none; or a callable
-            ``progress(done, total)`` called after each analysis.
+        progress: None -> a tqdm bar with ETA when n >= 4; False -> none; a tqdm-like object
+            (its ``update(1)`` is called per analysis); or a callable ``progress(done, total)``.
         collapse_drift: |u| / H beyond which an analysis stops as "collapsed".
         tolerance: NormDispIncr tolerance of the Newton iterations (m); the retry ladder relaxes
             it at most tenfold, so an unreachable value (e.g. 1e-300) plants a "failed" case.
@@ -276,6 +278,8 @@ def simulate(
         status[index], reason[index] = row_status, row_reason
         if bar is not None:
             bar.update()
+        elif hasattr(progress, "update"):
+            progress.update(1)
         elif callable(progress):
             progress(done, n)
     if bar is not None:
