@@ -219,7 +219,10 @@ def validate(config: dict) -> dict:
             isinstance(default, float) and type(value) is int
         ):
             raise ValueError(f"model.{key} must be of type {type(default).__name__}, got {value!r}")
-    build_model(name, **network_kwargs(config))  # ValueError on impossible sizes
+    try:
+        build_model(name, **network_kwargs(config))
+    except ValueError as err:  # impossible sizes
+        raise ValueError(f"model: {err}") from None
     fixed = config["data"]["fixed_structure"]
     if fixed is not None:
         choices = fixed_structure_names(config["case"])

@@ -135,28 +135,29 @@ class SurrogateModule(pl.LightningModule):
         return optimizer
 
 
+class NonFiniteLossError(FloatingPointError):
+    """Raised by `StopOnNonFiniteLoss` on every rank at once."""
+
+
 class StopOnNonFiniteLoss(pl.Callback):
-    """Stops training cleanly when `train/loss` becomes NaN or inf on any rank.
+    """Stops training at once when `train/loss` becomes NaN or inf on any rank.
 
-    The decision is reduced over ranks (no rank is left waiting in a collective); the
-    ModelCheckpoint files written so far stay, so the best checkpoint survives. `message` holds
-    the reason once it has fired, and the run's MLflow tag `STOP_REASON_TAG` carries it back to
-    the caller (also from spawned DDP processes).
+    The decision is reduced over ranks, so every rank raises `NonFiniteLossError` in the same
+    step (none is left waiting in a collective) before another validation or checkpoint can
+    see the broken weights: the checkpoints written so far, the best one among them, stay.
+    The run's MLflow tag `STOP_REASON_TAG` carries the message back to the caller (also from
+    spawned DDP processes, whose exceptions reach the caller wrapped).
     """
-
-    def __init__(self):
-        self.message: str | None = None
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         loss = outputs["loss"] if isinstance(outputs, dict) else outputs
         bad = not bool(torch.isfinite(loss.detach()).all())
-        if trainer.strategy.reduce_boolean_decision(bad, all=False):
-            self.message = (
-                f"{TRAIN_LOSS} became non-finite ({float(loss):g}) at epoch "
-                f"{trainer.current_epoch}, batch {batch_idx}; training stopped, the best "
-                f"checkpoint so far is kept (lower optim.lr or set optim.gradient_clip_val)"
-            )
-            trainer.should_stop = True
-            logger = trainer.logger
-            if trainer.is_global_zero and isinstance(logger, MLFlowLogger):
-                logger.experiment.set_tag(logger.run_id, STOP_REASON_TAG, self.message)
+        if not trainer.strategy.reduce_boolean_decision(bad, all=False):
+            return
+        message = (f"{TRAIN_LOSS} became non-finite ({float(loss):g}) at epoch "
+                   f"{trainer.current_epoch}, batch {batch_idx}; training stopped, the best "
+                   f"checkpoint so far is kept (lower optim.lr or set optim.gradient_clip_val)")
+        logger = trainer.logger
+        if trainer.is_global_zero and isinstance(logger, MLFlowLogger):
+            logger.experiment.set_tag(logger.run_id, STOP_REASON_TAG, message)
+        raise NonFiniteLossError(message)

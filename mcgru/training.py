@@ -24,7 +24,8 @@ from mcgru import tracking
 from mcgru.config import load_config, network_kwargs, validate
 from mcgru.data import CaseDataModule
 from mcgru.evaluation import evaluate, pick_device, save_checkpoint
-from mcgru.lightning_module import STOP_REASON_TAG, VAL_LOSS, StopOnNonFiniteLoss, SurrogateModule
+from mcgru.lightning_module import (STOP_REASON_TAG, VAL_LOSS, NonFiniteLossError,
+                                    StopOnNonFiniteLoss, SurrogateModule)
 from mcgru.models import build_model
 
 __all__ = ["train", "load_config", "datamodule", "train_ranges"]
@@ -117,17 +118,17 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
         enable_progress_bar=sys.stderr.isatty())
     try:
         trainer.fit(module, datamodule=dm, ckpt_path=resume_from)
-    except BaseException:
-        if not relaunched:
-            client.set_terminated(run_id, "KILLED" if _interrupted() else "FAILED")
-        raise
+    except BaseException as err:
+        stopped = isinstance(err, NonFiniteLossError) or (  # spawned ranks' errors come wrapped
+            isinstance(err, Exception) and STOP_REASON_TAG in client.get_run(run_id).data.tags)
+        if not stopped:  # a non-finite loss goes on to test the best checkpoint so far
+            if not relaunched:
+                client.set_terminated(
+                    run_id, "KILLED" if isinstance(err, KeyboardInterrupt) else "FAILED")
+            raise
     if relaunched or trainer.global_rank != 0:
         return {}
     return _finish(config, store, run_id, checkpoint, log_checkpoint)
-
-
-def _interrupted() -> bool:
-    return isinstance(sys.exc_info()[1], KeyboardInterrupt)
 
 
 def _last_checkpoint(client, run_id: str) -> str:

@@ -1,0 +1,176 @@
+"""`mcgru train | evaluate | predict | compare`: training runs, re-evaluation, prediction of a
+user's own record, and the paper's GRU/LSTM vs MC-GRU comparison."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import yaml
+
+from mcgru.data.cases import CASES, GROUND_MOTION_SETS, PRESETS
+from mcgru.models import MODELS
+
+
+def register(subparsers) -> None:
+    train = subparsers.add_parser("train", help="train a model and log one MLflow run",
+                                  description="Train MODEL on CASE and log one MLflow run.")
+    train.add_argument("case", choices=CASES)
+    _config_arguments(train)
+    train.add_argument("--model", default="mcgru", choices=tuple(MODELS))
+    train.add_argument("--tuned", action="store_true",
+                       help="apply configs/tuned/<case>-<model>.yaml (from `mcgru tune`)")
+    train.add_argument("--resume", metavar="RUN_ID",
+                       help="continue an interrupted run from its last checkpoint, same run")
+    for flag, key, kind in (("--devices", "devices", "yaml"), ("--strategy", "strategy", str),
+                            ("--accelerator", "accelerator", str), ("--precision", "precision", "yaml"),
+                            ("--max-epochs", "max_epochs", int)):
+        train.add_argument(flag, dest=key, type=None if kind == "yaml" else kind,
+                           help=f"Lightning Trainer's {key} (trainer.{key})")
+    train.set_defaults(handler=_train)
+
+    compare = subparsers.add_parser(
+        "compare", help="GRU/LSTM on the fixed structure vs MC-GRU (paper Tables 6, 12)",
+        description="Train gru/lstm on the case's fixed structure and mcgru, gru_static, "
+                    "lstm_static on the training structures; score all on the fixed structure's "
+                    "test records; one parent MLflow run with a child per model.")
+    compare.add_argument("case", choices=CASES)
+    _config_arguments(compare)
+    compare.add_argument("--models", nargs="+", choices=tuple(MODELS), help="default: all five")
+    compare.add_argument("--fixed-structure", help="default: the case's first (baseline)")
+    compare.set_defaults(handler=_compare)
+
+    evaluate = subparsers.add_parser(
+        "evaluate", help="re-evaluate a trained model on a test set",
+        description="Score a run's (or a checkpoint file's) model on a test set; with a RUN_ID "
+                    "the metrics and tables are logged to that run under <set>/.")
+    evaluate.add_argument("source", metavar="RUN_ID_OR_CHECKPOINT")
+    evaluate.add_argument("--ground-motions", default="farfield", choices=GROUND_MOTION_SETS,
+                          help="nearfield: the out-of-distribution near-field records")
+    evaluate.add_argument("--tracking-uri", help="default: the training config's store")
+    evaluate.set_defaults(handler=_evaluate)
+
+    predict = subparsers.add_parser(
+        "predict", help="predict the displacement of a structure under your own .AT2 record",
+        description="Predict the displacement history of a structure (mass, stiffness) under a "
+                    "PEER .AT2 record scaled to --pga; writes CSV (time_s, "
+                    "ground_acceleration_m_s2, displacement_m).")
+    predict.add_argument("source", metavar="CHECKPOINT", help="best.pt file or a RUN_ID")
+    predict.add_argument("--record", required=True, type=Path, help="PEER NGA .AT2 file")
+    predict.add_argument("--pga", required=True, type=float, help="peak ground acceleration (g)")
+    predict.add_argument("--mass", required=True, type=float, help="kg")
+    predict.add_argument("--stiffness", required=True, type=float, help="N/m")
+    predict.add_argument("--out", required=True, type=Path, help="CSV file to write")
+    predict.add_argument("--allow-extrapolation", action="store_true",
+                         help="predict even outside the training ranges (with a warning)")
+    predict.add_argument("--tracking-uri", help="store of RUN_ID (default: the config's)")
+    predict.set_defaults(handler=_predict)
+
+
+def _config_arguments(parser) -> None:
+    parser.add_argument("--preset", default="paper", choices=PRESETS)
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="config override, e.g. optim.lr=3e-4 (repeatable)")
+
+
+def _overrides(args) -> list[str]:
+    flags = [f"trainer.{key}={value}" for key in ("devices", "strategy", "accelerator",
+                                                  "precision", "max_epochs")
+             if (value := getattr(args, key, None)) is not None]
+    return [*args.overrides, *flags]
+
+
+def _print_metrics(metrics: dict) -> None:
+    for key, value in metrics.items():
+        print(f"{key:18s} {value:.6g}" if isinstance(value, float) else f"{key:18s} {value}")
+
+
+def _train(args) -> int:
+    from mcgru import tracking
+    from mcgru.config import apply_overrides, load_config, validate
+    from mcgru.training import train
+
+    config = load_config(args.case, args.model, args.preset, _overrides(args), tuned=args.tuned)
+    if args.resume:
+        stored = tracking.run_config(tracking.Store.from_config(config), args.resume)
+        if (stored["case"], stored["model"]["name"]) != (args.case, args.model):
+            raise ValueError(f"run {args.resume} trained {stored['model']['name']} on "
+                             f"{stored['case']}, not {args.model} on {args.case}")
+        config = validate(apply_overrides(stored, _overrides(args)))
+    metrics = train(config, resume_run_id=args.resume)
+    if metrics:  # {} on DDP ranks > 0
+        _print_metrics(metrics)
+    return 0
+
+
+def _compare(args) -> int:
+    from mcgru.comparison import FIXED_STRUCTURE_MODELS, GENERALISING_MODELS, compare
+
+    table = compare(args.case, args.preset, overrides=args.overrides,
+                    models=tuple(args.models or FIXED_STRUCTURE_MODELS + GENERALISING_MODELS),
+                    fixed_structure=args.fixed_structure)
+    print(table.drop(columns="run_id").to_string(index=False, float_format="%.4g"))
+    return 0
+
+
+def _checkpoint(source: str, tracking_uri: str | None) -> tuple[Path, str | None, object]:
+    """(local checkpoint path, run id or None, store) of a checkpoint file or a run id."""
+    from mcgru import tracking
+    from mcgru.config import CONFIG_DIR
+
+    defaults = yaml.safe_load((CONFIG_DIR / "train.yaml").read_text())
+    if tracking_uri:
+        defaults["tracking"]["tracking_uri"] = tracking_uri
+    store = tracking.Store.from_config(defaults)
+    if Path(source).is_file():
+        return Path(source), None, store
+    return tracking.download(store, source, tracking.CHECKPOINT_ARTIFACT), source, store
+
+
+def _evaluate(args) -> int:
+    from mcgru import tracking
+    from mcgru.evaluation import evaluate, load_checkpoint, pick_device
+    from mcgru.training import datamodule
+
+    path, run_id, store = _checkpoint(args.source, args.tracking_uri)
+    network, config, scalers = load_checkpoint(path)
+    dm = datamodule(config, scalers=scalers, ground_motion_set=args.ground_motions)
+    dm.prepare_data()
+    dm.setup("test")
+    evaluation = evaluate(network, dm.test_dataloader(), scalers, prefix=args.ground_motions,
+                          device=pick_device(config["trainer"]["accelerator"]))
+    if run_id is not None:
+        tracking.log_evaluation(store.client(), run_id, evaluation, dm.structure_table("test"),
+                                folder=args.ground_motions)
+    _print_metrics(evaluation.metrics)
+    return 0
+
+
+def _predict(args) -> int:
+    import numpy as np
+
+    from mcgru.evaluation import load_checkpoint, outside_training, predict_response, read_checkpoint
+    from mcgru.groundmotions import DT, prepare_record, read_at2
+
+    path, _, _ = _checkpoint(args.source, args.tracking_uri)
+    for name in ("pga", "mass", "stiffness"):
+        if not (np.isfinite(getattr(args, name)) and getattr(args, name) > 0):
+            raise ValueError(f"--{name} must be a finite number > 0, got {getattr(args, name)!r}")
+    problems = outside_training(read_checkpoint(path)["train_ranges"], mass=args.mass,
+                                stiffness=args.stiffness, pga=args.pga)
+    if problems and not args.allow_extrapolation:
+        raise ValueError("; ".join(problems) + " (the model was not trained there; pass "
+                         "--allow-extrapolation to predict anyway)")
+    for problem in problems:
+        print(f"mcgru predict: warning: extrapolating: {problem}", file=sys.stderr)
+    acceleration, dt, _ = read_at2(args.record)
+    ground = prepare_record(acceleration, dt) * args.pga  # [T] m/s² at the requested PGA
+    network, _, scalers = load_checkpoint(path)
+    displacement = predict_response(network, scalers, ground[None],
+                                    np.array([[args.mass, args.stiffness]]))[0]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(args.out, np.column_stack([np.arange(len(ground)) * DT, ground, displacement]),
+               delimiter=",", header="time_s,ground_acceleration_m_s2,displacement_m", comments="")
+    print(f"wrote {args.out} ({len(ground)} steps of {DT} s)")
+    return 0

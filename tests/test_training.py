@@ -1,0 +1,276 @@
+"""Training, tracking and use: every model trains on the smoke preset and leaves one MLflow run
+with its metrics and artifacts; the checkpoint loads with weights_only=True and reproduces the
+logged test metrics; bad configs are refused before any work; a 2-process DDP run gives one run
+whose test covers every test sample once; resume, NaN stop, compare, evaluate and predict."""
+
+from __future__ import annotations
+
+import math
+
+import lightning.pytorch as pl
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+
+from mcgru import lightning_module as keys
+from mcgru import tracking
+from mcgru.cli import main
+from mcgru.config import load_config
+from mcgru.evaluation import evaluate, load_checkpoint, predict_response
+from mcgru.groundmotions import prepare_record, write_at2
+from mcgru.models import MODELS
+from mcgru.training import datamodule, train
+
+ARTIFACTS = {"config.yaml", "checkpoint/best.pt", "test/subsets.csv", "test/subsets.json",
+             "test/mae_ranking.png", "test/time_histories.png", "test/ci_histogram.png"}
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("data")
+
+
+def store_overrides(root, data_dir) -> list[str]:
+    return [f"tracking.tracking_uri=sqlite:///{root}/mlflow.db", f"data.data_dir={data_dir}"]
+
+
+@pytest.fixture(scope="module")
+def store_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("mlruns")
+
+
+def smoke_config(store_root, data_dir, model="mcgru", case="linear", extra=()):
+    return load_config(case, model, "smoke", [*store_overrides(store_root, data_dir), *extra])
+
+
+def artifact_files(client: MlflowClient, run_id: str, path: str | None = None) -> set[str]:
+    files = set()
+    for info in client.list_artifacts(run_id, path):
+        files |= artifact_files(client, run_id, info.path) if info.is_dir else {info.path}
+    return files
+
+
+@pytest.fixture(scope="module")
+def mcgru_run(store_root, data_dir):
+    config = smoke_config(store_root, data_dir)
+    return config, train(config)
+
+
+@pytest.mark.parametrize("model", [m for m in MODELS if m != "mcgru"] + ["mcgru"])
+def test_every_model_trains_and_leaves_a_complete_run(model, store_root, data_dir, mcgru_run):
+    config, metrics = mcgru_run if model == "mcgru" else (
+        smoke_config(store_root, data_dir, model), None)
+    metrics = metrics or train(config)
+    client = MlflowClient(config["tracking"]["tracking_uri"])
+    run = client.get_run(metrics["run_id"])
+    assert run.info.status == "FINISHED"
+    assert run.info.run_name.startswith(f"linear-{model}-")
+    assert {k: run.data.tags[k] for k in ("case", "model", "preset")} == {
+        "case": "linear", "model": model, "preset": "smoke"}
+    assert len(run.data.tags["git_commit"]) == 40
+    assert run.data.params["model.name"] == model
+    assert run.data.params["optim.lr"] == str(config["optim"]["lr"])
+    for key in (keys.TEST_MSE, keys.TEST_MAE, keys.TEST_R2, keys.TEST_CI_MEAN):
+        assert math.isclose(run.data.metrics[key], metrics[key], rel_tol=1e-6)
+    assert metrics[keys.TEST_MAE] <= metrics[keys.TEST_MSE] ** 0.5 + 1e-12  # MAE <= RMSE
+    epochs = [m.step for m in client.get_metric_history(run.info.run_id, keys.VAL_LOSS)]
+    assert len(epochs) == config["trainer"]["max_epochs"]  # one value per epoch
+    assert len(client.get_metric_history(run.info.run_id, keys.TRAIN_LOSS)) == len(epochs)
+    assert ARTIFACTS <= artifact_files(client, run.info.run_id)
+
+
+def test_checkpoint_loads_weights_only_and_reproduces_logged_metrics(mcgru_run):
+    config, metrics = mcgru_run
+    store = tracking.Store.from_config(config)
+    path = tracking.download(store, metrics["run_id"], tracking.CHECKPOINT_ARTIFACT)
+    content = torch.load(path, weights_only=True)
+    assert content["model_name"] == "mcgru" and content["config"] == config
+    assert set(content["scalers"]) == {"ground_motion_scale", "response_scale",
+                                       "structure_min", "structure_max"}
+    network, loaded_config, scalers = load_checkpoint(path)
+    dm = datamodule(loaded_config, scalers=scalers)
+    dm.setup("test")
+    again = evaluate(network, dm.test_dataloader(), scalers)
+    logged = MlflowClient(config["tracking"]["tracking_uri"]).get_run(metrics["run_id"]).data.metrics
+    for key in (keys.TEST_MSE, keys.TEST_MAE, keys.TEST_R2, keys.TEST_CI_MEAN):
+        assert again.metrics[key] == pytest.approx(logged[key], rel=1e-5, abs=1e-12)
+
+    # the per-subset table: each test structure once, metrics recomputed independently in numpy
+    table = pd.read_csv(tracking.download(store, metrics["run_id"], "test/subsets.csv"))
+    assert sorted(table["structure_id"]) == sorted(s["structure_id"]
+                                                    for s in dm.structure_table("test"))
+    assert list(table["rank_mae"]) == list(range(1, len(table) + 1))
+    assert table["mae"].is_monotonic_increasing
+    for row in table.itertuples():
+        mask = again.structure_id == row.structure_id
+        error = again.prediction[mask] - again.target[mask]
+        assert row.mae == pytest.approx(np.abs(error).mean(), rel=1e-5)
+        assert row.mse == pytest.approx((error ** 2).mean(), rel=1e-5)
+        target = again.target[mask]
+        r2 = 1 - (error ** 2).sum() / ((target - target.mean()) ** 2).sum()
+        assert row.r2 == pytest.approx(r2, rel=1e-4, abs=1e-6)
+    # CI is the Pearson correlation of each sample
+    assert again.ci[0] == pytest.approx(np.corrcoef(again.prediction[0], again.target[0])[0, 1],
+                                        rel=1e-6)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("optim.lrr=1", "valid keys under optim: gradient_clip_val, lr, scheduler, weight_decay"),
+    ("optim.lr=-1", "optim.lr must be > 0"),
+    ("data.batch_size=two", "data.batch_size must be an integer"),
+    ("model.hidden_size=0", "hidden_size"),
+    ("model.width=3", "valid keys under model: dropout, hidden_size, name, num_layers"),
+    ("trainer.strategy=dpp", "valid: auto, ddp, ddp_spawn"),
+    ("data.fixed_structure=nope", "valid: baseline"),
+])
+def test_bad_configs_are_refused_before_any_work(override, message, tmp_path, capsys):
+    root, data = tmp_path / "store", tmp_path / "data"
+    code = main(["train", "linear", "--preset", "smoke", "--set", override,
+                 *[a for o in store_overrides(root, data) for a in ("--set", o)]])
+    assert code == 2
+    assert message in capsys.readouterr().err
+    assert not data.exists() and not (root / "mlflow.db").exists()  # no data, no run
+
+
+def test_unknown_case_and_model_list_the_valid_choices():
+    with pytest.raises(ValueError, match="valid: linear, bouc_wen, column"):
+        load_config("frame", "mcgru")
+    with pytest.raises(ValueError, match="valid: mcgru, gru, lstm, gru_static, lstm_static"):
+        load_config("linear", "transformer")
+
+
+def test_ddp_spawn_on_two_cpu_processes_gives_one_run_testing_every_sample_once(
+        tmp_path, data_dir):
+    config = load_config("linear", "mcgru", "smoke", [
+        *store_overrides(tmp_path, data_dir), "trainer.strategy=ddp_spawn", "trainer.devices=2",
+        "trainer.accelerator=cpu"])
+    metrics = train(config)
+    client = MlflowClient(config["tracking"]["tracking_uri"])
+    runs = client.search_runs([tracking.Store.from_config(config).experiment_id("mcgru")])
+    assert [r.info.run_id for r in runs] == [metrics["run_id"]]
+    assert runs[0].info.status == "FINISHED"
+    assert keys.VAL_LOSS in runs[0].data.metrics and keys.TEST_R2 in runs[0].data.metrics
+    dm = datamodule(config)
+    dm.setup("test")
+    assert metrics[keys.TEST_SAMPLES] == len(dm.dataset("test"))  # no DistributedSampler padding
+    table = pd.read_csv(tracking.download(tracking.Store.from_config(config), metrics["run_id"],
+                                          "test/subsets.csv"))
+    assert sorted(table["structure_id"]) == sorted(s["structure_id"]
+                                                    for s in dm.structure_table("test"))
+    assert table["n_samples"].sum() == len(dm.dataset("test"))
+
+
+def test_resume_continues_the_same_run_from_its_last_checkpoint(tmp_path, data_dir):
+    overrides = store_overrides(tmp_path, data_dir)
+    first = train(load_config("linear", "gru", "smoke", [*overrides, "trainer.max_epochs=1"]))
+    code = main(["train", "linear", "--model", "gru", "--preset", "smoke", "--resume",
+                 first["run_id"], "--max-epochs", "3",
+                 *[a for o in overrides for a in ("--set", o)]])
+    assert code == 0
+    client = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    assert len(client.search_runs([tracking.Store.from_config(load_config(
+        "linear", "gru", "smoke", overrides)).experiment_id("mcgru")])) == 1
+    epochs = [m.step for m in client.get_metric_history(first["run_id"], "epoch")]
+    assert len(set(epochs)) >= 3  # epoch 0 from the first call, epochs 1-2 after resuming
+    assert client.get_run(first["run_id"]).info.status == "FINISHED"
+
+
+class _BlowUpAtEpoch(pl.Callback):
+    """Sets Adam's learning rate to 1e30 from `epoch` on, so the loss overflows to inf/NaN."""
+
+    def __init__(self, epoch: int):
+        self.epoch = epoch
+
+    def on_train_epoch_start(self, trainer, pl_module):
+        if trainer.current_epoch >= self.epoch:
+            for group in trainer.optimizers[0].param_groups:
+                group["lr"] = 1e30
+
+
+def test_non_finite_loss_stops_with_a_message_and_keeps_the_best_checkpoint(tmp_path, data_dir):
+    config = load_config("linear", "mcgru", "smoke", [
+        *store_overrides(tmp_path, data_dir), "trainer.max_epochs=4", "trainer.patience=4"])
+    with pytest.warns(RuntimeWarning, match="train/loss became non-finite"):
+        metrics = train(config, extra_callbacks=[_BlowUpAtEpoch(1)])
+    assert metrics["best_epoch"] == 0 and np.isfinite(metrics[keys.TEST_MSE])
+    run = MlflowClient(config["tracking"]["tracking_uri"]).get_run(metrics["run_id"])
+    assert "non-finite" in run.data.tags[keys.STOP_REASON_TAG]
+    with pytest.raises(FloatingPointError, match="train/loss became non-finite"):
+        train(config, extra_callbacks=[_BlowUpAtEpoch(0)])
+
+
+def test_compare_logs_one_parent_with_a_child_per_model(tmp_path, data_dir, capsys):
+    overrides = store_overrides(tmp_path, data_dir)
+    code = main(["compare", "bouc_wen", "--preset", "smoke", "--models", "gru", "mcgru",
+                 *[a for o in overrides for a in ("--set", o)]])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "gru" in printed and "mcgru" in printed and "training structures" in printed
+    client = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    runs = client.search_runs([client.get_experiment_by_name("mcgru").experiment_id])
+    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+    assert len(parents) == 1 and len(children) == 2
+    assert {c.data.tags["mlflow.parentRunId"] for c in children} == {parents[0].info.run_id}
+    assert {c.data.params["data.fixed_structure"] for c in children} == {"baseline", "None"}
+    table = pd.read_csv(tracking.download(tracking.Store.from_config(load_config(
+        "bouc_wen", "gru", "smoke", overrides)), parents[0].info.run_id, "compare/table.csv"))
+    assert list(table["model"]) == ["gru", "mcgru"]
+    # both are scored on the fixed structure's test records: the same number of samples
+    assert table["n_samples"].nunique() == 1
+    assert "compare/ci_histogram.png" in artifact_files(client, parents[0].info.run_id)
+
+
+def test_evaluate_on_near_field_logs_into_the_run(mcgru_run, capsys):
+    config, metrics = mcgru_run
+    code = main(["evaluate", metrics["run_id"], "--ground-motions", "nearfield_pulse",
+                 "--tracking-uri", config["tracking"]["tracking_uri"]])
+    assert code == 0
+    assert "nearfield_pulse/mae" in capsys.readouterr().out
+    client = MlflowClient(config["tracking"]["tracking_uri"])
+    assert "nearfield_pulse/r2" in client.get_run(metrics["run_id"]).data.metrics
+    assert "nearfield_pulse/subsets.csv" in artifact_files(client, metrics["run_id"])
+
+
+def test_predict_round_trips_an_at2_record_and_refuses_extrapolation(mcgru_run, tmp_path, capsys):
+    config, metrics = mcgru_run
+    path = tracking.download(tracking.Store.from_config(config), metrics["run_id"],
+                             tracking.CHECKPOINT_ARTIFACT)
+    network, _, scalers = load_checkpoint(path)
+    dm = datamodule(config, scalers=scalers)
+    dm.setup("test")
+    structure = dm.structure_table("train")[0]
+    rng = np.random.default_rng(0)
+    raw = np.convolve(rng.standard_normal(3000), np.ones(5) / 5, "same")  # m/s² at dt 0.01 s
+    record = write_at2(tmp_path / "mine.AT2", raw, 0.01, title="synthetic")
+    args = ["predict", str(path), "--record", str(record), "--pga", "0.5",
+            "--mass", str(structure["mass"]), "--stiffness", str(structure["stiffness"])]
+
+    assert main([*args, "--out", str(tmp_path / "out.csv")]) == 0
+    out = np.loadtxt(tmp_path / "out.csv", delimiter=",", skiprows=1)
+    expected_ground = prepare_record(raw, 0.01) * 0.5
+    np.testing.assert_allclose(out[:, 1], expected_ground, rtol=1e-5, atol=1e-6 * abs(raw).max())
+    np.testing.assert_allclose(out[:, 0], np.arange(len(out)) * 0.02, atol=1e-9)
+    direct = predict_response(network, scalers, expected_ground[None],
+                              np.array([[structure["mass"], structure["stiffness"]]]))[0]
+    np.testing.assert_allclose(out[:, 2], direct, rtol=1e-4, atol=1e-7)
+
+    # the same path reproduces the evaluation of a test sample (dataset normalisation)
+    sample = dm.dataset("test")[0]
+    ground = dm.fitted_scalers.denormalize("ground_motion", sample["ground_motion"][:, 0]).numpy()
+    test_structure = dm.fitted_scalers.denormalize("structure", sample["structure"]).numpy()
+    evaluated = evaluate(network, [{k: v[None] for k, v in sample.items()}], scalers)
+    np.testing.assert_allclose(predict_response(network, scalers, ground[None],
+                                                test_structure[None])[0],
+                               evaluated.prediction[0], rtol=1e-4, atol=1e-7)
+
+    capsys.readouterr()
+    far = ["--mass", str(structure["mass"] * 100), "--out", str(tmp_path / "far.csv")]
+    assert main([*args, *far]) == 2
+    assert "outside the training range" in capsys.readouterr().err
+    assert not (tmp_path / "far.csv").exists()
+    assert main([*args, *far, "--allow-extrapolation"]) == 0
+    assert "warning: extrapolating" in capsys.readouterr().err
+    assert (tmp_path / "far.csv").exists()
