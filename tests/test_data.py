@@ -444,3 +444,13 @@ def test_column_smoke_dataset_feeds_the_datamodule(tmp_path):
     assert row["analyses"] == row["ok"] + row["collapsed"] + row["failed"] + row["timeout"] == 2
     assert row["peak_drift_pct"] == pytest.approx([100 * v / 0.8 for v in row["peak_displacement_m"]])
     assert sum(len(dm.dataset(s)) + dm.excluded(s) for s in cases.SPLITS) == 4
+
+
+@pytest.mark.slow
+def test_linear_paper_dataset_holds_the_papers_samples(tmp_path):
+    path = build_dataset("linear", "paper", data_dir=tmp_path, progress=False)
+    with h5py.File(path) as f:
+        assert {s: f[s]["responses"].shape for s in cases.SPLITS} == {
+            "train": (2500, 1500), "val": (5120, 1500), "test": (1920, 1500)}
+        assert f["ground_motions"].shape == (42, 1500) and f["structures"].shape == (89, 2)
+        assert all(np.isfinite(f[s]["responses"][...]).all() for s in cases.SPLITS)

@@ -169,7 +169,7 @@ def find_dataset(
             problem = verify(path)
             if problem is None:
                 return path
-            logger.warning("dataset %s is damaged: %s; it will be rebuilt", path, problem)
+            logger.debug("dataset %s is damaged: %s", path, problem)  # find_or_build rebuilds it, saying so
     return None
 
 

@@ -9,8 +9,8 @@ logged count; `mcgru.data.cache.summarize` reports them per structure.
 Batch (default collate of `CaseDataset` items), normalised by `Scalers` fitted on the
 training split only:
 ``ground_motion`` [B, T, 1], ``structure`` [B, 2] (mass, stiffness), ``response`` [B, T, 1]
-float32; ``structure_id`` [B] and ``record_id`` [B] long (rows of `structure_table` /
-`record_table` of the batch's split); ``pga`` [B] float32 in g.
+float32; ``structure_id`` [B] and ``record_id`` [B] long (the ``structure_id`` / ``record_id``
+keys of `structure_table` / `record_table` of the batch's split); ``pga`` [B] float32 in g.
 """
 
 from __future__ import annotations
