@@ -129,29 +129,32 @@ class CaseDataModule(pl.LightningDataModule):
         self.dataset_path = self.test_dataset_path = None
         self.fitted_scalers: Scalers | None = None
 
-    def _build(self, ground_motion_set: str, progress: bool):
+    def _build(self, ground_motion_set: str):
         return build_dataset(self.case, self.preset, data_dir=self.data_dir, ground_motion_set=ground_motion_set,
-                             fixed_structure=self.fixed_structure, progress=progress)
+                             fixed_structure=self.fixed_structure)
 
     def prepare_data(self) -> None:
         """Build (or find) the dataset files; Lightning calls this on one process."""
-        self._build("farfield", progress=True)
+        self._build("farfield")
         if self.ground_motion_set != "farfield":
-            self._build(self.ground_motion_set, progress=True)
+            self._build(self.ground_motion_set)
 
     def setup(self, stage: str | None = None) -> None:
         """Open the dataset(s), load every split and fit the scalers on the training split."""
         if self._datasets:
             return
-        self.dataset_path = self._build("farfield", progress=False)
+        self.dataset_path = self._build("farfield")  # found at once after prepare_data
         self.test_dataset_path = (self.dataset_path if self.ground_motion_set == "farfield"
-                                  else self._build(self.ground_motion_set, progress=False))
+                                  else self._build(self.ground_motion_set))
         for split in SPLITS:
             self._splits[split] = _read_split(self.test_dataset_path if split == "test" else self.dataset_path, split)
             if self._splits[split]["excluded"]:
                 logger.warning("%s %s: %d %s analyses did not end 'ok' and are excluded",
                                self.case, self.preset, self._splits[split]["excluded"], split)
         train = self._splits["train"]
+        if self._given_scalers is None and not len(train["cells"]):
+            raise ValueError(f"{self.dataset_path} has no 'ok' training sample to fit the scalers on "
+                             f"(see its summary: {self.dataset_path}.summary.json)")
         if self._given_scalers is not None:
             self.fitted_scalers = self._given_scalers
         else:
