@@ -10,7 +10,8 @@ docs/column.md. This module is the public, batch interface:
 * `cyclic_pushover(height, axial_ratio)` -> (drift ratio [N], base shear N [N]).
 
 OpenSees keeps one global model per process, so analyses run in worker processes
-(``ProcessPoolExecutor``, "spawn" context), one analysis per task, each with a wall-clock limit.
+(``ProcessPoolExecutor``, "spawn" context: a calling script needs ``if __name__ == "__main__":``),
+one analysis per task, each with a wall-clock limit.
 OpenSees is imported only in those workers (and by `properties` / `cyclic_pushover`, which build
 one model in the calling process): ``import mcgru`` never loads it.
 
