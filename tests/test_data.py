@@ -8,6 +8,7 @@ from __future__ import annotations
 import logging
 import math
 import pickle
+import re
 import shutil
 
 import h5py
@@ -107,6 +108,30 @@ def test_unknown_names_raise_listing_the_valid_choices(kwargs, named, tmp_path):
     with pytest.raises(ValueError, match=named):
         CaseDataModule(**kwargs, data_dir=tmp_path)
     assert not any(tmp_path.iterdir())  # nothing was built
+
+
+@pytest.mark.parametrize(
+    "edit, key",
+    [
+        (("pga_g: [0.2, 0.4, 0.6, 0.8, 1.0]", "pga_g: [0.2, -1]"), "pga_g"),
+        (("val: [1, 8, 19,", "val: [1, 99, 19,"), "presets.quick.structures.val"),
+        (("name: linear ", "name: shear_frame "), "simulator.name"),
+        (("baseline: table2/53", "baseline: table2/65"), "fixed_structures.baseline"),
+    ],
+)
+def test_bad_case_config_names_the_key(edit, key, tmp_path, monkeypatch):
+    configs = tmp_path / "configs"
+    shutil.copytree(cases.CONFIG_DIR, configs)
+    config = configs / "cases" / "linear.yaml"
+    assert edit[0] in config.read_text()
+    config.write_text(config.read_text().replace(*edit))
+    monkeypatch.setattr(cases, "CONFIG_DIR", configs)
+    cases.load_case.cache_clear()
+    try:
+        with pytest.raises(ValueError, match=re.escape(f"linear.yaml: {key}")):
+            cases.load_case("linear")
+    finally:
+        cases.load_case.cache_clear()
 
 
 # --- the cache --------------------------------------------------------------------------------------
