@@ -124,6 +124,19 @@ def test_planted_nonconvergent_and_timeout_cases_are_reported():
     assert timed_out.status.tolist() == ["timeout"] and "wall-clock" in timed_out.reason[0]
 
 
+def test_retry_ladder_rescues_steps_and_says_so():
+    """A tolerance the regular Newton step cannot meet (1e-24 m) sends every step down the ladder;
+    the analysis still ends ok, reports the rescue, and agrees with the regular solution."""
+    ops = cm.import_opensees()
+    record = _pulse_record(30, 0.3)
+    options = dict(time_limit_s=60.0, collapse_drift=0.1)
+    regular, status, reason = cm.transient(ops, record, DT, 1.6, 0.38, **options)
+    assert (status, reason) == ("ok", "")
+    rescued, status, reason = cm.transient(ops, record, DT, 1.6, 0.38, tolerance=1e-24, **options)
+    assert status == "ok" and reason.startswith("retry ladder rescued")
+    np.testing.assert_allclose(rescued, regular, atol=0.01 * np.abs(regular).max())
+
+
 def test_simulate_iter_yields_each_row_once_with_index():
     records = np.stack([_noise_record(60, 0.01, seed) for seed in range(3)])
     seen = sorted(i for i, x, status, _ in column.simulate_iter(records, DT, [1.0, 1.5, 2.0], 0.3,

@@ -313,7 +313,8 @@ def transient(
 
     Returns:
         (displacement [T] m relative to the base, x[0] = 0; NaN unless status is "ok",
-        status "ok" | "collapsed" | "failed" | "timeout", reason, "" when ok).
+        status "ok" | "collapsed" | "failed" | "timeout", reason: why it is not ok, or for an ok
+        analysis how many steps the retry ladder rescued, "" when none).
     """
     deadline = time.monotonic() + time_limit_s
     n_steps = ground_acceleration.shape[0]
@@ -339,14 +340,17 @@ def transient(
 
     displacement = np.zeros(n_steps)
     step = dt / substeps
+    retried_steps, deepest = 0, 0
     for k in range(1, n_steps):
         if time.monotonic() > deadline:
             return nan, "timeout", f"wall-clock limit {time_limit_s:g} s reached at step {k}/{n_steps - 1}"
         if ops.analyze(substeps, step) != 0:
             t_target = k * dt
-            for rung in RETRY_LADDER[1:]:
+            for depth, rung in enumerate(RETRY_LADDER[1:], start=1):
                 _set_rung(ops, rung, tolerance)
                 if _advance_to(ops, t_target, substeps * rung.substeps, dt, deadline):
+                    retried_steps += 1
+                    deepest = max(deepest, depth)
                     break
             else:
                 if time.monotonic() > deadline:
@@ -364,7 +368,12 @@ def transient(
                 f"drift {abs(u) / height:.1%} > collapse limit {collapse_drift:.1%} at t = {k * dt:.2f} s"
             )
         displacement[k] = u
-    return displacement, "ok", ""
+    if retried_steps == 0:
+        return displacement, "ok", ""
+    return displacement, "ok", (
+        f"retry ladder rescued {retried_steps} of {n_steps - 1} steps (deepest rung {deepest}: "
+        f"{RETRY_LADDER[deepest].algorithm[0]}, dt / {substeps * RETRY_LADDER[deepest].substeps})"
+    )
 
 
 # --- cyclic pushover ---------------------------------------------------------------------------

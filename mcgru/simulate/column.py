@@ -16,7 +16,8 @@ OpenSees is imported only in those workers (and by `properties` / `cyclic_pushov
 one model in the calling process): ``import mcgru`` never loads it.
 
 Statuses: "ok"; "collapsed" (|drift| > ``collapse_drift``); "failed" (no convergence after the
-retry ladder `_column_model.RETRY_LADDER`, gravity not converging, or the worker process dying);
+retry ladder `_column_model.RETRY_LADDER`, gravity not converging, or worker processes dying twice
+while it ran);
 "timeout" (``time_limit_s`` reached). Rows of non-ok analyses are NaN, never zeros.
 """
 
@@ -260,7 +261,8 @@ def simulate(
 
     Returns:
         ColumnResult(displacement [n, T] float64 m relative to the base with x[:, 0] = 0, NaN rows
-        where status != "ok"; status [n] in `STATUSES`; reason [n], "" when ok).
+        where status != "ok"; status [n] in `STATUSES`; reason [n]: why not ok, or for an ok
+        analysis how many steps the retry ladder rescued, "" when none).
     """
     ag = np.asarray(ground_acceleration, dtype=np.float64)
     results = simulate_iter(ag, dt, height, axial_ratio, workers=workers, time_limit_s=time_limit_s,
