@@ -22,6 +22,7 @@ resumed; the study is).
 
 from __future__ import annotations
 
+import collections
 import copy
 import datetime
 import logging
@@ -32,11 +33,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import matplotlib.pyplot as plt
 import numpy as np
 import optuna
+import pandas as pd
 import torch
 import yaml
 from mlflow.exceptions import MlflowException
+from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
 from optuna.distributions import (
     BaseDistribution,
     CategoricalDistribution,
@@ -44,7 +48,9 @@ from optuna.distributions import (
     IntDistribution,
 )
 from optuna.trial import TrialState
+from optuna.visualization import matplotlib as optuna_plots
 from optuna_integration import PyTorchLightningPruningCallback
+from sqlalchemy.engine import make_url
 
 from mcgru import tracking, training
 from mcgru.config import CONFIG_DIR
@@ -124,7 +130,9 @@ def load_search_space(model: str, path: str | Path | None = None) -> SearchSpace
         raise ValueError(f"search space file {str(path)!r} does not exist")
     text = path.read_text()
     document = yaml.safe_load(text) or {}
-    models = document.get("models") or {}
+    if not isinstance(document, dict) or not isinstance(document.get("models"), dict):
+        raise ValueError(f"search space {str(path)!r} must be a mapping with a 'models' section")
+    models = document["models"]
     if model not in models:
         raise ValueError(
             f"model {model!r} has no section in search space {str(path)!r}; "
@@ -207,8 +215,6 @@ def open_storage(url: str) -> optuna.storages.RDBStorage:
 
 def _public_url(url: str) -> str:
     """`url` with any password masked (it goes into MLflow tags and printouts)."""
-    from sqlalchemy.engine import make_url
-
     return make_url(url).render_as_string(hide_password=True)
 
 
@@ -368,9 +374,6 @@ def _log_plots(study: optuna.Study, client, run_id: str) -> list[str]:
 
     Returns the artifact paths logged; a plot the study cannot support yet is skipped.
     """
-    import matplotlib.pyplot as plt
-    from optuna.visualization import matplotlib as optuna_plots
-
     complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
     varying = [
         name for name in {n for t in complete for n in t.params}
@@ -400,8 +403,6 @@ def _log_plots(study: optuna.Study, client, run_id: str) -> list[str]:
 
 def _keep_best_checkpoint(study: optuna.Study, client) -> None:
     """Delete the `checkpoint/` artifacts of every completed trial's run but the best one's."""
-    from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
-
     best = _best_trial(study)
     folder = Path(tracking.CHECKPOINT_ARTIFACT).parent.as_posix()
     for trial in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
@@ -455,6 +456,25 @@ def _worker(job: _Job, seed: int, tickets) -> None:
         study.optimize(objective, n_trials=1, catch=(Exception,), gc_after_trial=True)
 
 
+def _run_workers(job: _Job, seeds: list[int], tickets, context) -> list[str]:
+    """One worker per seed (in this process when there is one); returns crashed workers' names."""
+    if len(seeds) == 1:
+        _worker(job, seeds[0], tickets)
+        return []
+    processes = [
+        context.Process(target=_worker, args=(job, seed, tickets), name=f"mcgru-tune-{i}")
+        for i, seed in enumerate(seeds)
+    ]
+    for process in processes:
+        process.start()
+    for process in processes:
+        process.join()
+    crashed = [p.name for p in processes if p.exitcode != 0]
+    if crashed:
+        _log.error("worker(s) %s exited with an error; see their output above", crashed)
+    return crashed
+
+
 @dataclass(frozen=True)
 class StudyResult:
     """What one `tune` call leaves behind."""
@@ -468,6 +488,7 @@ class StudyResult:
     best_params: dict[str, Any] | None
     tuned_path: Path | None
     plots: list[str]
+    crashed_workers: list[str]  # names of worker processes that died (not trials that failed)
 
 
 def _has_key(config: dict, dotted: str) -> bool:
@@ -512,6 +533,7 @@ def tune(
             f"got devices={config['trainer']['devices']!r}, "
             f"strategy={config['trainer']['strategy']!r}: run trials side by side with --workers"
         )
+    _make_pruner(space.pruner, config["trainer"]["max_epochs"])  # bad pruner options: ValueError
     missing = [key for key in space.parameters if not _has_key(config, key)]
     if missing:
         raise ValueError(f"search space parameter(s) {missing} are not training-config keys")
@@ -550,33 +572,19 @@ def tune(
     ]
     context = multiprocessing.get_context("spawn")
     tickets = context.Value("i", int(n_trials))
-    crashed: list[str] = []
-    if workers == 1:
-        _worker(job, seeds[0], tickets)
-    else:
-        processes = [
-            context.Process(target=_worker, args=(job, seed, tickets), name=f"mcgru-tune-{i}")
-            for i, seed in enumerate(seeds)
-        ]
-        for process in processes:
-            process.start()
-        for process in processes:
-            process.join()
-        crashed = [p.name for p in processes if p.exitcode != 0]
-        if crashed:
-            _log.error("worker(s) %s exited with an error; see their output above", crashed)
+    try:
+        crashed = _run_workers(job, seeds, tickets, context)
+    except KeyboardInterrupt:
+        client.set_terminated(parent_run_id, status="KILLED")
+        raise
 
     study = optuna.load_study(study_name=study_name, storage=open_storage(storage))
     plots = _log_plots(study, client, parent_run_id)
+    client.set_tag(parent_run_id, "optuna.n_trials", str(len(study.trials)))
     best = _best_trial(study)
+    tuned_path = None
     if best is not None:
         _keep_best_checkpoint(study, client)
-    tuned_path = None
-    states: dict[str, int] = {}
-    for trial in study.get_trials(deepcopy=False):
-        states[trial.state.name] = states.get(trial.state.name, 0) + 1
-    client.set_tag(parent_run_id, "optuna.n_trials", str(len(study.trials)))
-    if best is not None:
         tuned_path = Path(tuned_dir or TUNED_DIR) / f"{case}-{model}.yaml"
         write_tuned_config(study, tuned_path, storage)
         client.log_artifact(parent_run_id, str(tuned_path), "tuned")
@@ -585,10 +593,10 @@ def tune(
     client.set_terminated(parent_run_id, status="FAILED" if crashed else "FINISHED")
     return StudyResult(
         study_name=study_name, storage=_public_url(storage), parent_run_id=parent_run_id,
-        n_trials=len(study.trials), states=states,
+        n_trials=len(study.trials), states=_state_counts(study.trials),
         best_value=None if best is None else best.value,
         best_params=None if best is None else dict(best.params),
-        tuned_path=tuned_path, plots=plots,
+        tuned_path=tuned_path, plots=plots, crashed_workers=crashed,
     )
 
 
@@ -624,14 +632,16 @@ def write_tuned_config(study: optuna.Study, path: str | Path, storage: str) -> P
     return path
 
 
+def _state_counts(trials: list[optuna.trial.FrozenTrial]) -> dict[str, int]:
+    return dict(collections.Counter(trial.state.name for trial in trials))
+
+
 _STATE_ORDER = {"COMPLETE": 0, "PRUNED": 1, "RUNNING": 2, "WAITING": 3, "FAIL": 4}
 
 
 def summary_table(study_name: str, storage: str = DEFAULT_STORAGE, top: int = 10) -> str:
     """The study's best `top` trials as text: completed ones by value, then pruned, running
     and failed ones; columns trial, state, value, each parameter, duration (s), error."""
-    import pandas as pd
-
     study = load_study(study_name, storage)
     trials = study.get_trials(deepcopy=False)
     sign = 1.0 if study.direction == optuna.study.StudyDirection.MINIMIZE else -1.0
@@ -648,11 +658,9 @@ def summary_table(study_name: str, storage: str = DEFAULT_STORAGE, top: int = 10
         row = {"trial": trial.number, "state": trial.state.name, "value": value}
         row.update({name.rsplit(".", 1)[-1]: trial.params.get(name) for name in names})
         row["duration_s"] = None if duration is None else round(duration, 1)
-        row["error"] = trial.user_attrs.get("error", "")[:60]
+        row["error"] = trial.user_attrs.get("error", "")[:80]
         rows.append(row)
-    counts = {}
-    for trial in trials:
-        counts[trial.state.name] = counts.get(trial.state.name, 0) + 1
+    counts = _state_counts(trials)
     metric = study.user_attrs.get("metric", "value")
     head = (
         f"study {study_name!r} ({_public_url(storage)}), {metric} "

@@ -165,6 +165,9 @@ def test_bad_input_is_refused_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="model.width"):
         tuning.tune("linear", "mcgru", n_trials=1, preset="smoke", storage=storage,
                     search_space=bad)
+    with pytest.raises(ValueError, match="one device"):
+        tuning.tune("linear", "mcgru", n_trials=1, preset="smoke", storage=storage,
+                    overrides=["trainer.devices=2"])
     with pytest.raises(ValueError, match="n_trials"):
         tuning.tune("linear", "mcgru", n_trials=0, storage=storage)
     with pytest.raises(ValueError, match="no study 'nope'"):

@@ -61,9 +61,11 @@ def run(args: argparse.Namespace) -> int:
     )
     print(tuning.summary_table(result.study_name, args.storage, top=args.top))
     print(f"MLflow parent run: {result.parent_run_id}")
+    if result.crashed_workers:
+        print(f"worker process(es) {result.crashed_workers} died; their errors are above")
     if result.tuned_path is None:
         print("no trial completed: no tuned config written")
         return 1
     print(f"best parameters: {result.tuned_path} "
           f"(use: mcgru train {args.case} --model {args.model} --tuned)")
-    return 0
+    return 1 if result.crashed_workers else 0
