@@ -168,8 +168,8 @@ class CaseDataModule(pl.LightningDataModule):
                 structures=sc.normalize("structure", data["structures"]).astype(np.float32),
                 pga_g=data["pga_g"],
                 cells=data["cells"],
-                responses=sc.normalize("response", data["responses"]).astype(np.float32),
-            )
+                responses=sc.normalize("response", data.pop("responses")).astype(np.float32),
+            )  # the physical responses are dropped: one copy per sample in memory
 
     @property
     def scalers(self) -> dict[str, torch.Tensor]:
