@@ -55,7 +55,8 @@ from mcgru.data import cases
 from mcgru.data.cases import SPLITS, DatasetSpec
 
 FORMAT_VERSION = "1"
-"""Version of the file layout above; enters the hash."""
+"""Version of the file layout above and of the order of the samples; enters the hash (bump it when
+either changes)."""
 
 STATUS = ("ok", "collapsed", "failed", "timeout")
 """Analysis outcomes, stored as int8 codes (index into this tuple)."""
