@@ -64,7 +64,7 @@ def evaluate(network: nn.Module, dataloader, scalers: dict[str, torch.Tensor], *
     device = torch.device(device)
     network = network.to(device).eval()
     metres = Scalers.from_state(scalers).denormalize
-    metrics = displacement_metrics(prefix).to(device)
+    metrics = displacement_metrics(prefix, sync=False).to(device)
     parts: dict[str, list] = {k: [] for k in ("prediction", "target", "ci", "structure_id",
                                               "record_id", "pga")}
     for batch in dataloader:

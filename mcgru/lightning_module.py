@@ -35,15 +35,16 @@ STOP_REASON_TAG = "mcgru.stop_reason"
 SCHEDULERS = ("none", "cosine", "plateau")
 
 
-def displacement_metrics(prefix: str) -> MetricCollection:
+def displacement_metrics(prefix: str, *, sync: bool = True) -> MetricCollection:
     """MSE (m²), MAE (m) and R² pooled over every time step of every sample.
 
     Update with flat tensors: predicted and true displacement in metres, shape [N].
+    `sync=False` for a one-process evaluation (no gather even if a process group is still up).
     """
-    return MetricCollection(
-        {"mse": MeanSquaredError(), "mae": MeanAbsoluteError(), "r2": R2Score()},
-        prefix=f"{prefix}/",
-    )
+    options = {"sync_on_compute": sync}
+    return MetricCollection({"mse": MeanSquaredError(**options),
+                             "mae": MeanAbsoluteError(**options), "r2": R2Score(**options)},
+                            prefix=f"{prefix}/")
 
 
 class SurrogateModule(pl.LightningModule):
