@@ -44,7 +44,7 @@ PGA_G = 0.5
 """PGA of the benchmark's ground motions, g."""
 
 FULL = dict(batch=64, steps=1500, hidden=64, layers=2, repeats=5, warmup=1,
-            sdof_responses=1000, column_analyses=2, surrogate_batch=256)
+            sdof_responses=1000, column_analyses=2, surrogate_batch=64)
 QUICK = dict(batch=8, steps=100, hidden=16, layers=2, repeats=3, warmup=1,
              sdof_responses=20, column_analyses=1, surrogate_batch=20)
 """Sizes of a full (paper-sized) and a quick (seconds-long) run."""
@@ -86,18 +86,21 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _median_seconds(run: Callable[[], object], repeats: int, warmup: int,
-                    device: torch.device) -> float:
-    for _ in range(warmup):
-        run()
-    times = []
+def _median_seconds(runs: dict[str, Callable[[], object]], repeats: int, warmup: int,
+                    device: torch.device) -> dict[str, float]:
+    """Median wall time of each callable; repeats run round-robin so load changes hit all alike."""
+    for run in runs.values():
+        for _ in range(warmup):
+            run()
+    times: dict[str, list[float]] = {name: [] for name in runs}
     for _ in range(repeats):
-        _synchronize(device)
-        start = time.perf_counter()
-        run()
-        _synchronize(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        for name, run in runs.items():
+            _synchronize(device)
+            start = time.perf_counter()
+            run()
+            _synchronize(device)
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def training_step_seconds(sizes: dict, device: torch.device, seed: int = 0) -> dict[str, float]:
@@ -112,19 +115,22 @@ def training_step_seconds(sizes: dict, device: torch.device, seed: int = 0) -> d
         "gru": build_model("gru", hidden_size=sizes["hidden"], num_layers=sizes["layers"]),
         "naive_mcgru": NaiveMCGRU(sizes["hidden"], sizes["layers"]),
     }
-    seconds = {}
-    for name, network in networks.items():
-        network.to(device).train()
-        optimizer = torch.optim.Adam(network.parameters(), lr=1e-3)
+    steps = {name: _training_step(network.to(device).train(), ground_motion, structure, target)
+             for name, network in networks.items()}
+    return _median_seconds(steps, sizes["repeats"], sizes["warmup"], device)
 
-        def step():
-            optimizer.zero_grad(set_to_none=True)
-            loss = nn.functional.mse_loss(network(ground_motion, structure), target)
-            loss.backward()
-            optimizer.step()
 
-        seconds[name] = _median_seconds(step, sizes["repeats"], sizes["warmup"], device)
-    return seconds
+def _training_step(network: nn.Module, ground_motion, structure, target) -> Callable[[], None]:
+    """One MSE + Adam step of `network` on the fixed batch, as a callable."""
+    optimizer = torch.optim.Adam(network.parameters(), lr=1e-3)
+
+    def step():
+        optimizer.zero_grad(set_to_none=True)
+        loss = nn.functional.mse_loss(network(ground_motion, structure), target)
+        loss.backward()
+        optimizer.step()
+
+    return step
 
 
 def surrogate_seconds_per_response(sizes: dict, device: torch.device) -> float:
@@ -139,7 +145,7 @@ def surrogate_seconds_per_response(sizes: dict, device: torch.device) -> float:
         with torch.inference_mode():
             network(ground_motion, structure)
 
-    return _median_seconds(infer, sizes["repeats"], sizes["warmup"], device) / batch
+    return _median_seconds({"mcgru": infer}, sizes["repeats"], sizes["warmup"], device)["mcgru"] / batch
 
 
 def ground_motions(n: int, steps: int, rng: np.random.Generator) -> tuple[np.ndarray, str]:

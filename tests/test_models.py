@@ -65,7 +65,7 @@ def test_scan_backward_passes_gradcheck():
     gates_x = torch.randn(steps, batch, 3 * hidden, dtype=torch.float64, requires_grad=True)
     w_hrz = torch.randn(2 * hidden, hidden, dtype=torch.float64, requires_grad=True)
     w_hh = torch.randn(hidden, hidden, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(_MCGRUScan.apply, (gates_x, w_hrz, w_hh))
+    assert torch.autograd.gradcheck(_MCGRUScan.apply, (gates_x, w_hrz, w_hh, True))
 
 
 def test_mcgru_structure_enters_only_the_candidate():
@@ -161,3 +161,6 @@ def test_mcgru_without_gradients_gives_the_same_outputs():
     with torch.no_grad():
         without = net(x, s)
     torch.testing.assert_close(without, with_graph.detach(), rtol=0, atol=0)
+    gates_x, w_hrz, w_hh = torch.randn(7, 2, 12), torch.randn(8, 4), torch.randn(4, 4)
+    torch.testing.assert_close(_MCGRUScan.apply(gates_x, w_hrz, w_hh, False),
+                               _MCGRUScan.apply(gates_x, w_hrz, w_hh, True), rtol=0, atol=0)

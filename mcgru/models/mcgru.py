@@ -43,30 +43,30 @@ def check_dropout(dropout: float) -> None:
 class _MCGRUScan(torch.autograd.Function):
     """The recurrence of eq. 2, 3, 5, 6 given the precomputed input-side pre-activations.
 
-    forward(gates_x [T,B,3H], w_hrz [2H,H], w_hh [H,H]) -> hidden states [T,B,H], h_0 = 0.
+    forward(gates_x [T,B,3H], w_hrz [2H,H], w_hh [H,H], keep_for_backward) -> states [T,B,H],
+    h_0 = 0; with ``keep_for_backward`` False (inference) the gates are overwritten each step.
     gates_x[..., 0:H], [H:2H], [2H:3H] hold W_xr x + b_r, W_xz x + b_z and W_xh x + S + b_h;
     w_hrz stacks W_hr over W_hz.
     """
 
     @staticmethod
-    def forward(ctx, gates_x, w_hrz, w_hh):
+    def forward(ctx, gates_x, w_hrz, w_hh, keep_for_backward):
         steps, batch, hidden3 = gates_x.shape
         hidden = hidden3 // 3
-        training = any(ctx.needs_input_grad)
-        kept = steps if training else 1  # without gradients, gates are overwritten each step
+        kept = steps if keep_for_backward else 1
         states = gates_x.new_zeros(steps + 1, batch, hidden)  # states[t] = h_{t-1}
         gates_rz = gates_x.new_empty(kept, batch, 2 * hidden)  # σ(·) of eq. 2-3: [r, z]
         reset_state = gates_x.new_empty(kept, batch, hidden)  # r ⊙ h_{t-1}
         candidate = gates_x.new_empty(kept, batch, hidden)  # h̃ of eq. 5
         w_hrz_t, w_hh_t = w_hrz.t(), w_hh.t()
         for t in range(steps):
-            h, i = states[t], t if training else 0
+            h, i = states[t], t if keep_for_backward else 0
             rz = torch.addmm(gates_x[t, :, : 2 * hidden], h, w_hrz_t, out=gates_rz[i]).sigmoid_()
             torch.mul(rz[:, :hidden], h, out=reset_state[i])
             n = torch.addmm(gates_x[t, :, 2 * hidden :], reset_state[i], w_hh_t, out=candidate[i])
             n.tanh_()
             torch.lerp(h, n, rz[:, hidden:], out=states[t + 1])  # eq. 6
-        if training:
+        if keep_for_backward:
             ctx.save_for_backward(states, gates_rz, reset_state, candidate, w_hrz, w_hh)
         return states[1:]
 
@@ -99,7 +99,7 @@ class _MCGRUScan(torch.autograd.Function):
         flat = grad_gates.view(steps * batch, 3 * hidden)
         grad_w_hrz = flat[:, : 2 * hidden].t() @ previous.reshape(steps * batch, hidden)
         grad_w_hh = flat[:, 2 * hidden :].t() @ reset_state.view(steps * batch, hidden)
-        return grad_gates, grad_w_hrz, grad_w_hh
+        return grad_gates, grad_w_hrz, grad_w_hh, None
 
 
 class MCGRULayer(nn.Module):
@@ -136,7 +136,9 @@ class MCGRULayer(nn.Module):
         gates_x = nn.functional.linear(x, self.weight_x, self.bias_x)  # all steps, [T, B, 3H]
         zeros = s.new_zeros(s.shape[0], 2 * hidden)
         gates_x = gates_x + torch.cat((zeros, s), dim=1)  # S enters the candidate only
-        return _MCGRUScan.apply(gates_x, self.weight_hrz, self.weight_hh)
+        keep_for_backward = torch.is_grad_enabled() and any(
+            t.requires_grad for t in (gates_x, self.weight_hrz, self.weight_hh))
+        return _MCGRUScan.apply(gates_x, self.weight_hrz, self.weight_hh, keep_for_backward)
 
 
 class MCGRU(nn.Module):
