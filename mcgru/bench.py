@@ -9,8 +9,8 @@ T = 1500), median of several repeats after warm-up, for
 On CPU it runs with torch's default thread count and with one thread.
 
 Inference per response: the surrogate's forward pass over a batch divided by its size, against
-each case's simulator (`mcgru.simulate.linear`, `.bouc_wen`, `.column`) on random structures of
-the paper's validation/test ranges; a simulator module that is missing is reported "unavailable".
+each case's simulator (`mcgru.simulate.linear`, `.bouc_wen`, `.column`) on the paper's
+validation/test structures; a simulator module that is missing is reported "unavailable".
 """
 
 from __future__ import annotations
@@ -36,12 +36,12 @@ SDOF_MASS_RANGE = (80.0, 300.0)
 """kg, paper Table 2 (validation/test structures of cases 1-2)."""
 SDOF_STIFFNESS_RANGE = (20e3, 100e3)
 """N/m, paper Table 2."""
-COLUMN_HEIGHT_RANGE = (1.0, 2.1)
-"""m, paper Table 10 (test columns)."""
-COLUMN_AXIAL_RATIO_RANGE = (0.1, 0.65)
-"""paper Table 10."""
-PGA_G = 0.5
-"""PGA of the benchmark's ground motions, g."""
+SDOF_PGA_G = 0.5
+"""PGA of the SDOF benchmark's ground motions, g (middle of cases 1-2's 0.2-1.0 g)."""
+TEST_COLUMNS = ((1.6, 0.38), (2.1, 0.15))
+"""(height m, axial ratio) of paper Table 10's test columns No. 1 and 3, cycled."""
+COLUMN_PGA_G = 0.3
+"""PGA of the column benchmark's ground motions, g (middle of case 3's 0.1-0.5 g)."""
 
 FULL = dict(batch=64, steps=1500, hidden=64, layers=2, repeats=5, warmup=1,
             sdof_responses=1000, column_analyses=2, surrogate_batch=64)
@@ -148,8 +148,9 @@ def surrogate_seconds_per_response(sizes: dict, device: torch.device) -> float:
     return _median_seconds({"mcgru": infer}, sizes["repeats"], sizes["warmup"], device)["mcgru"] / batch
 
 
-def ground_motions(n: int, steps: int, rng: np.random.Generator) -> tuple[np.ndarray, str]:
-    """[n, steps] accelerations (m/s²) at PGA_G: far-field records if available, else noise."""
+def ground_motions(n: int, steps: int, pga_g: float,
+                   rng: np.random.Generator) -> tuple[np.ndarray, str]:
+    """[n, steps] accelerations (m/s²) at `pga_g`: far-field records if available, else noise."""
     try:
         from mcgru.groundmotions import load_set
 
@@ -157,14 +158,14 @@ def ground_motions(n: int, steps: int, rng: np.random.Generator) -> tuple[np.nda
         source = "FEMA P695 far-field records"
         if records.shape[1] < steps:
             raise ValueError("records shorter than the benchmark's sequences")
-        rows = records[np.arange(n) % records.shape[0], :steps] * PGA_G
+        rows = records[np.arange(n) % records.shape[0], :steps] * pga_g
         return rows, source
     except (ImportError, OSError, ValueError) as err:
         from scipy.signal import butter, sosfiltfilt
 
         sos = butter(4, (0.1, 10.0), btype="bandpass", fs=1 / DT, output="sos")
         noise = sosfiltfilt(sos, rng.standard_normal((n, steps)), axis=1)
-        noise *= PGA_G * G / np.abs(noise).max(axis=1, keepdims=True)
+        noise *= pga_g * G / np.abs(noise).max(axis=1, keepdims=True)
         return noise, f"band-limited noise 0.1-10 Hz ({type(err).__name__}: {err})"
 
 
@@ -177,11 +178,16 @@ def _simulator(module: str):
 
 
 def simulator_seconds_per_response(sizes: dict, seed: int = 0) -> dict[str, dict]:
-    """Per case: seconds per response of its simulator (or status "unavailable")."""
+    """Per case: seconds per response of its simulator (or status "unavailable").
+
+    SDOF cases: random structures of Table 2's ranges at SDOF_PGA_G, one batched call. Column:
+    TEST_COLUMNS at COLUMN_PGA_G, one worker process (its start is part of the time); an
+    analysis that stops early (collapse) shows in ``analysis_status``.
+    """
     rng = np.random.default_rng(seed)
     results = {}
     n = sizes["sdof_responses"]
-    ag, source = ground_motions(n, sizes["steps"], rng)
+    ag, source = ground_motions(n, sizes["steps"], SDOF_PGA_G, rng)
     mass = rng.uniform(*SDOF_MASS_RANGE, n)
     stiffness = rng.uniform(*SDOF_STIFFNESS_RANGE, n)
     for case in ("linear", "bouc_wen"):
@@ -199,9 +205,8 @@ def simulator_seconds_per_response(sizes: dict, seed: int = 0) -> dict[str, dict
         results["column"] = {"status": "unavailable", "reason": reason}
         return results
     n = sizes["column_analyses"]
-    ag, source = ground_motions(n, sizes["steps"], rng)
-    height = rng.uniform(*COLUMN_HEIGHT_RANGE, n)
-    axial_ratio = rng.uniform(*COLUMN_AXIAL_RATIO_RANGE, n)
+    ag, source = ground_motions(n, sizes["steps"], COLUMN_PGA_G, rng)
+    height, axial_ratio = np.array([TEST_COLUMNS[i % len(TEST_COLUMNS)] for i in range(n)]).T
     start = time.perf_counter()
     result = module.simulate(ag, DT, height, axial_ratio, workers=1)
     elapsed = time.perf_counter() - start

@@ -133,9 +133,9 @@ class MCGRULayer(nn.Module):
         """x [T, B, I] (time-major), structure [B, structure_size] -> hidden states [T, B, H]."""
         hidden = self.hidden_size
         s = nn.functional.linear(structure, self.weight_s, self.bias_s)  # eq. 4, [B, H]
-        gates_x = nn.functional.linear(x, self.weight_x, self.bias_x)  # all steps, [T, B, 3H]
         zeros = s.new_zeros(s.shape[0], 2 * hidden)
-        gates_x = gates_x + torch.cat((zeros, s), dim=1)  # S enters the candidate only
+        bias = self.bias_x + torch.cat((zeros, s), dim=1)  # [B, 3H]: S enters the candidate only
+        gates_x = nn.functional.linear(x, self.weight_x).add_(bias)  # all steps, [T, B, 3H]
         keep_for_backward = torch.is_grad_enabled() and any(
             t.requires_grad for t in (gates_x, self.weight_hrz, self.weight_hh))
         return _MCGRUScan.apply(gates_x, self.weight_hrz, self.weight_hh, keep_for_backward)
