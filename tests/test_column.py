@@ -192,3 +192,20 @@ def test_worker_killed_mid_run_is_reported_and_pool_recreated():
         results[index] = (status, reason)
     assert sorted(results) == list(range(6))
     assert all(status == "ok" for status, _ in results.values())
+
+
+def test_unguarded_script_gets_a_clear_error_not_a_hang(tmp_path):
+    """Spawned workers re-import the caller's script; without a __main__ guard they die at
+    start. simulate must say so instead of recreating the pool forever."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "import numpy as np\n"
+        "from mcgru.simulate import column\n"
+        "column.simulate(np.zeros((1, 3)), 0.02, 1.6, 0.38, workers=1)\n"
+    )
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert run.returncode != 0
+    assert "__main__" in run.stderr and "guard" in run.stderr

@@ -182,6 +182,7 @@ def _iterate(ag, dt, heights, ratios, n_workers, options):
     pending = set(range(ag.shape[0]))
     in_flight_at_break: dict[int, int] = {}  # index -> pool breaks it was running during
     while pending:
+        n_pending_at_start = len(pending)
         started = context.SimpleQueue()
         pool = cf.ProcessPoolExecutor(n_workers, mp_context=context, initializer=_init_worker,
                                       initargs=(started,))
@@ -219,6 +220,12 @@ def _iterate(ag, dt, heights, ratios, n_workers, options):
         started.close()
         if not broken:
             continue
+        if not running and len(pending) == n_pending_at_start:
+            raise RuntimeError(
+                "the column worker processes died before starting any analysis; a script that "
+                "calls mcgru.simulate.column.simulate needs an `if __name__ == \"__main__\":` guard "
+                "(spawn start method) and cannot be fed through stdin"
+            )
         # A dead worker takes the whole pool down: analyses the watchdog killed are "timeout";
         # others that were running are retried once (the dead worker may have been a neighbour's),
         # and "failed" if a pool dies while they run a second time; queued ones simply rerun.
