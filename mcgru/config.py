@@ -11,6 +11,7 @@ out-of-range values raise `ValueError` naming the key and the valid choices.
 from __future__ import annotations
 
 import copy
+import re
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
@@ -133,12 +134,16 @@ def _merge(base: dict, layer: dict, where: str = "") -> dict:
     return merged
 
 
+_EXPONENT_FLOAT = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")
+
+
 def parse_override(text: str) -> dict:
-    """`"optim.lr=3e-4"` -> `{"optim": {"lr": 0.0003}}` (the value is parsed as YAML)."""
+    """`"optim.lr=3e-4"` -> `{"optim": {"lr": 0.0003}}` (the value is parsed as YAML; `3e-4`,
+    which YAML 1.1 reads as a string, is a float)."""
     key, sep, value = text.partition("=")
     if not sep or not key.strip():
         raise ValueError(f"override {text!r} must look like key=value, e.g. optim.lr=3e-4")
-    nested: Any = yaml.safe_load(value)
+    nested: Any = float(value) if _EXPONENT_FLOAT.match(value.strip()) else yaml.safe_load(value)
     for part in reversed(key.strip().split(".")):
         nested = {part: nested}
     return nested

@@ -123,8 +123,7 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
             isinstance(err, Exception) and STOP_REASON_TAG in client.get_run(run_id).data.tags)
         if not stopped:  # a non-finite loss goes on to test the best checkpoint so far
             if not relaunched:
-                client.set_terminated(
-                    run_id, "KILLED" if isinstance(err, KeyboardInterrupt) else "FAILED")
+                client.set_terminated(run_id, "FAILED" if isinstance(err, Exception) else "KILLED")
             raise
     if relaunched or trainer.global_rank != 0:
         return {}

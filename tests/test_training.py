@@ -134,6 +134,18 @@ def test_bad_configs_are_refused_before_any_work(override, message, tmp_path, ca
     assert not data.exists() and not (root / "mlflow.db").exists()  # no data, no run
 
 
+def test_overrides_merge_over_the_preset_with_yaml_values(tmp_path):
+    config = load_config("bouc_wen", "lstm", "smoke", [
+        "optim.lr=3e-4", "trainer.devices=[0, 1]", "data.fixed_structure=baseline",
+        "optim.gradient_clip_val=null"])
+    assert config["optim"]["lr"] == 3e-4  # YAML 1.1 alone would read "3e-4" as a string
+    assert config["trainer"]["devices"] == [0, 1]
+    assert config["data"]["fixed_structure"] == "baseline"
+    assert config["optim"]["gradient_clip_val"] is None  # configs/train/bouc_wen.yaml sets 1.0
+    assert config["optim"]["scheduler"] == "plateau"  # the case layer
+    assert config["model"]["hidden_size"] == 8 and config["trainer"]["max_epochs"] == 2  # smoke
+
+
 def test_unknown_case_and_model_list_the_valid_choices():
     with pytest.raises(ValueError, match="valid: linear, bouc_wen, column"):
         load_config("frame", "mcgru")

@@ -3,7 +3,6 @@ user's own record, and the paper's GRU/LSTM vs MC-GRU comparison."""
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -11,6 +10,9 @@ import yaml
 
 from mcgru.data.cases import CASES, GROUND_MOTION_SETS, PRESETS
 from mcgru.models import MODELS
+
+TRAINER_FLAGS = ("devices", "strategy", "accelerator", "precision", "max_epochs")
+"""Lightning Trainer flags passed through as `trainer.<flag>` overrides."""
 
 
 def register(subparsers) -> None:
@@ -23,11 +25,6 @@ def register(subparsers) -> None:
                        help="apply configs/tuned/<case>-<model>.yaml (from `mcgru tune`)")
     train.add_argument("--resume", metavar="RUN_ID",
                        help="continue an interrupted run from its last checkpoint, same run")
-    for flag, key, kind in (("--devices", "devices", "yaml"), ("--strategy", "strategy", str),
-                            ("--accelerator", "accelerator", str), ("--precision", "precision", "yaml"),
-                            ("--max-epochs", "max_epochs", int)):
-        train.add_argument(flag, dest=key, type=None if kind == "yaml" else kind,
-                           help=f"Lightning Trainer's {key} (trainer.{key})")
     train.set_defaults(handler=_train)
 
     compare = subparsers.add_parser(
@@ -72,12 +69,14 @@ def _config_arguments(parser) -> None:
     parser.add_argument("--preset", default="paper", choices=PRESETS)
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="KEY=VALUE", help="config override, e.g. optim.lr=3e-4 (repeatable)")
+    for key in TRAINER_FLAGS:
+        parser.add_argument(f"--{key.replace('_', '-')}", dest=key,
+                            help=f"Lightning Trainer's {key} (= --set trainer.{key}=...)")
 
 
 def _overrides(args) -> list[str]:
-    flags = [f"trainer.{key}={value}" for key in ("devices", "strategy", "accelerator",
-                                                  "precision", "max_epochs")
-             if (value := getattr(args, key, None)) is not None]
+    flags = [f"trainer.{key}={value}" for key in TRAINER_FLAGS
+             if (value := getattr(args, key)) is not None]
     return [*args.overrides, *flags]
 
 
@@ -107,7 +106,7 @@ def _train(args) -> int:
 def _compare(args) -> int:
     from mcgru.comparison import FIXED_STRUCTURE_MODELS, GENERALISING_MODELS, compare
 
-    table = compare(args.case, args.preset, overrides=args.overrides,
+    table = compare(args.case, args.preset, overrides=_overrides(args),
                     models=tuple(args.models or FIXED_STRUCTURE_MODELS + GENERALISING_MODELS),
                     fixed_structure=args.fixed_structure)
     print(table.drop(columns="run_id").to_string(index=False, float_format="%.4g"))
