@@ -222,9 +222,10 @@ def _iterate(ag, dt, heights, ratios, n_workers, options):
             continue
         if not running and len(pending) == n_pending_at_start:
             raise RuntimeError(
-                "the column worker processes died before starting any analysis; a script that "
-                "calls mcgru.simulate.column.simulate needs an `if __name__ == \"__main__\":` guard "
-                "(spawn start method) and cannot be fed through stdin"
+                "the column worker processes died before starting any analysis: either OpenSees "
+                "cannot be imported (try `python -c 'from mcgru.simulate._column_model import "
+                "import_opensees; import_opensees()'`), or the calling script lacks an "
+                "`if __name__ == \"__main__\":` guard (spawn start method) or comes through stdin"
             )
         # A dead worker takes the whole pool down: analyses the watchdog killed are "timeout";
         # others that were running are retried once (the dead worker may have been a neighbour's),
