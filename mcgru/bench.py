@@ -45,7 +45,7 @@ COLUMN_PGA_G = 0.3
 
 FULL = dict(batch=64, steps=1500, hidden=64, layers=2, repeats=5, warmup=1,
             sdof_responses=1000, column_analyses=2, surrogate_batch=64)
-QUICK = dict(batch=8, steps=100, hidden=16, layers=2, repeats=3, warmup=1,
+QUICK = dict(batch=4, steps=50, hidden=8, layers=2, repeats=2, warmup=1,
              sdof_responses=20, column_analyses=1, surrogate_batch=20)
 """Sizes of a full (paper-sized) and a quick (seconds-long) run."""
 
