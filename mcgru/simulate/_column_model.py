@@ -53,8 +53,10 @@ def import_opensees():
 class ColumnSection:
     """Ang et al. (1981) No. 3 (paper Section 3.3); lengths m, stresses Pa.
 
-    ``cover`` (clear cover to the hoop) and ``hoop_yield`` are not given in the paper: 20 mm and
-    the longitudinal-bar yield stress are assumed.
+    Not given in the paper, assumed: ``cover`` (clear, to the hoop) 20 mm; ``hoop_yield`` = the
+    bars' fy; confinement by the perimeter hoop's 2 legs each way, with every bar taken as
+    laterally restrained (the arching clear spacings w' run between adjacent bars, as with
+    cross-ties whose own steel is neglected).
     """
 
     width: float = 0.400
@@ -63,7 +65,7 @@ class ColumnSection:
     bar_diameter: float = 0.016
     hoop_diameter: float = 0.012
     hoop_spacing: float = 0.100
-    hoop_legs: int = 2  # perimeter hoop only, in each direction
+    hoop_legs: int = 2  # legs counted in the confining steel ratio, per direction
     cover: float = 0.020
     fy: float = 427e6
     fu: float = 670e6
