@@ -153,10 +153,8 @@ def test_simulate_iter_yields_each_row_once_with_index():
 ])
 def test_bad_input_raises_before_any_analysis(kwargs, match):
     args = dict(ground_acceleration=np.zeros((1, 10)), dt=DT, height=1.6, axial_ratio=0.38)
-    options = {k: kwargs.pop(k) for k in list(kwargs) if k in ("tolerance", "collapse_drift", "workers")}
-    args.update(kwargs)
     with pytest.raises(ValueError, match=match):
-        column.simulate_iter(**args, **options)
+        column.simulate_iter(**{**args, **kwargs})
 
 
 def test_cli_pushover_plot_shows_hysteresis(tmp_path):
