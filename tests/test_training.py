@@ -27,6 +27,15 @@ ARTIFACTS = {"config.yaml", "checkpoint/best.pt", "test/subsets.csv", "test/subs
              "test/mae_ranking.png", "test/time_histories.png", "test/ci_histogram.png"}
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny smoke networks run fastest on one thread (and do not oversubscribe shared CPUs)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("data")
