@@ -164,3 +164,27 @@ def test_mcgru_without_gradients_gives_the_same_outputs():
     gates_x, w_hrz, w_hh = torch.randn(7, 2, 12), torch.randn(8, 4), torch.randn(4, 4)
     torch.testing.assert_close(_MCGRUScan.apply(gates_x, w_hrz, w_hh, False),
                                _MCGRUScan.apply(gates_x, w_hrz, w_hh, True), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+@pytest.mark.parametrize("ground_motion_shape, structure_shape, wrong", [
+    ((2, 10), (2, 2), "ground_motion"),  # no feature axis
+    ((2, 10, 3), (2, 2), "ground_motion"),  # wrong input size
+    ((2, 0, 1), (2, 2), "ground_motion"),  # no time step
+    ((2, 10, 1), (3, 2), "structure"),  # batch mismatch
+    ((2, 10, 1), (2,), "structure"),
+])
+def test_wrong_input_shapes_raise_naming_the_tensor(name, ground_motion_shape, structure_shape, wrong):
+    net = build_model(name, hidden_size=4, num_layers=1)
+    with pytest.raises(ValueError, match=wrong):
+        net(torch.zeros(ground_motion_shape), torch.zeros(structure_shape))
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_every_model_trains_under_bf16_autocast(name):
+    """`trainer.precision: bf16-mixed` runs the network under autocast."""
+    net = build_model(name, hidden_size=8, num_layers=2)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net(torch.randn(2, 6, 1), torch.randn(2, 2))
+    out.float().square().mean().backward()
+    assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in net.parameters())

@@ -34,6 +34,17 @@ def check_sizes(**sizes: int) -> None:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
 
+def check_inputs(ground_motion: torch.Tensor, structure: torch.Tensor, input_size: int,
+                 structure_size: int) -> None:
+    """Raise ValueError unless ground_motion is [B, T >= 1, input_size], structure [B, structure_size]."""
+    if ground_motion.dim() != 3 or ground_motion.shape[1] < 1 or ground_motion.shape[2] != input_size:
+        raise ValueError(f"ground_motion must be [batch, time >= 1, {input_size}] (batch first), "
+                         f"got {list(ground_motion.shape)}")
+    if structure.shape != (ground_motion.shape[0], structure_size):
+        raise ValueError(f"structure must be [batch = {ground_motion.shape[0]}, {structure_size}] "
+                         f"(mass, stiffness), got {list(structure.shape)}")
+
+
 def check_dropout(dropout: float) -> None:
     """Raise ValueError unless 0 <= dropout < 1."""
     if isinstance(dropout, bool) or not isinstance(dropout, (int, float)) or not 0 <= dropout < 1:
@@ -136,9 +147,11 @@ class MCGRULayer(nn.Module):
         zeros = s.new_zeros(s.shape[0], 2 * hidden)
         bias = self.bias_x + torch.cat((zeros, s), dim=1)  # [B, 3H]: S enters the candidate only
         gates_x = nn.functional.linear(x, self.weight_x).add_(bias)  # all steps, [T, B, 3H]
+        # under autocast gates_x comes in half precision: the recurrence runs in that dtype
+        w_hrz, w_hh = self.weight_hrz.to(gates_x.dtype), self.weight_hh.to(gates_x.dtype)
         keep_for_backward = torch.is_grad_enabled() and any(
-            t.requires_grad for t in (gates_x, self.weight_hrz, self.weight_hh))
-        return _MCGRUScan.apply(gates_x, self.weight_hrz, self.weight_hh, keep_for_backward)
+            t.requires_grad for t in (gates_x, w_hrz, w_hh))
+        return _MCGRUScan.apply(gates_x, w_hrz, w_hh, keep_for_backward)
 
 
 class MCGRU(nn.Module):
@@ -166,6 +179,7 @@ class MCGRU(nn.Module):
             output_size=output_size,
         )
         check_dropout(dropout)
+        self.input_size, self.structure_size = input_size, structure_size
         self.layers = nn.ModuleList(
             MCGRULayer(input_size if i == 0 else hidden_size, hidden_size, structure_size)
             for i in range(num_layers)
@@ -174,6 +188,7 @@ class MCGRU(nn.Module):
         self.head = nn.Linear(hidden_size, output_size)
 
     def forward(self, ground_motion: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
+        check_inputs(ground_motion, structure, self.input_size, self.structure_size)
         h = ground_motion.transpose(0, 1)  # [T, B, I]
         for i, layer in enumerate(self.layers):
             if i > 0:

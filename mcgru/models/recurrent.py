@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mcgru.models.mcgru import check_dropout, check_sizes
+from mcgru.models.mcgru import check_dropout, check_inputs, check_sizes
 
 
 class RecurrentNet(nn.Module):
@@ -50,8 +50,10 @@ class RecurrentNet(nn.Module):
             dropout=dropout if num_layers > 1 else 0.0,  # torch warns on dropout with one layer
         )
         self.head = nn.Linear(hidden_size, output_size)
+        self.input_size, self.structure_size = input_size, structure_size
 
     def forward(self, ground_motion: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
+        check_inputs(ground_motion, structure, self.input_size, self.structure_size)
         x = ground_motion  # [B, T, input_size]
         if self.static:
             steps = ground_motion.shape[1]
