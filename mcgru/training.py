@@ -10,6 +10,7 @@ find the run id in `MCGRU_RUN_ID` (so there is exactly one run) and return `{}` 
 from __future__ import annotations
 
 import copy
+import math
 import os
 import sys
 import warnings
@@ -166,14 +167,13 @@ def _finish(config, store, run_id, checkpoint: ModelCheckpoint, log_checkpoint: 
                           device=pick_device(config["trainer"]["accelerator"]))
     tracking.log_evaluation(client, run_id, evaluation, test_dm.structure_table("test"))
     history = client.get_metric_history(run_id, VAL_LOSS)
-    metrics = {VAL_LOSS: min(m.value for m in history), **evaluation.metrics,
+    metrics = {VAL_LOSS: min((m.value for m in history if math.isfinite(m.value)), default=math.nan),
+               **evaluation.metrics,
                "best_epoch": float(state["epoch"])}
     if log_checkpoint:
-        train_dm = datamodule(config, scalers=scalers)
-        train_dm.setup("fit")
         path = save_checkpoint(
             Path(checkpoint.dirpath) / "best.pt", network, config=config, scalers=scalers,
-            train_ranges=train_ranges(train_dm), metrics=metrics,
+            train_ranges=train_ranges(test_dm), metrics=metrics,
             model_name=config["model"]["name"], model_kwargs=network_kwargs(config))
         client.log_artifact(run_id, str(path), Path(tracking.CHECKPOINT_ARTIFACT).parent.as_posix())
     client.set_terminated(run_id, "FINISHED")
