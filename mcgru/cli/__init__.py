@@ -1,6 +1,8 @@
 """`mcgru` command line: one sub-command module per concern, each exposing `register(subparsers)`.
 
 A sub-command's handler receives the parsed `argparse.Namespace` and returns an exit code.
+Only the module of the command being run is imported, so `mcgru data` on a cached dataset does
+not pay for importing torch or Lightning.
 """
 
 from __future__ import annotations
@@ -9,26 +11,34 @@ import argparse
 import importlib
 import sys
 
-# module name under mcgru.cli -> registers one or more sub-commands
-COMMAND_MODULES = ("records", "data", "column", "train", "tune", "bench")
+# sub-command -> module under mcgru.cli that registers it
+COMMANDS = {
+    "records": "records",
+    "data": "data",
+    "simulate": "data",
+    "column": "column",
+    "train": "train",
+    "evaluate": "train",
+    "predict": "train",
+    "compare": "train",
+    "tune": "tune",
+    "bench": "bench",
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser with every sub-command, or only the one module that registers `command`."""
     parser = argparse.ArgumentParser(prog="mcgru", description=__doc__.splitlines()[0])
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(f"mcgru.cli.{name}")
-        except ModuleNotFoundError as err:  # a concern not built yet
-            if err.name != f"mcgru.cli.{name}":
-                raise
-            continue
-        module.register(subparsers)
+    modules = [COMMANDS[command]] if command in COMMANDS else dict.fromkeys(COMMANDS.values())
+    for name in modules:
+        importlib.import_module(f"mcgru.cli.{name}").register(subparsers)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(argv[0] if argv else None).parse_args(argv)
     try:
         return int(args.handler(args) or 0)
     except (ValueError, KeyError, FileNotFoundError) as err:
