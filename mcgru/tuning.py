@@ -62,7 +62,7 @@ DEFAULT_STORAGE = "sqlite:///mlruns/optuna.db"
 PRUNERS = ("median", "hyperband", "none")
 DIRECTIONS = ("minimize", "maximize")
 PARAMETER_TYPES = ("int", "float", "categorical")
-PARENT_RUN_ATTR = "mlflow_parent_run_id"
+PARENT_RUNS_ATTR = "mlflow_parent_runs"
 
 _log = logging.getLogger(__name__)
 
@@ -350,22 +350,24 @@ def _tag_child_run(
 
 
 def _parent_run(study: optuna.Study, config: dict[str, Any], tags: dict[str, str]) -> str:
-    """The study's MLflow parent run: the one recorded on the study, else a new one."""
+    """The study's MLflow parent run in this config's tracking store: the one recorded on the
+    study (user attribute `PARENT_RUNS_ATTR`: tracking URI -> run id), else a new one."""
     store = tracking.Store.from_config(config)
     client = store.client()
-    run_id = study.user_attrs.get(PARENT_RUN_ATTR)
+    parents = dict(study.user_attrs.get(PARENT_RUNS_ATTR, {}))
+    run_id = parents.get(store.tracking_uri)
     if run_id is not None:
         try:
             if client.get_run(run_id).info.lifecycle_stage == "active":
                 client.update_run(run_id, status="RUNNING")
                 return run_id
-        except MlflowException as err:  # e.g. a study moved to another tracking store
+        except MlflowException as err:  # the store was replaced: start a new parent
             _log.warning("parent run %s not found (%s): starting a new one", run_id, err)
     run_id = client.create_run(
         store.experiment_id(config["tracking"]["experiment"]),
         run_name=f"study-{study.study_name}", tags=tags,
     ).info.run_id
-    study.set_user_attr(PARENT_RUN_ATTR, run_id)
+    study.set_user_attr(PARENT_RUNS_ATTR, {**parents, store.tracking_uri: run_id})
     return run_id
 
 
@@ -431,6 +433,16 @@ def _study_tags(study: optuna.Study, storage: str) -> dict[str, str]:
 
 
 # --------------------------------------------------------------------------- workers, study
+
+
+def worker_seeds(seed: int, n_existing: int, workers: int) -> list[int]:
+    """TPE seeds of one call's workers: reproducible from the search space's `seed` and the
+    number of trials already in the study, distinct per worker and per call (so a resumed
+    study does not replay the random start of the call before)."""
+    return [
+        int(np.random.SeedSequence([seed, n_existing, index]).generate_state(1)[0])
+        for index in range(workers)
+    ]
 
 
 def _take_ticket(tickets) -> bool:
@@ -564,12 +576,7 @@ def tune(
         study_name=study_name, storage=storage, config=config, parent_run_id=parent_run_id,
         threads=max(1, torch.get_num_threads() // workers),
     )
-    # distinct, reproducible seeds: per worker and per call (a resumed study does not replay)
-    n_before = len(study.trials)
-    seeds = [
-        int(np.random.SeedSequence([space.seed, n_before, index]).generate_state(1)[0])
-        for index in range(workers)
-    ]
+    seeds = worker_seeds(space.seed, len(study.trials), workers)
     context = multiprocessing.get_context("spawn")
     tickets = context.Value("i", int(n_trials))
     try:

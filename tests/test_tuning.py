@@ -49,7 +49,7 @@ def smoke_study(tmp_path_factory):
     first_rc = main([*command, "--trials", "4"])
     first = optuna.load_study(study_name="smoke", storage=storage)
     first_trials = first.get_trials()
-    first_parent = first.user_attrs[tuning.PARENT_RUN_ATTR]
+    first_parent = first.user_attrs[tuning.PARENT_RUNS_ATTR][tracking_uri]
     first_tuned = (tmp / "tuned" / "linear-mcgru.yaml").read_text()
     second_rc = main([*command, "--trials", "2"])
     return {
@@ -80,10 +80,12 @@ def test_same_command_again_adds_trials_to_the_same_study(smoke_study):
     assert smoke_study["rc"][1] == 0
     study = smoke_study["study"]
     assert sorted(t.number for t in study.trials) == [0, 1, 2, 3, 4, 5]
-    assert study.user_attrs[tuning.PARENT_RUN_ATTR] == smoke_study["first_parent"]
-    # the second call's seeds differ from the first call's, so it does not replay its trials
-    first_params = [t.params for t in smoke_study["first_trials"][1:]]
-    assert any(t.params not in first_params for t in study.trials[4:])
+    assert study.user_attrs[tuning.PARENT_RUNS_ATTR] == {
+        smoke_study["tracking_uri"]: smoke_study["first_parent"]
+    }
+    # the first call's trials are kept as they were, not started over
+    kept = [(t.number, t.state, t.params, t.value) for t in study.trials[:4]]
+    assert kept == [(t.number, t.state, t.params, t.value) for t in smoke_study["first_trials"]]
 
 
 def test_mlflow_parent_has_one_child_per_trial_with_its_state(smoke_study):
@@ -151,6 +153,12 @@ def test_default_search_space_covers_every_model():
         hidden, layers = space.parameters["model.hidden_size"], space.parameters["model.num_layers"]
         assert (hidden.low, hidden.high, layers.low, layers.high) == (16, 256, 1, 4)
         assert space.metric == "val/loss" and space.direction == "minimize"
+
+
+def test_worker_seeds_are_reproducible_and_distinct_per_worker_and_call():
+    first, resumed = tuning.worker_seeds(42, 0, 3), tuning.worker_seeds(42, 4, 3)
+    assert first == tuning.worker_seeds(42, 0, 3)
+    assert len(set(first) | set(resumed)) == 6
 
 
 def test_bad_input_is_refused_before_any_work(tmp_path):
