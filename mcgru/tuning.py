@@ -550,6 +550,8 @@ def tune(
     if missing:
         raise ValueError(f"search space parameter(s) {missing} are not training-config keys")
     study_name = study_name or default_study_name(case, model, preset)
+    if not study_name or set(study_name) & set("'\"\\"):
+        raise ValueError(f"study name {study_name!r} must be non-empty, without quotes or '\\'")
     study = optuna.create_study(
         study_name=study_name, storage=open_storage(storage), direction=space.direction,
         load_if_exists=True,

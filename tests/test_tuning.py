@@ -50,12 +50,18 @@ def smoke_study(tmp_path_factory):
     first = optuna.load_study(study_name="smoke", storage=storage)
     first_trials = first.get_trials()
     first_parent = first.user_attrs[tuning.PARENT_RUNS_ATTR][tracking_uri]
-    first_tuned = (tmp / "tuned" / "linear-mcgru.yaml").read_text()
+    first_children = {
+        run.data.tags["optuna.trial"]: run.data.tags["optuna.state"]
+        for run in MlflowClient(tracking_uri).search_runs(
+            [MlflowClient(tracking_uri).get_run(first_parent).info.experiment_id],
+            filter_string=f"tags.mlflow.parentRunId = '{first_parent}'",
+        )
+    }
     second_rc = main([*command, "--trials", "2"])
     return {
         "tmp": tmp, "storage": storage, "command": command, "tracking_uri": tracking_uri,
         "overrides": overrides,        "rc": (first_rc, second_rc), "first_trials": first_trials, "first_parent": first_parent,
-        "first_tuned": first_tuned, "study": optuna.load_study(study_name="smoke", storage=storage),
+        "first_children": first_children, "study": optuna.load_study(study_name="smoke", storage=storage),
     }
 
 
@@ -64,6 +70,7 @@ def test_first_call_runs_exactly_four_trials_and_records_the_failure(smoke_study
     trials = smoke_study["first_trials"]
     assert sorted(t.number for t in trials) == [0, 1, 2, 3]
     states = [t.state for t in trials]
+    assert smoke_study["first_children"] == {str(t.number): t.state.name for t in trials}
     assert TrialState.COMPLETE in states
     assert TrialState.RUNNING not in states and TrialState.WAITING not in states
     failed = trials[0]
@@ -176,6 +183,9 @@ def test_bad_input_is_refused_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="one device"):
         tuning.tune("linear", "mcgru", n_trials=1, preset="smoke", storage=storage,
                     overrides=["trainer.devices=2"])
+    with pytest.raises(ValueError, match="without quotes"):
+        tuning.tune("linear", "mcgru", n_trials=1, preset="smoke", storage=storage,
+                    study_name="it's")
     with pytest.raises(ValueError, match="n_trials"):
         tuning.tune("linear", "mcgru", n_trials=0, storage=storage)
     with pytest.raises(ValueError, match="no study 'nope'"):
