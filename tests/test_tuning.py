@@ -60,8 +60,9 @@ def smoke_study(tmp_path_factory):
     second_rc = main([*command, "--trials", "2"])
     return {
         "tmp": tmp, "storage": storage, "command": command, "tracking_uri": tracking_uri,
-        "overrides": overrides,        "rc": (first_rc, second_rc), "first_trials": first_trials, "first_parent": first_parent,
-        "first_children": first_children, "study": optuna.load_study(study_name="smoke", storage=storage),
+        "overrides": overrides, "rc": (first_rc, second_rc), "first_trials": first_trials,
+        "first_parent": first_parent, "first_children": first_children,
+        "study": optuna.load_study(study_name="smoke", storage=storage),
     }
 
 
