@@ -16,6 +16,7 @@ from pathlib import Path
 
 import mlflow
 import yaml
+from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_GIT_COMMIT
 
@@ -131,10 +132,18 @@ def log_evaluation(client: MlflowClient, run_id: str, evaluation: Evaluation,
 
 
 def download(store: Store, run_id: str, artifact_path: str) -> Path:
-    """Local path of a run's artifact (downloaded to a temporary folder when remote)."""
-    return Path(mlflow.artifacts.download_artifacts(
-        run_id=run_id, artifact_path=artifact_path, tracking_uri=store.tracking_uri,
-        dst_path=tempfile.mkdtemp(prefix="mcgru-")))
+    """Local path of a run's artifact (downloaded to a temporary folder when remote).
+
+    Raises:
+        ValueError: no such run in the store, or the run has no such artifact.
+    """
+    try:
+        return Path(mlflow.artifacts.download_artifacts(
+            run_id=run_id, artifact_path=artifact_path, tracking_uri=store.tracking_uri,
+            dst_path=tempfile.mkdtemp(prefix="mcgru-")))
+    except (MlflowException, OSError) as err:
+        raise ValueError(f"cannot read {artifact_path!r} of run {run_id!r} in "
+                         f"{store.tracking_uri}: {err}") from None
 
 
 def run_config(store: Store, run_id: str) -> dict:

@@ -97,7 +97,11 @@ def _train(args) -> int:
             raise ValueError(f"run {args.resume} trained {stored['model']['name']} on "
                              f"{stored['case']}, not {args.model} on {args.case}")
         config = validate(apply_overrides(stored, _overrides(args)))
-    metrics = train(config, resume_run_id=args.resume)
+    try:
+        metrics = train(config, resume_run_id=args.resume)
+    except FloatingPointError as err:  # non-finite loss before any checkpoint
+        print(f"mcgru train: error: {err}", file=sys.stderr)
+        return 1
     if metrics:  # {} on DDP ranks > 0
         _print_metrics(metrics)
     return 0
