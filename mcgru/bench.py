@@ -43,7 +43,7 @@ TEST_COLUMNS = ((1.6, 0.38), (2.1, 0.15))
 COLUMN_PGA_G = 0.3
 """PGA of the column benchmark's ground motions, g (middle of case 3's 0.1-0.5 g)."""
 
-FULL = dict(batch=64, steps=1500, hidden=64, layers=2, repeats=5, warmup=1,
+FULL = dict(batch=64, steps=1500, hidden=64, layers=2, repeats=3, warmup=1,
             sdof_responses=1000, column_analyses=2, surrogate_batch=64)
 QUICK = dict(batch=4, steps=50, hidden=8, layers=2, repeats=2, warmup=1,
              sdof_responses=20, column_analyses=1, surrogate_batch=20)
@@ -245,10 +245,9 @@ def run(out: str | Path = "bench.json", *, quick: bool = False, device: str | No
             training.append({"threads": threads, **{f"{k}_s": v for k, v in seconds.items()},
                              "mcgru_over_gru": seconds["mcgru"] / seconds["gru"],
                              "naive_mcgru_over_gru": seconds["naive_mcgru"] / seconds["gru"]})
-        torch.set_num_threads(default_threads)
-        surrogate = surrogate_seconds_per_response(sizes, torch_device)
     finally:
         torch.set_num_threads(default_threads)
+    surrogate = surrogate_seconds_per_response(sizes, torch_device)
     cases = simulator_seconds_per_response(sizes)
     for entry in cases.values():
         entry["surrogate_s_per_response"] = surrogate
@@ -256,10 +255,11 @@ def run(out: str | Path = "bench.json", *, quick: bool = False, device: str | No
             entry["speedup"] = entry["simulator_s_per_response"] / surrogate
     results = {
         "device": device,
-        "device_name": torch.cuda.get_device_name(torch_device) if device == "cuda" else platform.processor() or platform.machine(),
+        "device_name": _device_name(torch_device),
         "torch": torch.__version__,
         "quick": quick,
-        "sizes": {k: sizes[k] for k in ("batch", "steps", "hidden", "layers", "repeats")},
+        "sizes": {k: sizes[k] for k in ("batch", "steps", "hidden", "layers", "repeats",
+                                         "surrogate_batch")},
         "training_step": training,
         "inference": cases,
     }
@@ -267,6 +267,12 @@ def run(out: str | Path = "bench.json", *, quick: bool = False, device: str | No
     Path(out).write_text(json.dumps(results, indent=2) + "\n")
     print(f"\nwritten {out}")
     return results
+
+
+def _device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return platform.processor() or platform.machine()
 
 
 def format_table(results: dict) -> str:
@@ -281,14 +287,17 @@ def format_table(results: dict) -> str:
         lines.append(f"  {row['threads']:>7}  {row['mcgru_s']:>10.4f}  {row['gru_s']:>10.4f}  "
                      f"{row['naive_mcgru_s']:>10.4f}  {row['mcgru_over_gru']:>9.2f}  "
                      f"{row['naive_mcgru_over_gru']:>9.2f}")
-    lines += ["", "inference per response (surrogate = MC-GRU forward on a batch / batch size)",
+    lines += ["", f"inference per response (surrogate: MC-GRU forward on {s['surrogate_batch']} "
+              "responses / their number)",
               f"  {'case':<9}  {'simulator [s]':>13}  {'surrogate [s]':>13}  {'speed-up':>9}  notes"]
     for case, entry in results["inference"].items():
+        surrogate = f"{entry['surrogate_s_per_response']:>13.3e}"
         if entry["status"] != "ok":
-            lines.append(f"  {case:<9}  {'unavailable':>13}  {entry['surrogate_s_per_response']:>13.3e}"
-                         f"  {'-':>9}  {entry['reason']}")
+            lines.append(f"  {case:<9}  {'unavailable':>13}  {surrogate}  {'-':>9}  {entry['reason']}")
             continue
-        lines.append(f"  {case:<9}  {entry['simulator_s_per_response']:>13.3e}  "
-                     f"{entry['surrogate_s_per_response']:>13.3e}  {entry['speedup']:>9.1f}  "
-                     f"{entry['responses']} responses x {entry['steps']} steps, {entry['ground_motions']}")
+        notes = f"{entry['responses']} x {entry['steps']} steps, {entry['ground_motions']}"
+        if "analysis_status" in entry:
+            notes += f", analyses: {', '.join(entry['analysis_status'])}"
+        lines.append(f"  {case:<9}  {entry['simulator_s_per_response']:>13.3e}  {surrogate}  "
+                     f"{entry['speedup']:>9.3g}  {notes}")
     return "\n".join(lines)
