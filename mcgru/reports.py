@@ -84,8 +84,9 @@ def plot_time_histories(evaluation: Evaluation, table: pd.DataFrame, path: str |
             ax = axes[row, col]
             ax.plot(time, evaluation.target[index] * 1e3, "k-", lw=1.0, label="ground truth")
             ax.plot(time, evaluation.prediction[index] * 1e3, "r--", lw=1.0, label="prediction")
-            row = table.set_index("structure_id").loc[structure]
-            ax.set_title(f"{label} subset: m = {row['mass']:g} kg, k = {row['stiffness'] / 1e3:g} "
+            subset = table.set_index("structure_id").loc[structure]
+            ax.set_title(f"{label} subset: m = {subset['mass']:g} kg, "
+                         f"k = {subset['stiffness'] / 1e3:g} "
                          f"kN/m; record {record} at {pga:g} g", fontsize=8)
             ax.set_ylabel("displacement (mm)")
     for ax in axes[-1]:
