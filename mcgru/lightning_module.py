@@ -79,11 +79,8 @@ class SurrogateModule(pl.LightningModule):
         self.network = network
         self.scaler_state = scalers
         self.lr, self.weight_decay = lr, weight_decay
-        self.scheduler, self.max_epochs, self.plateau_patience = (
-            scheduler,
-            max_epochs,
-            plateau_patience,
-        )
+        self.scheduler, self.max_epochs = scheduler, max_epochs
+        self.plateau_patience = plateau_patience
         self.val_metrics = displacement_metrics("val")
 
     def setup(self, stage: str) -> None:
@@ -98,7 +95,8 @@ class SurrogateModule(pl.LightningModule):
 
     def _metres(self, response: torch.Tensor) -> torch.Tensor:
         """Normalised displacement [B, T, 1] -> metres, flattened to [B*T] on this device."""
-        return Scalers.from_state(self.scaler_state).denormalize("response", response.float()).flatten()
+        scalers = Scalers.from_state(self.scaler_state)
+        return scalers.denormalize("response", response.float()).flatten()
 
     def forward(self, ground_motion: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
         """Normalised displacement [B, T, 1] from normalised inputs [B, T, 1] and [B, 2]."""
