@@ -295,3 +295,16 @@ def test_predict_round_trips_an_at2_record_and_refuses_extrapolation(mcgru_run, 
     assert main([*args, *far, "--allow-extrapolation"]) == 0
     assert "warning: extrapolating" in capsys.readouterr().err
     assert (tmp_path / "far.csv").exists()
+
+
+def test_schedulers_are_the_configured_torch_ones():
+    network = torch.nn.Linear(1, 1)
+    cosine = keys.SurrogateModule(network, scheduler="cosine", max_epochs=7).configure_optimizers()
+    assert isinstance(cosine["optimizer"], torch.optim.Adam)
+    assert cosine["lr_scheduler"].T_max == 7
+    plateau = keys.SurrogateModule(network, scheduler="plateau",
+                                   plateau_patience=3).configure_optimizers()
+    assert plateau["lr_scheduler"]["monitor"] == keys.VAL_LOSS
+    assert plateau["lr_scheduler"]["scheduler"].patience == 3
+    with pytest.raises(ValueError, match="valid: none, cosine, plateau"):
+        keys.SurrogateModule(network, scheduler="step")
