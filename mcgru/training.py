@@ -100,7 +100,10 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
 
     trainer_config = config["trainer"]
     checkpoint = ModelCheckpoint(dirpath=checkpoint_dir, filename="best-{epoch}", monitor=VAL_LOSS,
-                                 mode="min", save_top_k=1, save_last=True)
+                                 mode="min", save_top_k=1)
+    # every epoch, for --resume (save_last=True writes only when the best improves, Lightning 2.6)
+    latest = ModelCheckpoint(dirpath=checkpoint_dir, filename=LAST_CHECKPOINT.removesuffix(".ckpt"),
+                             monitor=None, save_top_k=1, enable_version_counter=False)
     module = SurrogateModule(
         build_model(config["model"]["name"], **network_kwargs(config)),
         lr=config["optim"]["lr"], weight_decay=config["optim"]["weight_decay"],
@@ -113,7 +116,7 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
         gradient_clip_val=config["optim"]["gradient_clip_val"],
         logger=MLFlowLogger(experiment_name=config["tracking"]["experiment"],
                             tracking_uri=store.tracking_uri, run_id=run_id),
-        callbacks=[checkpoint, EarlyStopping(VAL_LOSS, patience=trainer_config["patience"]),
+        callbacks=[checkpoint, latest, EarlyStopping(VAL_LOSS, patience=trainer_config["patience"]),
                    StopOnNonFiniteLoss(), *extra_callbacks],
         default_root_dir=checkpoint_dir, enable_model_summary=False,
         enable_progress_bar=sys.stderr.isatty())

@@ -185,7 +185,9 @@ def test_ddp_spawn_on_two_cpu_processes_gives_one_run_testing_every_sample_once(
 
 def test_resume_continues_the_same_run_from_its_last_checkpoint(tmp_path, data_dir):
     overrides = store_overrides(tmp_path, data_dir)
-    first = train(load_config("linear", "gru", "smoke", [*overrides, "trainer.max_epochs=1"]))
+    first = train(load_config("linear", "gru", "smoke", [*overrides, "trainer.max_epochs=2"]))
+    last = tmp_path / "checkpoints" / first["run_id"] / "last.ckpt"
+    assert torch.load(last, weights_only=True)["epoch"] == 1  # the last epoch, best or not
     code = main(["train", "linear", "--model", "gru", "--preset", "smoke", "--resume",
                  first["run_id"], "--max-epochs", "3",
                  *[a for o in overrides for a in ("--set", o)]])
@@ -193,8 +195,9 @@ def test_resume_continues_the_same_run_from_its_last_checkpoint(tmp_path, data_d
     client = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
     assert len(client.search_runs([tracking.Store.from_config(load_config(
         "linear", "gru", "smoke", overrides)).experiment_id("mcgru")])) == 1
-    epochs = [m.step for m in client.get_metric_history(first["run_id"], "epoch")]
-    assert len(set(epochs)) >= 3  # epoch 0 from the first call, epochs 1-2 after resuming
+    epochs = {m.value for m in client.get_metric_history(first["run_id"], "epoch")}
+    assert epochs == {0, 1, 2}  # epochs 0-1 from the first call, 2 after resuming
+    assert len(client.get_metric_history(first["run_id"], keys.VAL_LOSS)) == 3  # none twice
     assert client.get_run(first["run_id"]).info.status == "FINISHED"
 
 
