@@ -69,7 +69,7 @@ class _MCGRUScan(torch.autograd.Function):
         gates_rz = gates_x.new_empty(kept, batch, 2 * hidden)  # σ(·) of eq. 2-3: [r, z]
         reset_state = gates_x.new_empty(kept, batch, hidden)  # r ⊙ h_{t-1}
         candidate = gates_x.new_empty(kept, batch, hidden)  # h̃ of eq. 5
-        w_hrz_t, w_hh_t = w_hrz.t(), w_hh.t()
+        w_hrz_t, w_hh_t = w_hrz.t().contiguous(), w_hh.t().contiguous()  # faster small GEMMs
         for t in range(steps):
             h, i = states[t], t if keep_for_backward else 0
             rz = torch.addmm(gates_x[t, :, : 2 * hidden], h, w_hrz_t, out=gates_rz[i]).sigmoid_()
