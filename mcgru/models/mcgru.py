@@ -36,8 +36,9 @@ def check_sizes(**sizes: int) -> None:
 
 def check_inputs(ground_motion: torch.Tensor, structure: torch.Tensor, input_size: int,
                  structure_size: int) -> None:
-    """Raise ValueError unless ground_motion is [B, T >= 1, input_size], structure [B, structure_size]."""
-    if ground_motion.dim() != 3 or ground_motion.shape[1] < 1 or ground_motion.shape[2] != input_size:
+    """Raise ValueError unless ground_motion is [B, T >= 1, input_size], structure [B, S]."""
+    shape = ground_motion.shape
+    if ground_motion.dim() != 3 or shape[1] < 1 or shape[2] != input_size:
         raise ValueError(f"ground_motion must be [batch, time >= 1, {input_size}] (batch first), "
                          f"got {list(ground_motion.shape)}")
     if structure.shape != (ground_motion.shape[0], structure_size):
