@@ -62,7 +62,7 @@ ui: $(STAMP) ## open the MLflow UI on 127.0.0.1 over ./mlruns
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db \
 		--default-artifact-root ./mlruns/artifacts --host 127.0.0.1 --port 5000
 
-bench: $(STAMP) ## speed benchmarks: training step, surrogate vs simulator, dataset builds -> bench.json
+bench: $(STAMP) ## speed benchmarks: MC-GRU vs GRU training step, surrogate vs simulator per response -> bench.json
 	$(MCGRU) bench --out bench.json
 
 clean: ## remove caches of the tests (keeps data/, mlruns/ and .venv)
