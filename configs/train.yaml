@@ -8,6 +8,7 @@ data:
   data_dir: null               # null: the data package's default (data/)
   ground_motion_set: farfield  # test records: farfield | nearfield | nearfield_pulse | nearfield_no_pulse
   fixed_structure: null        # a case's fixed structure (e.g. baseline) for the GRU/LSTM baselines
+  sign_flip: false             # training augmentation: (-ground motion, -response), exact for systems at rest
 optim:                         # Adam on MSE of the normalised displacement, as in the paper
   lr: 1.0e-3
   weight_decay: 0.0

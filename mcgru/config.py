@@ -63,6 +63,11 @@ def _text(optional=False) -> Check:
     return check
 
 
+def _flag(key, value):
+    if not isinstance(value, bool):
+        raise ValueError(f"{key} must be true or false, got {value!r}")
+
+
 def _devices(key, value):
     if value == "auto" or (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
         return
@@ -82,6 +87,7 @@ SCHEMA: dict[str, Any] = {
         "data_dir": _text(optional=True),
         "ground_motion_set": _choice(GROUND_MOTION_SETS),
         "fixed_structure": _text(optional=True),
+        "sign_flip": _flag,
     },
     "optim": {
         "lr": _number(float, low=0, low_open=True),

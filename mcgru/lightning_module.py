@@ -60,6 +60,10 @@ class SurrogateModule(pl.LightningModule):
             rate when `val/loss` stops improving for `plateau_patience` epochs.
         max_epochs: length of the cosine schedule.
         plateau_patience: epochs without improvement before "plateau" lowers the rate.
+        sign_flip: negate the ground motion and the response of a random half of each training
+            batch. Every simulator here starts at rest with a restoring force odd in the
+            displacement (linear, Bouc-Wen, the symmetric column section), so x(−ẍg) = −x(ẍg)
+            exactly and the flipped pair is a real sample: twice the records for free.
     """
 
     def __init__(
@@ -72,6 +76,7 @@ class SurrogateModule(pl.LightningModule):
         scheduler: str = "none",
         max_epochs: int = 1,
         plateau_patience: int = 5,
+        sign_flip: bool = False,
     ):
         super().__init__()
         if scheduler not in SCHEDULERS:
@@ -81,6 +86,7 @@ class SurrogateModule(pl.LightningModule):
         self.lr, self.weight_decay = lr, weight_decay
         self.scheduler, self.max_epochs = scheduler, max_epochs
         self.plateau_patience = plateau_patience
+        self.sign_flip = sign_flip
         self.val_metrics = displacement_metrics("val")
 
     def setup(self, stage: str) -> None:
@@ -107,6 +113,10 @@ class SurrogateModule(pl.LightningModule):
         return nn.functional.mse_loss(prediction, batch["response"]), prediction
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        if self.sign_flip:
+            response = batch["response"]
+            sign = torch.randint(0, 2, (len(response), 1, 1), device=response.device) * 2 - 1  # [B, 1, 1]
+            batch = {**batch, "ground_motion": batch["ground_motion"] * sign, "response": response * sign}
         loss, _ = self._loss(batch)
         self.log(TRAIN_LOSS, loss, on_step=False, on_epoch=True, sync_dist=True,
                  batch_size=len(batch["response"]))

@@ -108,7 +108,8 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
         build_model(config["model"]["name"], **network_kwargs(config)),
         lr=config["optim"]["lr"], weight_decay=config["optim"]["weight_decay"],
         scheduler=config["optim"]["scheduler"], max_epochs=trainer_config["max_epochs"],
-        plateau_patience=max(1, trainer_config["patience"] // 3))
+        plateau_patience=max(1, trainer_config["patience"] // 3),
+        sign_flip=config["data"]["sign_flip"])
     trainer = pl.Trainer(
         max_epochs=trainer_config["max_epochs"], accelerator=trainer_config["accelerator"],
         devices=trainer_config["devices"], strategy=trainer_config["strategy"],

@@ -207,3 +207,13 @@ def test_unguarded_script_gets_a_clear_error_not_a_hang(tmp_path):
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert run.returncode != 0
     assert "__main__" in run.stderr and "guard" in run.stderr
+
+
+def test_yielding_response_is_odd_in_the_ground_motion():
+    """The section is symmetric: x(−ẍg) = −x(ẍg) from rest, the basis of training's `sign_flip`."""
+    pulse = _pulse_record(300, 0.2)  # yields test column 1 (~3 % drift)
+    result = column.simulate(np.stack([pulse, -pulse]), DT, 1.6, 0.38, workers=1, progress=False)
+    assert list(result.status) == ["ok", "ok"]
+    forward, flipped = result.displacement
+    assert np.abs(forward).max() / 1.6 > 0.01  # beyond yield
+    np.testing.assert_allclose(flipped, -forward, rtol=0, atol=1e-6 * np.abs(forward).max())

@@ -231,3 +231,13 @@ def test_yielding_bouc_wen_keeps_a_residual_drift_and_dissipates_energy():
     dissipated = trapezoid(force, x)  # ∫ f dx, J; the elastic energy left at f ≈ 0 is ~0
     assert np.abs(force[-1]) < 1e-3 * yield_force
     assert dissipated > 0.1 * yield_force * peak
+
+
+@pytest.mark.parametrize("simulator", SIMULATORS, ids=lambda s: s.__name__)
+def test_response_is_odd_in_the_ground_motion(simulator):
+    """x(−ẍg) = −x(ẍg) from rest, even when yielding: the basis of training's `sign_flip`."""
+    ids, acceleration = farfield()
+    ag = acceleration[:2, :600]  # 1 g: the soft Bouc-Wen structure yields
+    mass, stiffness = np.array([SOFTEST[0], STIFFEST[0]]), np.array([SOFTEST[1], STIFFEST[1]])
+    forward, flipped = simulator.simulate(ag, DT, mass, stiffness), simulator.simulate(-ag, DT, mass, stiffness)
+    np.testing.assert_allclose(flipped, -forward, rtol=0, atol=1e-12 * np.abs(forward).max())

@@ -133,6 +133,7 @@ def test_checkpoint_loads_weights_only_and_reproduces_logged_metrics(mcgru_run):
     ("model.width=3", "valid keys under model: dropout, hidden_size, name, num_layers"),
     ("trainer.strategy=dpp", "valid: auto, ddp, ddp_spawn"),
     ("data.fixed_structure=nope", "valid: baseline"),
+    ("data.sign_flip=maybe", "data.sign_flip must be true or false"),
 ])
 def test_bad_configs_are_refused_before_any_work(override, message, tmp_path, capsys):
     root, data = tmp_path / "store", tmp_path / "data"
@@ -311,3 +312,28 @@ def test_schedulers_are_the_configured_torch_ones():
     assert plateau["lr_scheduler"]["scheduler"].patience == 3
     with pytest.raises(ValueError, match="valid: none, cosine, plateau"):
         keys.SurrogateModule(network, scheduler="step")
+
+
+def test_sign_flip_trains_on_negated_pairs_for_half_the_batch():
+    """sign_flip feeds (−ẍg, −x) pairs: each sample keeps its pair, about half are negated."""
+    seen = []
+
+    class Recorder(torch.nn.Module):
+        def forward(self, ground_motion, structure):
+            seen.append(ground_motion.detach().clone())
+            return ground_motion * 0
+
+    module = keys.SurrogateModule(Recorder(), sign_flip=True)
+    module.log = lambda *args, **kwargs: None
+    torch.manual_seed(0)
+    ground_motion = torch.rand(256, 5, 1) + 0.5  # positive, so a flip shows as a sign
+    batch = {"ground_motion": ground_motion, "structure": torch.zeros(256, 2),
+             "response": 2 * ground_motion}
+    loss = module.training_step(batch, 0)
+    sign = torch.sign(seen[0][:, 0, 0])
+    assert set(sign.tolist()) == {-1.0, 1.0} and 0.35 < (sign < 0).float().mean() < 0.65
+    assert torch.equal(seen[0], ground_motion * sign[:, None, None])
+    # the response was flipped with its own ground motion: loss of a zero prediction = mean(x²)
+    assert loss.item() == pytest.approx((2 * ground_motion).square().mean().item(), rel=1e-6)
+    assert torch.equal(batch["ground_motion"], ground_motion)  # the loader's batch is untouched
+
