@@ -46,8 +46,9 @@ def check_inputs(ground_motion: torch.Tensor, structure: torch.Tensor, input_siz
                          f"(mass, stiffness), got {list(structure.shape)}")
 
 
-def check_dropout(dropout: float) -> None:
-    """Raise ValueError unless 0 <= dropout < 1."""
+def check_network(*, dropout: float, **sizes: int) -> None:
+    """The constructor arguments every registered network shares: sizes >= 1, 0 <= dropout < 1."""
+    check_sizes(**sizes)
     if isinstance(dropout, bool) or not isinstance(dropout, (int, float)) or not 0 <= dropout < 1:
         raise ValueError(f"dropout must be a number in [0, 1), got {dropout!r}")
 
@@ -172,14 +173,8 @@ class MCGRU(nn.Module):
         output_size: int = 1,
     ):
         super().__init__()
-        check_sizes(
-            hidden_size=hidden_size,
-            num_layers=num_layers,
-            input_size=input_size,
-            structure_size=structure_size,
-            output_size=output_size,
-        )
-        check_dropout(dropout)
+        check_network(hidden_size=hidden_size, num_layers=num_layers, dropout=dropout,
+                      input_size=input_size, structure_size=structure_size, output_size=output_size)
         self.input_size, self.structure_size = input_size, structure_size
         self.layers = nn.ModuleList(
             MCGRULayer(input_size if i == 0 else hidden_size, hidden_size, structure_size)

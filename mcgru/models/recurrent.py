@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mcgru.models.mcgru import check_dropout, check_inputs, check_sizes
+from mcgru.models.mcgru import check_inputs, check_network
 
 
 class RecurrentNet(nn.Module):
@@ -34,14 +34,8 @@ class RecurrentNet(nn.Module):
         output_size: int = 1,
     ):
         super().__init__()
-        check_sizes(
-            hidden_size=hidden_size,
-            num_layers=num_layers,
-            input_size=input_size,
-            structure_size=structure_size,
-            output_size=output_size,
-        )
-        check_dropout(dropout)
+        check_network(hidden_size=hidden_size, num_layers=num_layers, dropout=dropout,
+                      input_size=input_size, structure_size=structure_size, output_size=output_size)
         self.rnn = self.rnn_type(
             input_size + (structure_size if self.static else 0),
             hidden_size,
