@@ -9,6 +9,7 @@ data:
   ground_motion_set: farfield  # test records: farfield | nearfield | nearfield_pulse | nearfield_no_pulse
   fixed_structure: null        # a case's fixed structure (e.g. baseline) for the GRU/LSTM baselines
   sign_flip: false             # training augmentation: (-ground motion, -response), exact for systems at rest
+  train_window: null           # train on the first N steps of each sample (exact from rest); null: all T
 optim:                         # Adam on MSE of the normalised displacement, as in the paper
   lr: 1.0e-3
   weight_decay: 0.0
@@ -16,7 +17,9 @@ optim:                         # Adam on MSE of the normalised displacement, as 
   gradient_clip_val: null      # e.g. 1.0 clips the gradient norm
 trainer:                       # passed to lightning.pytorch.Trainer
   max_epochs: 300
-  patience: 30                 # EarlyStopping on val/loss
+  patience: 30                 # EarlyStopping on val/loss, counted in validations
+  check_val_every_n_epoch: 1   # validate (and checkpoint, early-stop) every N epochs
+  max_time: null               # wall-clock budget DD:HH:MM:SS (stops after the epoch it runs out in)
   accelerator: auto
   devices: 1
   strategy: auto               # ddp | ddp_spawn for several devices or CPU processes

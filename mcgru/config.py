@@ -68,6 +68,12 @@ def _flag(key, value):
         raise ValueError(f"{key} must be true or false, got {value!r}")
 
 
+def _duration(key, value):
+    if value is None or (isinstance(value, str) and re.fullmatch(r"\d{2}:\d{2}:\d{2}:\d{2}", value)):
+        return
+    raise ValueError(f"{key} must be null or a duration DD:HH:MM:SS (e.g. 00:01:30:00), got {value!r}")
+
+
 def _devices(key, value):
     if value == "auto" or (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
         return
@@ -88,6 +94,7 @@ SCHEMA: dict[str, Any] = {
         "ground_motion_set": _choice(GROUND_MOTION_SETS),
         "fixed_structure": _text(optional=True),
         "sign_flip": _flag,
+        "train_window": _number(int, low=1, optional=True),
     },
     "optim": {
         "lr": _number(float, low=0, low_open=True),
@@ -98,6 +105,8 @@ SCHEMA: dict[str, Any] = {
     "trainer": {
         "max_epochs": _number(int, low=1),
         "patience": _number(int, low=1),
+        "check_val_every_n_epoch": _number(int, low=1),
+        "max_time": _duration,
         "accelerator": _choice(("auto", "gpu", *sorted(AcceleratorRegistry.available_accelerators()))),
         "devices": _devices,
         "strategy": _choice(("auto", *StrategyRegistry.available_strategies())),

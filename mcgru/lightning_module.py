@@ -57,13 +57,18 @@ class SurrogateModule(pl.LightningModule):
         lr: Adam learning rate.
         weight_decay: Adam weight decay (L2).
         scheduler: one of `SCHEDULERS`; "cosine" anneals over `max_epochs`, "plateau" halves the
-            rate when `val/loss` stops improving for `plateau_patience` epochs.
+            rate when `val/loss` stops improving for `plateau_patience` validations.
         max_epochs: length of the cosine schedule.
-        plateau_patience: epochs without improvement before "plateau" lowers the rate.
+        plateau_patience: validations without improvement before "plateau" lowers the rate.
         sign_flip: negate the ground motion and the response of a random half of each training
             batch. Every simulator here starts at rest with a restoring force odd in the
             displacement (linear, Bouc-Wen, the symmetric column section), so x(−ẍg) = −x(ẍg)
             exactly and the flipped pair is a real sample: twice the records for free.
+        train_window: train on the first ``train_window`` steps of each sample only (None: all).
+            Every response starts at rest and depends on the ground motion up to its time only,
+            so a prefix is an exact sample; the records start 1 s before 5 % Arias intensity, so
+            the strong motion and the residual drift it leaves lie early. Each step then costs
+            ``train_window / T`` of a full one; validation and test use the whole record.
     """
 
     def __init__(
@@ -77,6 +82,7 @@ class SurrogateModule(pl.LightningModule):
         max_epochs: int = 1,
         plateau_patience: int = 5,
         sign_flip: bool = False,
+        train_window: int | None = None,
     ):
         super().__init__()
         if scheduler not in SCHEDULERS:
@@ -87,6 +93,10 @@ class SurrogateModule(pl.LightningModule):
         self.scheduler, self.max_epochs = scheduler, max_epochs
         self.plateau_patience = plateau_patience
         self.sign_flip = sign_flip
+        if train_window is not None and (isinstance(train_window, bool) or not isinstance(train_window, int)
+                                         or train_window < 1):
+            raise ValueError(f"train_window must be an integer >= 1 or None, got {train_window!r}")
+        self.train_window = train_window
         self.val_metrics = displacement_metrics("val")
 
     def setup(self, stage: str) -> None:
@@ -113,6 +123,9 @@ class SurrogateModule(pl.LightningModule):
         return nn.functional.mse_loss(prediction, batch["response"]), prediction
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        if self.train_window is not None:  # [B, T, 1] -> [B, train_window, 1]
+            batch = {**batch, "ground_motion": batch["ground_motion"][:, :self.train_window],
+                     "response": batch["response"][:, :self.train_window]}
         if self.sign_flip:
             response = batch["response"]
             sign = torch.randint(0, 2, (len(response), 1, 1), device=response.device) * 2 - 1  # [B, 1, 1]
@@ -139,8 +152,10 @@ class SurrogateModule(pl.LightningModule):
             plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(
                 optimizer, factor=0.5, patience=self.plateau_patience
             )
+            # stepped after each validation, which may run every n-th epoch only
+            every = self.trainer.check_val_every_n_epoch if self._trainer is not None else 1
             return {"optimizer": optimizer,
-                    "lr_scheduler": {"scheduler": plateau, "monitor": VAL_LOSS}}
+                    "lr_scheduler": {"scheduler": plateau, "monitor": VAL_LOSS, "frequency": every}}
         return optimizer
 
 

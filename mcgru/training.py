@@ -109,11 +109,12 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
         lr=config["optim"]["lr"], weight_decay=config["optim"]["weight_decay"],
         scheduler=config["optim"]["scheduler"], max_epochs=trainer_config["max_epochs"],
         plateau_patience=max(1, trainer_config["patience"] // 3),
-        sign_flip=config["data"]["sign_flip"])
+        sign_flip=config["data"]["sign_flip"], train_window=config["data"]["train_window"])
     trainer = pl.Trainer(
         max_epochs=trainer_config["max_epochs"], accelerator=trainer_config["accelerator"],
         devices=trainer_config["devices"], strategy=trainer_config["strategy"],
         precision=trainer_config["precision"], log_every_n_steps=trainer_config["log_every_n_steps"],
+        check_val_every_n_epoch=trainer_config["check_val_every_n_epoch"], max_time=trainer_config["max_time"],
         gradient_clip_val=config["optim"]["gradient_clip_val"],
         logger=MLFlowLogger(experiment_name=config["tracking"]["experiment"],
                             tracking_uri=store.tracking_uri, run_id=run_id),

@@ -241,3 +241,15 @@ def test_response_is_odd_in_the_ground_motion(simulator):
     mass, stiffness = np.array([SOFTEST[0], STIFFEST[0]]), np.array([SOFTEST[1], STIFFEST[1]])
     forward, flipped = simulator.simulate(ag, DT, mass, stiffness), simulator.simulate(-ag, DT, mass, stiffness)
     np.testing.assert_allclose(flipped, -forward, rtol=0, atol=1e-12 * np.abs(forward).max())
+
+
+@pytest.mark.parametrize("simulator", SIMULATORS, ids=lambda s: s.__name__)
+def test_response_to_a_record_prefix_is_the_prefix_of_the_response(simulator):
+    """Causality from rest: the first N steps of a response are the response to the first N steps
+    of its record, the basis of training's `train_window`."""
+    ids, acceleration = farfield()
+    ag = acceleration[:2, :600]  # 1 g: the soft Bouc-Wen structure yields in these 12 s
+    mass, stiffness = np.array([SOFTEST[0], STIFFEST[0]]), np.array([SOFTEST[1], STIFFEST[1]])
+    full, prefix = simulator.simulate(ag, DT, mass, stiffness), simulator.simulate(ag[:, :250], DT, mass, stiffness)
+    np.testing.assert_allclose(prefix, full[:, :250], rtol=0, atol=1e-12 * np.abs(full).max())
+    assert np.abs(full[:, 250:]).max() > 0.1 * np.abs(full).max()  # the part left out matters

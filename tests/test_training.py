@@ -134,6 +134,9 @@ def test_checkpoint_loads_weights_only_and_reproduces_logged_metrics(mcgru_run):
     ("trainer.strategy=dpp", "valid: auto, ddp, ddp_spawn"),
     ("data.fixed_structure=nope", "valid: baseline"),
     ("data.sign_flip=maybe", "data.sign_flip must be true or false"),
+    ("data.train_window=0", "data.train_window must be >= 1"),
+    ("trainer.check_val_every_n_epoch=0", "trainer.check_val_every_n_epoch must be >= 1"),
+    ("trainer.max_time=5min", "trainer.max_time must be null or a duration DD:HH:MM:SS"),
 ])
 def test_bad_configs_are_refused_before_any_work(override, message, tmp_path, capsys):
     root, data = tmp_path / "store", tmp_path / "data"
@@ -200,6 +203,22 @@ def test_resume_continues_the_same_run_from_its_last_checkpoint(tmp_path, data_d
     assert epochs == {0, 1, 2}  # epochs 0-1 from the first call, 2 after resuming
     assert len(client.get_metric_history(first["run_id"], keys.VAL_LOSS)) == 3  # none twice
     assert client.get_run(first["run_id"]).info.status == "FINISHED"
+
+
+def test_validating_every_other_epoch_steps_plateau_after_each_validation(tmp_path, data_dir):
+    """check_val_every_n_epoch=2 with the plateau schedule and a train window trains to the end,
+    validating (and so stepping the schedule) at epochs 1 and 3 only."""
+    config = load_config("linear", "gru", "smoke", [
+        *store_overrides(tmp_path, data_dir), "trainer.max_epochs=4", "trainer.patience=4",
+        "trainer.check_val_every_n_epoch=2", "optim.scheduler=plateau", "data.train_window=20"])
+    metrics = train(config)
+    client = MlflowClient(config["tracking"]["tracking_uri"])
+    val_steps = {m.step for m in client.get_metric_history(metrics["run_id"], keys.VAL_LOSS)}
+    epoch_at = {m.step: m.value for m in client.get_metric_history(metrics["run_id"], "epoch")}
+    assert sorted(epoch_at[step] for step in val_steps) == [1, 3]
+    assert len(client.get_metric_history(metrics["run_id"], keys.TRAIN_LOSS)) == 4
+    assert metrics["best_epoch"] in (1, 3)
+    assert client.get_run(metrics["run_id"]).data.params["data.train_window"] == "20"
 
 
 class _BlowUpAtEpoch(pl.Callback):
@@ -337,3 +356,25 @@ def test_sign_flip_trains_on_negated_pairs_for_half_the_batch():
     assert loss.item() == pytest.approx((2 * ground_motion).square().mean().item(), rel=1e-6)
     assert torch.equal(batch["ground_motion"], ground_motion)  # the loader's batch is untouched
 
+
+
+def test_train_window_trains_on_the_first_steps_only():
+    """train_window feeds the first N steps of ground motion and response; the rest is unseen."""
+    seen = []
+
+    class Recorder(torch.nn.Module):
+        def forward(self, ground_motion, structure):
+            seen.append(ground_motion.shape)
+            return ground_motion * 0
+
+    module = keys.SurrogateModule(Recorder(), train_window=3)
+    module.log = lambda *args, **kwargs: None
+    response = torch.zeros(4, 10, 1)
+    response[:, 3:] = 5.0  # only beyond the window: a zero prediction costs nothing inside it
+    batch = {"ground_motion": torch.ones(4, 10, 1), "structure": torch.zeros(4, 2), "response": response}
+    assert module.training_step(batch, 0).item() == 0.0
+    assert seen == [torch.Size([4, 3, 1])]
+    assert batch["response"].shape == (4, 10, 1)  # the loader's batch is untouched
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="train_window must be an integer >= 1"):
+            keys.SurrogateModule(Recorder(), train_window=bad)
