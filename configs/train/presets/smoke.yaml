@@ -5,6 +5,7 @@ model:
 data:
   batch_size: 4
 trainer:
+  check_val_every_n_epoch: 1
   max_epochs: 2
   patience: 2
   log_every_n_steps: 1
