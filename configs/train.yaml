@@ -19,7 +19,7 @@ trainer:                       # passed to lightning.pytorch.Trainer
   max_epochs: 300
   patience: 30                 # EarlyStopping on val/loss, counted in validations
   check_val_every_n_epoch: 1   # validate (and checkpoint, early-stop) every N epochs
-  max_time: null               # wall-clock budget DD:HH:MM:SS (stops after the epoch it runs out in)
+  max_time: null               # wall-clock budget DD:HH:MM:SS: stops at the first batch past it, tests the best checkpoint
   accelerator: auto
   devices: 1
   strategy: auto               # ddp | ddp_spawn for several devices or CPU processes
