@@ -53,7 +53,14 @@ class RecurrentNet(nn.Module):
             steps = ground_motion.shape[1]
             static = structure.unsqueeze(1).expand(-1, steps, -1)  # [B, T, structure_size]
             x = torch.cat((ground_motion, static), dim=2)
-        hidden, _ = self.rnn(x)  # [B, T, H]
+        if x.device.type == "cpu":
+            # CPU autocast sends nn.LSTM to oneDNN's bf16 kernel, which CPUs without AVX-512
+            # cannot build ("could not create a primitive descriptor"); nn.GRU already runs in
+            # float32 there. Both recurrences run in float32 on a CPU, the head under autocast.
+            with torch.autocast("cpu", enabled=False):
+                hidden, _ = self.rnn(x.float())  # [B, T, H]
+        else:
+            hidden, _ = self.rnn(x)  # [B, T, H]
         return self.head(hidden)
 
 
