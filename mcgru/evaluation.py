@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-from torchmetrics.functional import pearson_corrcoef
+from torchmetrics.functional.classification import binary_stat_scores
 
 from mcgru.data import Scalers
 from mcgru.lightning_module import displacement_metrics
@@ -26,10 +26,18 @@ class Evaluation:
     """Predictions of a whole test set in metres, one row per sample.
 
     Attributes:
-        metrics: `<prefix>/mse` (m²), `<prefix>/mae` (m), `<prefix>/r2` pooled over all samples
-            and steps, `<prefix>/ci_mean`, `<prefix>/ci_median` (the paper's correlation index CI,
-            Pearson per sample, section 3.2) and `<prefix>/n_samples`.
-        prediction, target: [N, T] displacement (m).
+        metrics: `<prefix>/mse` (m²), `<prefix>/mae` (m), `<prefix>/r2` pooled over the valid
+            steps of all samples, `<prefix>/ci_mean`, `<prefix>/ci_median` (the paper's
+            correlation index CI, Pearson per sample over its valid steps, section 3.2),
+            `<prefix>/n_samples`; where the case has a truncation drift also the exceedance
+            flagging of `exceedance_scores` (`<prefix>/exceed_precision`, `..._recall`,
+            `..._tp`, `..._fp`, `..._fn`, `..._tn`).
+        prediction: [N, T] predicted displacement (m), every step.
+        target: [N, T] simulated displacement (m), NaN after each sample's valid steps.
+        valid_steps: [N] valid leading steps of each sample (T for SDOF cases).
+        truncation_displacement: [N] |displacement| (m) past which a history is truncated
+            (truncation drift x height), inf where the case has no truncation drift.
+        status: [N] outcome codes (`mcgru.data.cache.STATUS`).
         ci: [N] correlation index of each sample.
         structure_id, record_id: [N] int; pga: [N] (g).
     """
@@ -37,10 +45,45 @@ class Evaluation:
     metrics: dict[str, float]
     prediction: np.ndarray
     target: np.ndarray
+    valid_steps: np.ndarray
+    truncation_displacement: np.ndarray
+    status: np.ndarray
     ci: np.ndarray
     structure_id: np.ndarray
     record_id: np.ndarray
     pga: np.ndarray
+
+    @property
+    def exceeded(self) -> np.ndarray:
+        """[N] bool: the simulated drift passed the truncation drift (collapses included)."""
+        return self.valid_steps < self.target.shape[1]
+
+    @property
+    def predicted_exceeded(self) -> np.ndarray:
+        """[N] bool: the predicted |displacement| passes the truncation displacement at some step."""
+        return np.abs(self.prediction).max(axis=1) > self.truncation_displacement
+
+
+def exceedance_scores(exceeded: np.ndarray, predicted: np.ndarray, prefix: str) -> dict[str, float]:
+    """How well a surrogate flags exceedance of the truncation drift (true [N], predicted [N]
+    bool): `<prefix>/exceed_tp`, `_fp`, `_fn`, `_tn` counts, precision tp / (tp + fp) and
+    recall tp / (tp + fn) (NaN when their denominator is 0)."""
+    tp, fp, tn, fn, _ = (int(v) for v in binary_stat_scores(torch.as_tensor(predicted).long(),
+                                                           torch.as_tensor(exceeded).long()))
+    return {f"{prefix}/exceed_tp": float(tp), f"{prefix}/exceed_fp": float(fp),
+            f"{prefix}/exceed_fn": float(fn), f"{prefix}/exceed_tn": float(tn),
+            f"{prefix}/exceed_precision": tp / (tp + fp) if tp + fp else float("nan"),
+            f"{prefix}/exceed_recall": tp / (tp + fn) if tp + fn else float("nan")}
+
+
+def masked_pearson(prediction: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Pearson correlation of each row [B, T] over its steps where ``mask`` [B, T] is True -> [B]
+    (NaN for a row that is constant on its valid steps)."""
+    prediction, target, weight = prediction.double(), target.double(), mask.double()
+    count = weight.sum(dim=1, keepdim=True)
+    dp = (prediction - (prediction * weight).sum(1, keepdim=True) / count) * weight
+    dt = (target - (target * weight).sum(1, keepdim=True) / count) * weight
+    return (dp * dt).sum(1) / ((dp * dp).sum(1) * (dt * dt).sum(1)).sqrt()
 
 
 def pick_device(accelerator: str = "auto") -> torch.device:
@@ -53,11 +96,12 @@ def pick_device(accelerator: str = "auto") -> torch.device:
 @torch.no_grad()
 def evaluate(network: nn.Module, dataloader, scalers: dict[str, torch.Tensor], *,
              prefix: str = "test", device: torch.device | str = "cpu") -> Evaluation:
-    """Predict every batch of `dataloader` and score it in metres.
+    """Predict every batch of `dataloader` and score it in metres, over the valid steps.
 
     Args:
         network: forward(ground_motion [B,T,1], structure [B,2]) -> normalised [B,T,1].
-        dataloader: yields the datamodule's batches (normalised, with ids and pga).
+        dataloader: yields the datamodule's batches (normalised, with mask, ids, pga, status
+            and truncation displacement).
         scalers: scaler state of the data the network was trained on.
         prefix: metric key prefix ("test", or e.g. "nearfield").
     """
@@ -65,17 +109,20 @@ def evaluate(network: nn.Module, dataloader, scalers: dict[str, torch.Tensor], *
     network = network.to(device).eval()
     metres = Scalers.from_state(scalers).denormalize
     metrics = displacement_metrics(prefix, sync=False).to(device)
-    parts: dict[str, list] = {k: [] for k in ("prediction", "target", "ci", "structure_id",
-                                              "record_id", "pga")}
+    keys = ("prediction", "target", "valid_steps", "truncation_displacement", "status", "ci",
+            "structure_id", "record_id", "pga")
+    parts: dict[str, list] = {k: [] for k in keys}
     for batch in dataloader:
         normalised = network(batch["ground_motion"].to(device), batch["structure"].to(device))
         prediction = metres("response", normalised.float().cpu())[..., 0]  # [B, T] m
         target = metres("response", batch["response"].float())[..., 0]
-        metrics.update(prediction.flatten().to(device), target.flatten().to(device))
-        ci = pearson_corrcoef(prediction.T.double(), target.T.double()).reshape(-1)  # [B]
-        for key, value in (("prediction", prediction), ("target", target), ("ci", ci),
-                           ("structure_id", batch["structure_id"]),
-                           ("record_id", batch["record_id"]), ("pga", batch["pga"])):
+        mask = batch["mask"][..., 0]  # [B, T]
+        metrics.update(prediction[mask].to(device), target[mask].to(device))
+        values = {"prediction": prediction, "target": target.masked_fill(~mask, float("nan")),
+                  "valid_steps": mask.sum(dim=1), "ci": masked_pearson(prediction, target, mask),
+                  **{key: batch[key] for key in ("truncation_displacement", "status", "structure_id",
+                                                 "record_id", "pga")}}
+        for key, value in values.items():
             parts[key].append(torch.as_tensor(value).cpu().numpy())
     if not parts["prediction"]:
         raise ValueError("the test dataloader yielded no samples")
@@ -84,7 +131,10 @@ def evaluate(network: nn.Module, dataloader, scalers: dict[str, torch.Tensor], *
     scores[f"{prefix}/ci_mean"] = float(np.nanmean(arrays["ci"]))
     scores[f"{prefix}/ci_median"] = float(np.nanmedian(arrays["ci"]))
     scores[f"{prefix}/n_samples"] = float(len(arrays["ci"]))
-    return Evaluation(metrics=scores, **arrays)
+    evaluation = Evaluation(metrics=scores, **arrays)
+    if np.isfinite(evaluation.truncation_displacement).any():
+        scores.update(exceedance_scores(evaluation.exceeded, evaluation.predicted_exceeded, prefix))
+    return evaluation
 
 
 def save_checkpoint(path: str | Path, network: nn.Module, *, config: dict,

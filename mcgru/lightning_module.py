@@ -3,7 +3,9 @@
 The network (any `mcgru.models` entry) maps ground motion [B, T, 1] and structure [B, 2] to the
 normalised displacement [B, T, 1]. The loss is the MSE on normalised data and the optimiser is
 Adam, as in the paper (section 2.3); metrics are computed on the de-normalised displacement in
-metres. Every metric key of the project is defined here, once.
+metres. Loss and metrics see the valid steps of each sample only (the batch's ``mask``: all
+steps for SDOF cases, the column's histories up to the truncation drift). Every metric key of
+the project is defined here, once.
 """
 
 from __future__ import annotations
@@ -110,7 +112,7 @@ class SurrogateModule(pl.LightningModule):
         self.scaler_state = checkpoint["scalers"]
 
     def _metres(self, response: torch.Tensor) -> torch.Tensor:
-        """Normalised displacement [B, T, 1] -> metres, flattened to [B*T] on this device."""
+        """Normalised displacement (any shape) -> metres, flattened on this device."""
         scalers = Scalers.from_state(self.scaler_state)
         return scalers.denormalize("response", response.float()).flatten()
 
@@ -119,13 +121,15 @@ class SurrogateModule(pl.LightningModule):
         return self.network(ground_motion, structure)
 
     def _loss(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """(MSE over the valid steps, prediction [B, T, 1])."""
         prediction = self(batch["ground_motion"], batch["structure"])
-        return nn.functional.mse_loss(prediction, batch["response"]), prediction
+        mask = batch["mask"]
+        return nn.functional.mse_loss(prediction[mask], batch["response"][mask]), prediction
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         if self.train_window is not None:  # [B, T, 1] -> [B, train_window, 1]
-            batch = {**batch, "ground_motion": batch["ground_motion"][:, :self.train_window],
-                     "response": batch["response"][:, :self.train_window]}
+            batch = {**batch, **{key: batch[key][:, :self.train_window]
+                                 for key in ("ground_motion", "response", "mask")}}
         if self.sign_flip:
             response = batch["response"]
             sign = torch.randint(0, 2, (len(response), 1, 1), device=response.device) * 2 - 1  # [B, 1, 1]
@@ -140,7 +144,8 @@ class SurrogateModule(pl.LightningModule):
         batch_size = len(batch["response"])
         self.log(VAL_LOSS, loss, on_epoch=True, sync_dist=True, prog_bar=True,
                  batch_size=batch_size)
-        self.val_metrics.update(self._metres(prediction), self._metres(batch["response"]))
+        mask = batch["mask"]
+        self.val_metrics.update(self._metres(prediction[mask]), self._metres(batch["response"][mask]))
         self.log_dict(self.val_metrics, on_epoch=True, batch_size=batch_size)
 
     def configure_optimizers(self):

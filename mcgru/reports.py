@@ -2,6 +2,7 @@
 
 A subset is one structure of the test set with all its records (the paper's 64 subsets of
 cases 1-2, 5 test columns of case 3), ranked by MAE as in the paper's "MAE distribution" figures.
+Scores use each sample's valid steps only (`mcgru.evaluation.Evaluation`).
 """
 
 from __future__ import annotations
@@ -17,30 +18,42 @@ import pandas as pd  # noqa: E402
 import torch  # noqa: E402
 from torchmetrics.functional import mean_absolute_error, mean_squared_error, r2_score  # noqa: E402
 
-from mcgru.evaluation import Evaluation  # noqa: E402
+from mcgru.data.cache import STATUS  # noqa: E402
+from mcgru.evaluation import Evaluation, exceedance_scores  # noqa: E402
 
 DT = 0.02
 """Time step of every prepared record (s)."""
 
 
 def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame:
-    """One row per test structure: its parameters, n_samples, mse (m²), mae (m), r2, rank_mae.
+    """One row per test structure: its parameters, n_samples, mse (m²), mae (m), r2 (over the
+    valid steps), rank_mae; where the case has a truncation drift also the outcomes: n_collapsed,
+    n_truncated (drift past the truncation drift, collapses included) and the exceedance
+    flagging (`mcgru.evaluation.exceedance_scores`: exceed_tp / fp / fn / tn, precision, recall).
 
     Args:
         structures: `dm.structure_table("test")` rows (structure_id, mass, stiffness,
             frequency, ...), one per structure.
     """
+    outcomes = bool(np.isfinite(evaluation.truncation_displacement).any())
     rows = []
     for structure in structures:
         mask = evaluation.structure_id == structure["structure_id"]
         if not mask.any():
             continue
-        prediction = torch.from_numpy(evaluation.prediction[mask]).double().flatten()
-        target = torch.from_numpy(evaluation.target[mask]).double().flatten()
-        rows.append({**structure, "n_samples": int(mask.sum()),
-                     "mse": float(mean_squared_error(prediction, target)),
-                     "mae": float(mean_absolute_error(prediction, target)),
-                     "r2": float(r2_score(prediction, target))})
+        valid = np.isfinite(evaluation.target[mask])
+        prediction = torch.from_numpy(evaluation.prediction[mask][valid]).double()
+        target = torch.from_numpy(evaluation.target[mask][valid]).double()
+        row = {**structure, "n_samples": int(mask.sum()),
+               "mse": float(mean_squared_error(prediction, target)),
+               "mae": float(mean_absolute_error(prediction, target)),
+               "r2": float(r2_score(prediction, target))}
+        if outcomes:
+            row["n_collapsed"] = int(np.sum(evaluation.status[mask] == STATUS.index("collapsed")))
+            row["n_truncated"] = int(evaluation.exceeded[mask].sum())
+            row.update({key.split("/", 1)[1]: value for key, value in exceedance_scores(
+                evaluation.exceeded[mask], evaluation.predicted_exceeded[mask], "subset").items()})
+        rows.append(row)
     table = pd.DataFrame(rows)
     table["rank_mae"] = table["mae"].rank(method="first").astype(int)
     return table.sort_values("rank_mae").reset_index(drop=True)
@@ -84,6 +97,9 @@ def plot_time_histories(evaluation: Evaluation, table: pd.DataFrame, path: str |
             ax = axes[row, col]
             ax.plot(time, evaluation.target[index] * 1e3, "k-", lw=1.0, label="ground truth")
             ax.plot(time, evaluation.prediction[index] * 1e3, "r--", lw=1.0, label="prediction")
+            if evaluation.exceeded[index]:  # the simulated history ends at the truncation drift
+                end = evaluation.valid_steps[index] * DT
+                ax.axvline(end, color="0.5", lw=0.8, ls=":", label="history ends (drift limit)")
             subset = table.set_index("structure_id").loc[structure]
             ax.set_title(f"{label} subset: m = {subset['mass']:g} kg, "
                          f"k = {subset['stiffness'] / 1e3:g} "

@@ -106,11 +106,14 @@ def test_strong_pulse_yields_and_leaves_residual_drift(batch):
     assert np.ptp(x[-50:]) < 0.1 * abs(np.mean(x[-50:]))  # at rest, not still swinging
 
 
-def test_absurd_record_is_reported_collapsed_not_zero(batch):
-    _, _, _, result = batch
+def test_absurd_record_is_reported_collapsed_with_its_history_up_to_the_collapse(batch):
+    _, heights, _, result = batch
     assert result.status[2] == "collapsed"
     assert "collapse limit" in result.reason[2]
-    assert np.isnan(result.displacement[2]).all()
+    x = result.displacement[2]
+    k = int(np.argmax(~np.isfinite(x)))  # first NaN: everything from there is NaN
+    assert 1 < k and np.isnan(x[k:]).all() and np.isfinite(x[:k]).all()
+    assert abs(x[k - 1]) > column.COLLAPSE_DRIFT * heights[2] >= np.abs(x[:k - 1]).max()
     assert result.ok.tolist() == [True, True, False]
 
 

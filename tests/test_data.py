@@ -269,7 +269,7 @@ def test_failed_analyses_are_recorded_and_excluded_not_zero_filled(tmp_path, mon
     assert failed.sum() == 4 and set(reason[failed]) == {"non-finite displacement"}
     assert np.isnan(responses[failed]).all() and np.isfinite(responses[~failed]).all()
     summary = cache.load_summary(path)
-    assert summary["splits"]["test"] == {"samples": 8, "excluded": 4}
+    assert summary["splits"]["test"] == {"samples": 8, "kept": 4, "excluded": 4}
     assert [s["failed"] for s in summary["structures"] if s["split"] == "test"] == [4, 0]
     dm = CaseDataModule("linear", "smoke", data_dir=tmp_path)
     with caplog.at_level(logging.WARNING, logger="mcgru.data.datamodule"):
@@ -334,8 +334,12 @@ def test_scalers_are_fitted_on_the_training_split_only(smoke_dm, smoke_dir):
 
 def test_batches_hold_the_simulated_response_of_their_triple(smoke_dm):
     batch = next(iter(smoke_dm.test_dataloader()))
-    assert set(batch) == {"ground_motion", "structure", "response", "structure_id", "record_id", "pga"}
-    assert batch["ground_motion"].shape == batch["response"].shape == (5, 1500, 1)
+    assert set(batch) == {"ground_motion", "structure", "response", "mask", "status", "structure_id",
+                          "record_id", "pga", "truncation_displacement"}
+    assert batch["ground_motion"].shape == batch["response"].shape == batch["mask"].shape == (5, 1500, 1)
+    # an SDOF case has no truncation: every step is valid, every analysis ok
+    assert batch["mask"].all() and (batch["status"] == 0).all()
+    assert torch.isinf(batch["truncation_displacement"]).all()
     assert batch["structure"].shape == (5, 2) and batch["ground_motion"].dtype == torch.float32
     assert batch["structure_id"].dtype == batch["record_id"].dtype == torch.long
     assert smoke_dm.dt == 0.02 and smoke_dm.n_steps == 1500 and smoke_dm.case == "linear"

@@ -347,7 +347,7 @@ def test_sign_flip_trains_on_negated_pairs_for_half_the_batch():
     torch.manual_seed(0)
     ground_motion = torch.rand(256, 5, 1) + 0.5  # positive, so a flip shows as a sign
     batch = {"ground_motion": ground_motion, "structure": torch.zeros(256, 2),
-             "response": 2 * ground_motion}
+             "response": 2 * ground_motion, "mask": torch.ones(256, 5, 1, dtype=torch.bool)}
     loss = module.training_step(batch, 0)
     sign = torch.sign(seen[0][:, 0, 0])
     assert set(sign.tolist()) == {-1.0, 1.0} and 0.35 < (sign < 0).float().mean() < 0.65
@@ -356,6 +356,27 @@ def test_sign_flip_trains_on_negated_pairs_for_half_the_batch():
     assert loss.item() == pytest.approx((2 * ground_motion).square().mean().item(), rel=1e-6)
     assert torch.equal(batch["ground_motion"], ground_motion)  # the loader's batch is untouched
 
+
+
+def test_loss_counts_the_valid_steps_only_also_with_windows_and_flips():
+    """The training loss is the MSE over the mask's True steps, by hand; a window cuts the mask
+    with the sequence and a sign flip leaves it as it is."""
+    class Zero(torch.nn.Module):
+        def forward(self, ground_motion, structure):
+            return ground_motion * 0
+
+    torch.manual_seed(0)
+    response = torch.randn(6, 8, 1)
+    valid = torch.tensor([8, 5, 1, 3, 8, 2])
+    mask = (torch.arange(8)[None, :] < valid[:, None])[..., None]  # [6, 8, 1]
+    batch = {"ground_motion": torch.randn(6, 8, 1), "structure": torch.zeros(6, 2),
+             "response": response.masked_fill(~mask, 0.0), "mask": mask}
+    for options, window in (({}, 8), ({"train_window": 4}, 4), ({"sign_flip": True}, 8)):
+        module = keys.SurrogateModule(Zero(), **options)
+        module.log = lambda *args, **kwargs: None
+        by_hand = np.mean([response[i, t, 0].item() ** 2 for i in range(6)
+                           for t in range(min(window, int(valid[i])))])
+        assert module.training_step(batch, 0).item() == pytest.approx(by_hand, rel=1e-6)
 
 
 def test_train_window_trains_on_the_first_steps_only():
@@ -371,7 +392,8 @@ def test_train_window_trains_on_the_first_steps_only():
     module.log = lambda *args, **kwargs: None
     response = torch.zeros(4, 10, 1)
     response[:, 3:] = 5.0  # only beyond the window: a zero prediction costs nothing inside it
-    batch = {"ground_motion": torch.ones(4, 10, 1), "structure": torch.zeros(4, 2), "response": response}
+    batch = {"ground_motion": torch.ones(4, 10, 1), "structure": torch.zeros(4, 2), "response": response,
+             "mask": torch.ones(4, 10, 1, dtype=torch.bool)}
     assert module.training_step(batch, 0).item() == 0.0
     assert seen == [torch.Size([4, 3, 1])]
     assert batch["response"].shape == (4, 10, 1)  # the loader's batch is untouched

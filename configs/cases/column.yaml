@@ -7,6 +7,9 @@ simulator:
   params:
     time_limit_s: 60.0      # wall-clock limit per analysis -> status "timeout"
     collapse_drift: 0.10    # |top displacement| / height beyond which an analysis "collapsed"
+    geometric_transformation: pdelta   # pdelta | linear (no P-Delta moment: ablations only)
+truncation_drift: 0.05      # every history is kept up to the first step with |drift| > this; a
+                            # validity mask marks the rest (training and scores use valid steps)
 pga_g: [0.1, 0.2, 0.3, 0.4, 0.5]
 structures:
   source: column            # configs/structures/column.yaml

@@ -4,6 +4,10 @@
 # (`mcgru column properties`); the model computes its own mass, stiffness and frequency.
 # Table 8 prints 77.0 t for column 6 where its five siblings print 77.06 t (same n = 0.2).
 
+section:                          # the OpenSees section (mcgru.simulate.column.ColumnSection fields, m, Pa)
+  transverse_steel_ratio: 0.028   # volumetric ratio of the hoops, PEER SPD entry of Ang et al. 1981 No. 3
+  hoop_yield: 3.2e+8              # Pa, PEER SPD (the longitudinal bars' fy is 427 MPa)
+
 train:
   - {index: 1, height_m: 0.8, axial_ratio: 0.2, paper_mass_kg: 77060, paper_stiffness_N_per_m: 330000000, paper_frequency_Hz: 10.41}
   - {index: 2, height_m: 1.04, axial_ratio: 0.2, paper_mass_kg: 77060, paper_stiffness_N_per_m: 150000000, paper_frequency_Hz: 7.01}

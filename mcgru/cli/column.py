@@ -7,6 +7,8 @@ from pathlib import Path
 
 import yaml
 
+from mcgru.data.cases import SECTION_KEY, load_case
+
 COLUMN_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "structures" / "column.yaml"
 """The paper's Tables 8-10 (train / val / test columns), SI units."""
 
@@ -15,17 +17,29 @@ def load_columns(path: str | Path = COLUMN_CONFIG) -> dict[str, list[dict]]:
     """{split: [{index, height_m, axial_ratio, paper_mass_kg, paper_stiffness_N_per_m,
     paper_frequency_Hz}, ...]} for splits train / val / test."""
     with open(path) as f:
-        return yaml.safe_load(f)
+        content = yaml.safe_load(f)
+    content.pop(SECTION_KEY, None)
+    return content
+
+
+def model_options(path: str | Path = COLUMN_CONFIG) -> dict:
+    """The column model's options of the datasets: the file's ``section`` and the case's
+    ``geometric_transformation``."""
+    with open(path) as f:
+        section = yaml.safe_load(f).get(SECTION_KEY)
+    transformation = load_case("column")["simulator"]["params"].get("geometric_transformation", "pdelta")
+    return {"section": section, "geometric_transformation": transformation}
 
 
 def properties_table(path: str | Path = COLUMN_CONFIG) -> list[dict]:
     """One row per column of Tables 8-10: the model's mass, stiffness, frequency beside the paper's."""
     from mcgru.simulate import column
 
+    options = model_options(path)
     rows = []
     for split, columns in load_columns(path).items():
         for c in columns:
-            mass, stiffness, frequency = column.properties(c["height_m"], c["axial_ratio"])
+            mass, stiffness, frequency = column.properties(c["height_m"], c["axial_ratio"], **options)
             rows.append(dict(
                 split=split, index=c["index"], height_m=c["height_m"], axial_ratio=c["axial_ratio"],
                 mass_kg=mass, paper_mass_kg=c["paper_mass_kg"],
@@ -76,7 +90,7 @@ def plot_pushover(height: float, axial_ratio: float, out: str | Path) -> Path:
 
     from mcgru.simulate import column
 
-    drift, shear = column.cyclic_pushover(height, axial_ratio)
+    drift, shear = column.cyclic_pushover(height, axial_ratio, **model_options())
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 4.5))

@@ -115,16 +115,18 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {args.out}: directory {args.out.parent} does not exist")
     unit_record, dt = _load_record(args.record)
     ground = unit_record * args.pga  # records are at 1 g
-    simulator_config = cases.load_case(args.case)["simulator"]
-    simulator = importlib.import_module(f"mcgru.simulate.{simulator_config['name']}")
-    params = dict(simulator_config.get("params") or {})
+    simulator = importlib.import_module(f"mcgru.simulate.{cases.load_case(args.case)['simulator']['name']}")
+    params = cases.simulator_options(args.case)
     if args.case == "column":
         result = simulator.simulate(ground[None], dt, structure["height"], structure["axial_ratio"],
                                     progress=False, **params)
-        if result.status[0] != "ok":
+        if result.status[0] not in ("ok", "collapsed"):
             print(f"mcgru simulate: the analysis ended {result.status[0]!r}: {result.reason[0]}; "
                   f"no response written", file=sys.stderr)
             return 1
+        if result.status[0] == "collapsed":
+            print(f"mcgru simulate: the column collapsed ({result.reason[0]}); the history is "
+                  f"written up to there, NaN after", file=sys.stderr)
         displacement = result.displacement[0]
     else:
         displacement = simulator.simulate(ground[None], dt, structure["mass"], structure["stiffness"], **params)[0]
@@ -132,5 +134,5 @@ def run_simulate(args: argparse.Namespace) -> int:
     np.savetxt(args.out, table, delimiter=",", fmt="%.10g", comments="",
                header="time_s,ground_acceleration_m_s2,displacement_m")
     print(f"wrote {args.out} ({len(ground)} steps at dt = {dt} s, peak |displacement| "
-          f"{np.max(np.abs(displacement)):.4g} m)")
+          f"{np.nanmax(np.abs(displacement)):.4g} m)")
     return 0

@@ -12,10 +12,15 @@ environment variable ``MCGRU_DATA_DIR``, else ``data/``). Layout:
 * per split ``/<split>/cells`` [n, 3] int32 index triples (structure, record, PGA) into the
   arrays above; ``/<split>/responses`` [n, T] float32 displacement (m) of each triple,
   computed once (splits share no record, so no triple is in two splits); ``/<split>/status``
-  [n] int8 codes into `STATUS` and ``/<split>/reason`` [n] str (why an analysis is not "ok";
-  its response row is NaN, never zero-filled).
+  [n] int8 codes into `STATUS`, ``/<split>/reason`` [n] str (why an analysis is not "ok") and
+  ``/<split>/valid_steps`` [n] int32: a response is valid on steps ``t < valid_steps`` and NaN
+  after, never zero-filled. "ok" and "collapsed" analyses keep their history up to the first
+  step whose |drift| passes the case's ``truncation_drift`` (all T steps for SDOF cases and for
+  analyses that stay below it); "failed" and "timeout" ones have no trustworthy prefix
+  (valid_steps 0).
 * attributes: ``hash`` (sha256 hex), ``inputs`` (the canonical JSON that was hashed),
-  ``format``, ``case``, ``preset``, ``variant``, ``dt``, ``n_steps``, ``complete`` (True).
+  ``format``, ``case``, ``preset``, ``variant``, ``dt``, ``n_steps``, ``complete`` (True) and,
+  where the case has one, ``truncation_drift``.
 
 Every numeric dataset carries an HDF5 fletcher32 checksum. `verify` reads everything, so a
 truncated or damaged file fails on open or on read and is rebuilt with a message.
@@ -54,12 +59,14 @@ import numpy as np
 from mcgru.data import cases
 from mcgru.data.cases import SPLITS, DatasetSpec
 
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"
 """Version of the file layout above and of the order of the samples; enters the hash (bump it when
 either changes)."""
 
 STATUS = ("ok", "collapsed", "failed", "timeout")
 """Analysis outcomes, stored as int8 codes (index into this tuple)."""
+KEPT_STATUS = ("ok", "collapsed")
+"""Outcomes whose history (up to its valid steps) is a sample; the others are left out."""
 
 DATA_DIR_ENV = "MCGRU_DATA_DIR"
 RESIDUAL_WINDOW_S = 1.0
@@ -139,7 +146,7 @@ def verify(path: Path) -> str | None:
                 cells = f[split]["cells"][...]
                 n = cells.shape[0]
                 if (f[split]["responses"].shape != (n, n_steps) or f[split]["status"].shape != (n,)
-                        or f[split]["reason"].shape != (n,)):
+                        or f[split]["reason"].shape != (n,) or f[split]["valid_steps"].shape != (n,)):
                     return f"its {split} arrays have inconsistent shapes"
                 if n and (cells.min() < 0 or cells[:, 0].max() >= n_s or cells[:, 1].max() >= n_gm
                           or cells[:, 2].max() >= n_pga):
@@ -147,6 +154,7 @@ def verify(path: Path) -> str | None:
                 f[split]["responses"][...]
                 f[split]["status"][...]
                 f[split]["reason"][...]
+                f[split]["valid_steps"][...]
     except (OSError, KeyError, ValueError) as err:
         return f"it cannot be read ({err})"
     return None
@@ -251,6 +259,8 @@ def find_or_build(
         _write(f, spec, records, metadata, structures, properties, cells, responses, status, reason)
         f.attrs.update(hash=digest, inputs=inputs_json, format=FORMAT_VERSION, case=case, preset=preset,
                        variant=spec.variant, dt=spec.dt, n_steps=spec.n_steps)
+        if spec.truncation_drift is not None:
+            f.attrs["truncation_drift"] = spec.truncation_drift
         f.attrs["complete"] = True
     os.replace(tmp, path)
     _write_atomic(_sidecar(path, ".summary.json"), json.dumps(summarize(path), indent=1))
@@ -287,7 +297,8 @@ def _structure_inputs(spec: DatasetSpec) -> tuple[np.ndarray, dict[str, np.ndarr
         height = np.array([s["height"] for s in spec.structures])
         axial_ratio = np.array([s["axial_ratio"] for s in spec.structures])
         simulator = spec.simulator_module()
-        mass_stiffness = [simulator.properties(h, n)[:2] for h, n in zip(height, axial_ratio)]
+        model_options = {k: v for k, v in spec.simulator_params.items() if k in simulator.MODEL_OPTIONS}
+        mass_stiffness = [simulator.properties(h, n, **model_options)[:2] for h, n in zip(height, axial_ratio)]
         return np.array(mass_stiffness, dtype=np.float64).reshape(-1, 2), {
             "height": height, "axial_ratio": axial_ratio}
     return np.array([[s["mass"], s["stiffness"]] for s in spec.structures], dtype=np.float64).reshape(-1, 2), {}
@@ -303,17 +314,39 @@ def _cells(spec: DatasetSpec) -> dict[str, np.ndarray]:
     return out
 
 
-def _checked(spec, displacement, status, reason):
-    """float32 displacement [n, T] with NaN rows where not "ok"; non-finite "ok" rows -> "failed"."""
-    displacement = np.asarray(displacement, dtype=np.float32)
+def _checked(spec, displacement, status, reason, heights):
+    """Simulated rows as stored: float32 displacement [n, T] (NaN after each row's valid steps),
+    status and reason [n].
+
+    "ok" rows must be finite and "collapsed" rows a finite prefix (else they become "failed");
+    both are then cut at the first step whose |displacement| passes ``truncation_drift`` x
+    ``heights`` [n] (m; unused when the case has no truncation drift). "failed" and "timeout"
+    rows are NaN.
+    """
+    displacement = np.array(displacement, dtype=np.float32)
     status, reason = np.array(status, dtype=object), np.array(reason, dtype=object)
     unknown = set(status) - set(STATUS)
     if unknown:
         raise ValueError(f"simulator {spec.simulator} returned unknown statuses {sorted(unknown)}; valid: {STATUS}")
-    bad = (status == "ok") & ~np.all(np.isfinite(displacement), axis=1)
-    status[bad], reason[bad] = "failed", "non-finite displacement"
-    displacement[status != "ok"] = np.nan
+    prefix = valid_steps(displacement)
+    complete = prefix == displacement.shape[1]
+    finite_after = np.array([np.isfinite(row[n:]).any() for row, n in zip(displacement, prefix)], dtype=bool)
+    broken = ((status == "ok") & ~complete) | ((status == "collapsed") & ((prefix == 0) | finite_after))
+    status[broken], reason[broken] = "failed", "non-finite displacement"
+    keep = np.isin(status, KEPT_STATUS)
+    if spec.truncation_drift is not None:
+        beyond = np.abs(displacement) > spec.truncation_drift * np.asarray(heights, dtype=np.float64)[:, None]
+        first = np.where(beyond.any(axis=1), np.argmax(beyond, axis=1), displacement.shape[1])
+        prefix = np.minimum(prefix, first)
+    steps = np.arange(displacement.shape[1])
+    displacement[~keep[:, None] | (steps >= prefix[:, None])] = np.nan
     return displacement, status.astype(str), reason.astype(str)
+
+
+def valid_steps(responses: np.ndarray) -> np.ndarray:
+    """[n] int32: the number of leading finite steps of each response row [n, T]."""
+    finite = np.isfinite(responses)
+    return np.where(finite.all(axis=1), responses.shape[1], np.argmin(finite, axis=1)).astype(np.int32)
 
 
 def _ground_motions(spec, records, cells):
@@ -360,8 +393,9 @@ def _simulate_resumable(spec, simulator, records, structures, properties, cells,
     next_number = iter(range(max(numbers, default=-1) + 1, 10**9))
 
     def save(rows, displacement, status, reason):
-        displacement, status, reason = _checked(spec, displacement, status, reason)
         rows = np.asarray(rows, dtype=np.int64)
+        heights = properties["height"][everything[rows, 0]] if "height" in properties else None
+        displacement, status, reason = _checked(spec, displacement, status, reason, heights)
         part = parts_dir / f"part-{next(next_number):05d}.npz"
         tmp = part.with_name(part.stem + ".tmp.npz")
         np.savez(tmp, rows=rows, displacement=displacement, status=status, reason=reason)
@@ -446,6 +480,7 @@ def _write(f, spec, records, metadata, structures, properties, cells, responses,
                          maxshape=(None, spec.n_steps), **checked)  # maxshape: a split may be empty
         g.create_dataset("status", data=status[split], **checked)
         g.create_dataset("reason", data=np.asarray(reason[split], dtype=object), dtype=text)
+        g.create_dataset("valid_steps", data=valid_steps(responses[split]), **checked)
 
 
 def frequency_hz(mass, stiffness):
@@ -457,34 +492,51 @@ def _range(values) -> list[float] | None:
     return [float(np.min(values)), float(np.max(values))] if len(values) else None
 
 
+OUTCOMES = ("ok", "truncated", "collapsed", "failed", "timeout")
+"""Summary counts per analysis, a partition: "ok" = ended ok within the truncation drift,
+"truncated" = ended ok but passed it (kept up to there), then the other `STATUS` values."""
+
+
+def outcomes(status: np.ndarray, valid: np.ndarray, n_steps: int) -> np.ndarray:
+    """[n] str in `OUTCOMES` from status codes [n] and valid steps [n]."""
+    names = np.asarray(STATUS, dtype=object)[status]
+    names[(names == "ok") & (valid < n_steps)] = "truncated"
+    return names.astype(str)
+
+
 def summarize(path: Path) -> dict:
-    """Summary of a dataset: per split the samples (total, excluded = not "ok") and per
-    (split, structure) the inputs, number of analyses, counts per status, and the ranges over
-    its "ok" analyses of peak |displacement| (m) and residual displacement (m, |mean of the last
-    `RESIDUAL_WINDOW_S`|); with a height (column) also as drift, % of height.
+    """Summary of a dataset: per split the samples (analyses), kept (with a valid history) and
+    excluded (failed / timeout), and per (split, structure) the inputs, number of analyses,
+    counts per `OUTCOMES`, the range of peak |displacement| (m) over the kept histories' valid
+    steps and of residual displacement (m, |mean of the last `RESIDUAL_WINDOW_S`|) over the
+    complete "ok" ones; with a height (column) also as drift, % of height.
     """
     with h5py.File(path, "r") as f:
         structures = f["structures"][...]
         ids = f["structure_ids"].asstr()[...]
         props = {name: d[...] for name, d in f["structure_properties"].items()}
+        n_steps = int(f.attrs["n_steps"])
         window = max(1, round(RESIDUAL_WINDOW_S / float(f.attrs["dt"])))
         summary = {"file": str(path), "case": f.attrs["case"], "preset": f.attrs["preset"],
                    "variant": f.attrs["variant"], "hash": f.attrs["hash"], "splits": {}, "structures": []}
         for split in SPLITS:
             cells, status = f[split]["cells"][...], f[split]["status"][...]
-            responses = f[split]["responses"][...]
-            summary["splits"][split] = {"samples": int(len(cells)), "excluded": int(np.sum(status != 0))}
+            responses, valid = f[split]["responses"][...], f[split]["valid_steps"][...]
+            outcome = outcomes(status, valid, n_steps)
+            kept = np.isin(outcome, ("ok", "truncated", "collapsed"))
+            summary["splits"][split] = {"samples": int(len(cells)), "kept": int(kept.sum()),
+                                        "excluded": int((~kept).sum())}
             for s in dict.fromkeys(cells[:, 0].tolist()):
                 rows = cells[:, 0] == s
-                ok = rows & (status == 0)
-                peak = np.max(np.abs(responses[ok]), axis=1) if ok.any() else np.zeros(0)
-                residual = np.abs(np.mean(responses[ok][:, -window:], axis=1)) if ok.any() else np.zeros(0)
+                peak = np.nanmax(np.abs(responses[rows & kept]), axis=1) if (rows & kept).any() else np.zeros(0)
+                complete = rows & (outcome == "ok")
+                residual = np.abs(np.mean(responses[complete][:, -window:], axis=1))
                 mass, stiffness = structures[s]
                 entry = {"structure": str(ids[s]), "split": split, "mass_kg": float(mass),
                          "stiffness_N_per_m": float(stiffness), "frequency_Hz": float(frequency_hz(mass, stiffness)),
                          **{name: float(values[s]) for name, values in props.items()},
                          "analyses": int(rows.sum()),
-                         **{name: int(np.sum(rows & (status == code))) for code, name in enumerate(STATUS)},
+                         **{name: int(np.sum(rows & (outcome == name))) for name in OUTCOMES},
                          "peak_displacement_m": _range(peak), "residual_displacement_m": _range(residual)}
                 if "height" in props:
                     height = props["height"][s]
@@ -511,7 +563,8 @@ def format_summary(summary: dict) -> str:
         return "-" if r is None else f"{r[0] * scale:.{digits}g}..{r[1] * scale:.{digits}g}"
 
     drift = any("peak_drift_pct" in s for s in summary["structures"])
-    header = f"{'split':5} {'structure':12} {'mass kg':>9} {'k N/m':>9} {'f Hz':>6} {'n':>5} {'ok':>5} {'coll':>4} {'fail':>4} {'tout':>4}  "
+    header = (f"{'split':5} {'structure':12} {'mass kg':>9} {'k N/m':>9} {'f Hz':>6} {'n':>5} {'ok':>5} "
+              f"{'trunc':>5} {'coll':>4} {'fail':>4} {'tout':>4}  ")
     header += "peak drift %       residual drift %" if drift else "peak |x| m         residual |x| m"
     lines = [header]
     for s in summary["structures"]:
@@ -519,8 +572,8 @@ def format_summary(summary: dict) -> str:
         residual = s["residual_drift_pct"] if drift else s["residual_displacement_m"]
         lines.append(
             f"{s['split']:5} {s['structure']:12} {s['mass_kg']:9.4g} {s['stiffness_N_per_m']:9.4g} "
-            f"{s['frequency_Hz']:6.3g} {s['analyses']:5d} {s['ok']:5d} {s['collapsed']:4d} {s['failed']:4d} "
-            f"{s['timeout']:4d}  {fmt_range(peak):18} {fmt_range(residual)}"
+            f"{s['frequency_Hz']:6.3g} {s['analyses']:5d} {s['ok']:5d} {s['truncated']:5d} {s['collapsed']:4d} "
+            f"{s['failed']:4d} {s['timeout']:4d}  {fmt_range(peak):18} {fmt_range(residual)}"
         )
     counts = ", ".join(f"{k} {v['samples']} ({v['excluded']} excluded)" for k, v in summary["splits"].items())
     lines.append(f"samples: {counts}")

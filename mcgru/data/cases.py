@@ -1,8 +1,9 @@
 """Case definitions: `configs/cases/<case>.yaml` read, validated and resolved into a `DatasetSpec`.
 
 A case names its simulator and parameters, its PGAs (g), where its structures come from
-(`configs/structures/<source>.yaml`, one table per split), its named fixed structures and its
-presets. A preset picks, per split, the structures (``all`` or a list of table row numbers
+(`configs/structures/<source>.yaml`, one table per split, and optionally the ``section`` settings
+of the simulator's model), its named fixed structures, its presets and, for structures with a
+height, the ``truncation_drift`` that ends every history's valid part. A preset picks, per split, the structures (``all`` or a list of table row numbers
 ``no``) and the records (``all`` or the first n components of the record split of
 `mcgru.groundmotions.load_split`), and may override ``pga_g`` and ``chunk_size``.
 
@@ -39,6 +40,8 @@ SIMULATORS = ("linear", "bouc_wen", "column")
 """Modules under `mcgru.simulate`; ``column`` is parametrised by height and axial ratio."""
 
 _SELECT_ALL = "all"
+SECTION_KEY = "section"
+"""Key of a structure source file that is not a table: the simulator's ``section`` settings."""
 
 
 def check_choice(name: str, value, choices) -> None:
@@ -98,10 +101,9 @@ def load_structure_tables(source: str) -> dict[str, tuple[dict, ...]]:
     Rows are numbered by position from 1, as the paper's tables (a YAML key ``no`` would read
     as the boolean False, so the files do not carry the number as a key).
     """
+    tables = dict(_structure_source(source))
+    tables.pop(SECTION_KEY, None)
     path = structure_config_path(source)
-    if not path.is_file():
-        raise ValueError(f"structure source {source!r} has no file {path}")
-    tables = yaml.safe_load(path.read_text()) or {}
     checked = {}
     for table, rows in tables.items():
         if not isinstance(rows, list) or not rows:
@@ -113,22 +115,48 @@ def load_structure_tables(source: str) -> dict[str, tuple[dict, ...]]:
 
 
 @functools.lru_cache(maxsize=None)
+def _structure_source(source: str) -> dict:
+    path = structure_config_path(source)
+    if not path.is_file():
+        raise ValueError(f"structure source {source!r} has no file {path}")
+    return yaml.safe_load(path.read_text()) or {}
+
+
+def structure_section(source: str) -> dict | None:
+    """The ``section`` settings of a structure source (None when it has none)."""
+    section = _structure_source(source).get(SECTION_KEY)
+    if section is not None and not isinstance(section, dict):
+        _fail(structure_config_path(source), SECTION_KEY, "must be a mapping of section settings")
+    return section
+
+
+def simulator_options(case: str) -> dict:
+    """Keyword arguments of the case's simulator: ``simulator.params`` of the case and the
+    ``section`` of its structure source (when it has one)."""
+    config = load_case(case)
+    section = structure_section(config["structures"]["source"])
+    return {**(config["simulator"].get("params") or {}), **({"section": section} if section else {})}
+
+
+@functools.lru_cache(maxsize=None)
 def load_case(case: str) -> dict:
     """Read and validate `configs/cases/<case>.yaml`; raises ValueError naming file and key.
 
     Returns the YAML as a dict with keys simulator {name, params}, pga_g, structures {source,
     tables {split: table}}, fixed_structures {name: structure id "table/no"}, chunk_size,
-    presets {preset: {structures {split: selection}, records {split: selection}, pga_g?}}.
+    presets {preset: {structures {split: selection}, records {split: selection}, pga_g?}} and
+    optionally truncation_drift (a drift ratio; structures with a height only).
     """
     path = case_config_path(case)
     config = yaml.safe_load(path.read_text()) or {}
     required = ("simulator", "pga_g", "structures", "fixed_structures", "chunk_size", "presets")
+    optional = ("truncation_drift",)
     for key in required:
         if key not in config:
             _fail(path, key, "missing")
-    unknown = set(config) - set(required)
+    unknown = set(config) - set(required) - set(optional)
     if unknown:
-        _fail(path, ", ".join(sorted(unknown)), f"unknown keys; valid: {', '.join(required)}")
+        _fail(path, ", ".join(sorted(unknown)), f"unknown keys; valid: {', '.join(required + optional)}")
     simulator = config["simulator"]
     if not isinstance(simulator, dict) or simulator.get("name") not in SIMULATORS:
         _fail(path, "simulator.name", f"must be one of {', '.join(SIMULATORS)}")
@@ -144,6 +172,13 @@ def load_case(case: str) -> dict:
         if split_tables.get(split) not in tables:
             _fail(path, f"structures.tables.{split}", f"must name a table of {source}: {', '.join(tables)}")
     numbers = {split: {row["no"] for row in tables[split_tables[split]]} for split in SPLITS}
+    if "truncation_drift" in config:
+        drift = config["truncation_drift"]
+        collapse = (simulator.get("params") or {}).get("collapse_drift", drift)
+        if isinstance(drift, bool) or not isinstance(drift, (int, float)) or not 0 < drift <= collapse:
+            _fail(path, "truncation_drift", f"must be a drift ratio in (0, collapse_drift = {collapse}], got {drift!r}")
+        if not all("height_m" in row for split in SPLITS for row in tables[split_tables[split]]):
+            _fail(path, "truncation_drift", f"needs structures with a height (height_m); {source} has none")
 
     for name, structure_id in (config["fixed_structures"] or {}).items():
         table, _, no = str(structure_id).partition("/")
@@ -212,6 +247,8 @@ class DatasetSpec:
         a split's samples are all (structure, record, PGA) of those lists.
     pga_g: PGAs (g); dt (s) and n_steps of the records; chunk_size: analyses per saved chunk
         (how a build is cut for resuming; not part of what generates the data).
+    truncation_drift: |drift| (of the structure's height) past which a history's valid part
+        ends, or None (SDOF cases: every step valid).
     """
 
     case: str
@@ -226,10 +263,12 @@ class DatasetSpec:
     records: tuple[str, ...]
     splits: dict
     chunk_size: int
+    truncation_drift: float | None = None
 
     def generating_inputs(self) -> dict:
         """The JSON-able content that determines the data (hashed by `mcgru.data.cache`)."""
-        return {
+        truncation = {} if self.truncation_drift is None else {"truncation_drift": self.truncation_drift}
+        return {**truncation,
             "simulator": self.simulator,
             "simulator_params": self.simulator_params,
             "pga_g": list(self.pga_g),
@@ -322,7 +361,7 @@ def resolve(
         preset=preset,
         variant=variant_name(ground_motion_set, fixed_structure),
         simulator=simulator,
-        simulator_params=dict(config["simulator"].get("params") or {}),
+        simulator_params=simulator_options(case),
         pga_g=tuple(float(p) for p in entry.get("pga_g", config["pga_g"])),
         dt=float(groundmotions.DT),
         n_steps=int(groundmotions.N_STEPS),
@@ -330,4 +369,5 @@ def resolve(
         records=tuple(records),
         splits=splits,
         chunk_size=int(entry.get("chunk_size", config["chunk_size"])),
+        truncation_drift=None if "truncation_drift" not in config else float(config["truncation_drift"]),
     )

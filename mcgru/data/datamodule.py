@@ -3,14 +3,20 @@
 A sample is an index triple (structure, record, PGA) into arrays held once per split file:
 the unit-PGA records [n_gm, T] and the structures [n_s, 2]; only the responses [N, T] are per
 sample (each is distinct). A ground motion is scaled to its PGA when a sample is read.
-Analyses that did not end "ok" (column: collapsed / failed / timeout) are left out, with a
-logged count; `mcgru.data.cache.summarize` reports them per structure.
+Every analysis with a valid history is a sample: "ok" ones and, for the column, "collapsed"
+ones, each valid up to its ``valid_steps`` (the first step past the case's truncation drift,
+see `mcgru.data.cache`). "failed" and "timeout" analyses are left out, with a logged count;
+`mcgru.data.cache.summarize` reports every outcome per structure.
 
 Batch (default collate of `CaseDataset` items), normalised by `Scalers` fitted on the
-training split only:
+training split only (on the valid steps):
 ``ground_motion`` [B, T, 1], ``structure`` [B, 2] (mass, stiffness), ``response`` [B, T, 1]
-float32; ``structure_id`` [B] and ``record_id`` [B] long (the ``structure_id`` / ``record_id``
-keys of `structure_table` / `record_table` of the batch's split); ``pga`` [B] float32 in g.
+float32 (0 on invalid steps); ``mask`` [B, T, 1] bool, True on the valid steps (all True for
+SDOF cases); ``structure_id`` [B] and ``record_id`` [B] long (the ``structure_id`` /
+``record_id`` keys of `structure_table` / `record_table` of the batch's split); ``pga`` [B]
+float32 in g; ``status`` [B] long, the code of the analysis' outcome in
+`mcgru.data.cache.STATUS`; ``truncation_displacement`` [B] float32, the |displacement| (m) past
+which a history is truncated (truncation drift x height; inf for SDOF cases).
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from mcgru.data import cases
-from mcgru.data.cache import STATUS, build_dataset, frequency_hz
+from mcgru.data.cache import KEPT_STATUS, STATUS, build_dataset, frequency_hz
 from mcgru.data.cases import SPLITS
 from mcgru.data.scaling import Scalers
 
@@ -40,12 +46,19 @@ class CaseDataset(Dataset):
         structures: [n_s, 2] float32 normalised (mass, stiffness).
         pga_g: [n_pga] PGAs (g).
         cells: [N, 3] index triples.
-        responses: [N, T] float32 normalised displacement of each triple.
+        responses: [N, T] float32 normalised displacement of each triple, 0 after its valid steps.
+        valid_steps: [N] number of valid leading steps of each response.
+        status: [N] outcome codes (`mcgru.data.cache.STATUS`).
+        truncation_displacement: [n_s] float32 truncation drift x height (m), inf where none.
     """
 
-    def __init__(self, records, structures, pga_g, cells, responses):
+    def __init__(self, records, structures, pga_g, cells, responses, valid_steps, status,
+                 truncation_displacement):
         self.records, self.structures, self.pga_g = records, structures, np.asarray(pga_g, np.float32)
+        self.truncation_displacement = truncation_displacement
         self.cells, self.responses = cells, responses
+        self.valid_steps, self.status = valid_steps, status
+        self._steps = torch.arange(responses.shape[1])
 
     def __len__(self) -> int:
         return len(self.cells)
@@ -57,17 +70,20 @@ class CaseDataset(Dataset):
             "ground_motion": torch.from_numpy(self.records[r] * pga)[:, None],  # [T, 1]
             "structure": torch.from_numpy(self.structures[s]),  # [2]
             "response": torch.from_numpy(self.responses[index])[:, None],  # [T, 1]
+            "mask": (self._steps < int(self.valid_steps[index]))[:, None],  # [T, 1]
+            "status": torch.tensor(int(self.status[index]), dtype=torch.long),
             "structure_id": torch.tensor(s, dtype=torch.long),
             "record_id": torch.tensor(r, dtype=torch.long),
             "pga": torch.tensor(pga, dtype=torch.float32),
+            "truncation_displacement": torch.tensor(self.truncation_displacement[s]),
         }
 
 
 def _read_split(path, split: str) -> dict:
-    """Arrays of one split of a dataset file; only "ok" analyses are kept."""
+    """Arrays of one split of a dataset file; analyses with a valid history are kept."""
     with h5py.File(path, "r") as f:
         status = f[split]["status"][...]
-        ok = status == STATUS.index("ok")
+        ok = np.isin(status, [STATUS.index(name) for name in KEPT_STATUS])
         return {
             "path": path,
             "records": f["ground_motions"][...],
@@ -79,10 +95,21 @@ def _read_split(path, split: str) -> dict:
             "pga_g": f["pga_g"][...],
             "cells": f[split]["cells"][...][ok],
             "responses": f[split]["responses"][...][ok],
+            "valid_steps": f[split]["valid_steps"][...][ok],
+            "status": status[ok],
             "excluded": int(np.sum(~ok)),
+            "truncation_drift": float(f.attrs["truncation_drift"]) if "truncation_drift" in f.attrs else None,
             "dt": float(f.attrs["dt"]),
             "n_steps": int(f.attrs["n_steps"]),
         }
+
+
+def _truncation_displacement(split: dict) -> np.ndarray:
+    """[n_s] float32: truncation drift x height (m) per structure, inf when the case has none."""
+    n_structures = len(split["structures"])
+    if split["truncation_drift"] is None:
+        return np.full(n_structures, np.inf, dtype=np.float32)
+    return (split["truncation_drift"] * split["properties"]["height"]).astype(np.float32)
 
 
 class CaseDataModule(pl.LightningDataModule):
@@ -149,11 +176,11 @@ class CaseDataModule(pl.LightningDataModule):
         for split in SPLITS:
             self._splits[split] = _read_split(self.test_dataset_path if split == "test" else self.dataset_path, split)
             if self._splits[split]["excluded"]:
-                logger.warning("%s %s: %d %s analyses did not end 'ok' and are excluded",
+                logger.warning("%s %s: %d %s analyses failed or timed out and are excluded",
                                self.case, self.preset, self._splits[split]["excluded"], split)
         train = self._splits["train"]
         if self._given_scalers is None and not len(train["cells"]):
-            raise ValueError(f"{self.dataset_path} has no 'ok' training sample to fit the scalers on "
+            raise ValueError(f"{self.dataset_path} has no training sample to fit the scalers on "
                              f"(see its summary: {self.dataset_path}.summary.json)")
         if self._given_scalers is not None:
             self.fitted_scalers = self._given_scalers
@@ -168,7 +195,10 @@ class CaseDataModule(pl.LightningDataModule):
                 structures=sc.normalize("structure", data["structures"]).astype(np.float32),
                 pga_g=data["pga_g"],
                 cells=data["cells"],
-                responses=sc.normalize("response", data.pop("responses")).astype(np.float32),
+                responses=np.nan_to_num(sc.normalize("response", data.pop("responses")).astype(np.float32)),
+                valid_steps=data["valid_steps"],
+                status=data["status"],
+                truncation_displacement=_truncation_displacement(data),
             )  # the physical responses are dropped: one copy per sample in memory
 
     @property
@@ -187,8 +217,14 @@ class CaseDataModule(pl.LightningDataModule):
         self._require_setup()
         return self._splits["train"]["n_steps"]
 
+    @property
+    def truncation_drift(self) -> float | None:
+        """|drift| past which a history's valid part ends (column), None for SDOF cases."""
+        self._require_setup()
+        return self._splits["test"]["truncation_drift"]
+
     def excluded(self, split: str) -> int:
-        """Analyses of ``split`` left out because they did not end "ok"."""
+        """Analyses of ``split`` left out because they failed or timed out."""
         self._require_setup()
         return self._splits[split]["excluded"]
 

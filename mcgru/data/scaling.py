@@ -42,11 +42,11 @@ class Scalers:
         Args:
             ground_motion_peaks: [N] max |ground acceleration| (m/s²) of each training sample.
             structures: [n_s, 2] (mass kg, stiffness N/m) of the training structures.
-            responses: [N, T] training displacements (m).
+            responses: [N, T] training displacements (m), NaN on invalid steps.
         """
         return cls(
             np.max(np.abs(ground_motion_peaks)),
-            np.max(np.abs(responses)),
+            np.nanmax(np.abs(responses)),
             np.min(structures, axis=0),
             np.max(structures, axis=0),
         )

@@ -7,10 +7,12 @@ Everything here runs inside one process's global OpenSees domain: call it from a
 Model (units inside OpenSees: N, m, s, Pa):
 
 * one force-based element (``forceBeamColumn``, 3 Gauss-Lobatto points) from the fixed base to the
-  top node, ``PDelta`` transformation; lumped mass m = P / g at the top (horizontal and vertical);
+  top node, ``PDelta`` transformation (``Linear`` for ablations); lumped mass m = P / g at the top
+  (horizontal and vertical);
 * 2-D fibre section, 400 x 400 mm: confined core inside the hoop centre line and unconfined cover
-  (``Concrete04``, the Mander/Popovics curve with Karsan-Jirsa unloading, no tension), 12 Φ16 bars
-  (4 per face) in ``Steel02`` (Menegotto-Pinto);
+  (``Concrete04``, the Mander/Popovics curve with Karsan-Jirsa unloading, no tension; the core's
+  crushing strain regularised to the plastic-hinge length, see `regularised_crushing_strain`),
+  12 Φ16 bars (4 per face) in ``Steel02`` (Menegotto-Pinto);
 * gravity P = n · f'c · A_g applied first (10 load steps), then uniform horizontal excitation with
   Rayleigh damping; Newmark average acceleration.
 """
@@ -53,10 +55,14 @@ def import_opensees():
 class ColumnSection:
     """Ang et al. (1981) No. 3 (paper Section 3.3); lengths m, stresses Pa.
 
-    Not given in the paper, assumed: ``cover`` (clear, to the hoop) 20 mm; ``hoop_yield`` = the
-    bars' fy; confinement by the perimeter hoop's 2 legs each way, with every bar taken as
-    laterally restrained (the arching clear spacings w' run between adjacent bars, as with
-    cross-ties whose own steel is neglected).
+    Confinement from the source the paper cites, the PEER Structural Performance Database entry
+    of the specimen: volumetric transverse steel ratio ρ_s = ``transverse_steel_ratio`` = 0.028
+    and hoop yield stress ``hoop_yield`` = 320 MPa (the Φ12 @ 100 mm perimeter hoop alone would
+    give ρ_s ≈ 0.013; the rest comes from the inner hoop of the specimen). Mander's rectangular
+    model takes ρ_s / 2 in each direction, every bar laterally restrained (the arching clear
+    spacings w' run between adjacent bars). Not given by either source, assumed: ``cover``
+    (clear, to the hoop) 20 mm. `configs/structures/column.yaml` (``section``) sets these fields
+    for the datasets; the defaults here are the same values.
     """
 
     width: float = 0.400
@@ -65,16 +71,43 @@ class ColumnSection:
     bar_diameter: float = 0.016
     hoop_diameter: float = 0.012
     hoop_spacing: float = 0.100
-    hoop_legs: int = 2  # legs counted in the confining steel ratio, per direction
+    transverse_steel_ratio: float = 0.028  # ρ_s, volumetric (PEER SPD)
     cover: float = 0.020
     fy: float = 427e6
     fu: float = 670e6
     steel_modulus: float = 200e9
     steel_uniform_strain: float = 0.10  # strain at fu, for the Steel02 hardening ratio
-    hoop_yield: float = 427e6
+    hoop_yield: float = 320e6  # PEER SPD
     fc: float = 23.6e6  # f'c (unconfined cylinder strength)
     eps_c0: float = 0.002  # strain at f'c (unconfined)
     eps_spall: float = 0.005  # unconfined cover crushes (stress -> 0) beyond this strain
+
+    def __post_init__(self):
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+                    math.isfinite(value) and value > 0):
+                raise ValueError(f"section.{field.name} must be a finite number > 0, got {value!r}")
+        if self.transverse_steel_ratio >= 0.1:
+            raise ValueError("section.transverse_steel_ratio is the volumetric ratio ρ_s (e.g. "
+                             f"0.028), got {self.transverse_steel_ratio!r}")
+
+    @classmethod
+    def from_settings(cls, settings: "dict | ColumnSection | None") -> "ColumnSection":
+        """A section from a mapping of field overrides (e.g. the YAML ``section``), or as given.
+
+        Raises:
+            ValueError: an unknown field (listing the valid ones) or a value that is not > 0.
+        """
+        if settings is None:
+            return SECTION
+        if isinstance(settings, cls):
+            return settings
+        names = [field.name for field in dataclasses.fields(cls)]
+        unknown = sorted(set(settings) - set(names))
+        if unknown:
+            raise ValueError(f"unknown section setting(s) {', '.join(unknown)}; valid: {', '.join(names)}")
+        return cls(**settings)
 
     @property
     def gross_area(self) -> float:
@@ -119,11 +152,11 @@ def mander_confined(section: ColumnSection) -> tuple[float, float, float]:
         * (1 - clear_hoop_spacing / (2 * core)) ** 2
         / (1 - rho_cc)
     )
-    rho_one_way = s.hoop_legs * math.pi * s.hoop_diameter**2 / 4 / (s.hoop_spacing * core)
+    rho_one_way = s.transverse_steel_ratio / 2
     pressure = k_e * rho_one_way * s.hoop_yield / s.fc
     fcc = s.fc * (-1.254 + 2.254 * math.sqrt(1 + 7.94 * pressure) - 2 * pressure)
     eps_cc = s.eps_c0 * (1 + 5 * (fcc / s.fc - 1))
-    eps_cu = 0.004 + 1.4 * (2 * rho_one_way) * s.hoop_yield * s.steel_uniform_strain / fcc
+    eps_cu = 0.004 + 1.4 * s.transverse_steel_ratio * s.hoop_yield * s.steel_uniform_strain / fcc
     return fcc, eps_cc, eps_cu
 
 
@@ -131,10 +164,40 @@ SECTION = ColumnSection()
 TOP = 2  # node tag of the column top
 N_INTEGRATION_POINTS = 3
 """Gauss-Lobatto points of the force-based element. With 3, the base point's weight is H/6
-(0.13-0.35 m for H = 0.8-2.1 m), close to the Paulay-Priestley plastic-hinge length
-0.08 H + 0.022 fy[MPa] d_b (0.21-0.32 m), which limits the softening localisation of
-force-based elements (Coleman & Spacone 2001); 5 points (base weight H/20) crush the core at
-~2.5 % drift in the cyclic pushover instead of degrading gradually."""
+(0.13-0.35 m for H = 0.8-2.1 m), of the order of the Paulay-Priestley plastic-hinge length
+(0.21-0.32 m); 5 points (base weight H/20) crush the core at ~2.5 % drift in the cyclic
+pushover instead of degrading gradually. The remaining mismatch is regularised in the material
+(`regularised_crushing_strain`)."""
+TRANSFORMATIONS = {"pdelta": "PDelta", "linear": "Linear"}
+"""``geometric_transformation`` settings -> OpenSees ``geomTransf`` types; ``pdelta`` (the
+default) includes the P-Delta moment of the gravity load, ``linear`` leaves it out (ablations)."""
+
+
+def plastic_hinge_length(height: float, section: ColumnSection = SECTION) -> float:
+    """Paulay & Priestley (1992): L_p = 0.08 H + 0.022 f_y[MPa] d_b (m)."""
+    return 0.08 * height + 0.022 * (section.fy / 1e6) * section.bar_diameter
+
+
+def base_integration_weight(height: float) -> float:
+    """Weight of the base point of `N_INTEGRATION_POINTS`-point Gauss-Lobatto: H / (N (N - 1))."""
+    return height / (N_INTEGRATION_POINTS * (N_INTEGRATION_POINTS - 1))
+
+
+def regularised_crushing_strain(height: float, section: ColumnSection = SECTION) -> float:
+    """Core crushing strain scaled so that the base point's plastic rotation matches the hinge's.
+
+    A force-based element localises softening at its base point, whose length is the
+    integration weight w (H / 6), not the physical plastic-hinge length L_p: the drift capacity
+    follows w·(ε_cu − ε_cc) rather than L_p·(ε_cu − ε_cc). Scaling the post-peak strain range,
+    ε_cu' = ε_cc + (ε_cu − ε_cc) L_p / w, restores it (the plastic-hinge form of the
+    regularisation of Coleman & Spacone 2001). L_p / w is 1.6 for H = 0.8 m, 1.0 near
+    H = 1.35 m and 0.9 for H = 2.1 m.
+    """
+    _, eps_cc, eps_cu = mander_confined(section)
+    return eps_cc + (eps_cu - eps_cc) * plastic_hinge_length(height, section) / base_integration_weight(height)
+ELEMENT_ITERATIONS, ELEMENT_TOLERANCE = 50, 1e-12
+"""Iterations and tolerance of the force-based element's own state determination (OpenSees'
+defaults are 10 and 1e-12; 10 are not always enough once the core crushes at the base)."""
 CORE_FIBRES = 20  # fibre layers through the depth of the core (2-D section: depth only)
 GRAVITY_STEPS = 10
 
@@ -149,8 +212,12 @@ def column_mass(axial_ratio: float, section: ColumnSection = SECTION) -> float:
     return axial_load(axial_ratio, section) / G
 
 
-def build(ops, height: float, axial_ratio: float, section: ColumnSection = SECTION) -> float:
+def build(ops, height: float, axial_ratio: float, section: ColumnSection = SECTION,
+          geometric_transformation: str = "pdelta") -> float:
     """Wipe the domain, build the cantilever and apply the gravity load (held constant after).
+
+    Args:
+        geometric_transformation: a key of `TRANSFORMATIONS`.
 
     Returns:
         The top mass (kg).
@@ -168,7 +235,8 @@ def build(ops, height: float, axial_ratio: float, section: ColumnSection = SECTI
     ops.mass(TOP, mass, mass, 0.0)
 
     core, cover, steel = 1, 2, 3
-    fcc, eps_cc, eps_cu = mander_confined(s)
+    fcc, eps_cc, _ = mander_confined(s)
+    eps_cu = regularised_crushing_strain(height, s)
     ec = s.concrete_modulus
     ops.uniaxialMaterial("Concrete04", core, -fcc, -eps_cc, -eps_cu, ec)
     ops.uniaxialMaterial("Concrete04", cover, -s.fc, -s.eps_c0, -s.eps_spall, ec)
@@ -188,9 +256,9 @@ def build(ops, height: float, axial_ratio: float, section: ColumnSection = SECTI
     for y, n in ((y_bar, 4), (-y_bar, 4), (y_bar / 3, 2), (-y_bar / 3, 2)):
         ops.layer("straight", steel, n, s.bar_area, y, z_bar, y, -z_bar)
 
-    ops.geomTransf("PDelta", 1)
+    ops.geomTransf(TRANSFORMATIONS[geometric_transformation], 1)
     ops.beamIntegration("Lobatto", 1, 1, N_INTEGRATION_POINTS)
-    ops.element("forceBeamColumn", 1, 1, TOP, 1, 1)
+    ops.element("forceBeamColumn", 1, 1, TOP, 1, 1, "-iter", ELEMENT_ITERATIONS, ELEMENT_TOLERANCE)
 
     ops.timeSeries("Linear", 1)
     ops.pattern("Plain", 1, 1)
@@ -219,10 +287,11 @@ def tangent_lateral_stiffness(ops, mass: float) -> float:
     return mass * ops.eigen(1)[0]
 
 
-def properties(height: float, axial_ratio: float) -> tuple[float, float, float]:
+def properties(height: float, axial_ratio: float, section: ColumnSection = SECTION,
+               geometric_transformation: str = "pdelta") -> tuple[float, float, float]:
     """(mass kg, initial lateral stiffness N/m, natural frequency Hz) after gravity."""
     ops = import_opensees()
-    mass = build(ops, height, axial_ratio)
+    mass = build(ops, height, axial_ratio, section, geometric_transformation)
     stiffness = tangent_lateral_stiffness(ops, mass)
     ops.wipe()
     return mass, stiffness, math.sqrt(stiffness / mass) / (2 * math.pi)
@@ -302,6 +371,8 @@ def transient(
     collapse_drift: float,
     tolerance: float = DEFAULT_TOLERANCE,
     substeps: int = SUBSTEPS,
+    section: ColumnSection = SECTION,
+    geometric_transformation: str = "pdelta",
 ) -> tuple[np.ndarray, str, str]:
     """Build, apply gravity, then integrate the top's response to one horizontal record.
 
@@ -312,9 +383,12 @@ def transient(
         collapse_drift: |u| / H beyond which the analysis stops as "collapsed".
         tolerance: NormDispIncr tolerance, m.
         substeps: integration steps per record step (the excitation is linear in between).
+        section, geometric_transformation: the model (see `build`).
 
     Returns:
-        (displacement [T] m relative to the base, x[0] = 0; NaN unless status is "ok",
+        (displacement [T] m relative to the base, x[0] = 0: the whole history when "ok"; up to
+        and including the first step past the collapse drift when "collapsed", NaN after; all
+        NaN when "failed" or "timeout" (no trustworthy prefix);
         status "ok" | "collapsed" | "failed" | "timeout", reason: why it is not ok, or for an ok
         analysis how many steps the retry ladder rescued, "" when none).
     """
@@ -322,10 +396,10 @@ def transient(
     n_steps = ground_acceleration.shape[0]
     nan = np.full(n_steps, np.nan)
     try:
-        build(ops, height, axial_ratio)
+        build(ops, height, axial_ratio, section, geometric_transformation)
     except RuntimeError as err:
         return nan, "failed", str(err)
-    mass = column_mass(axial_ratio)
+    mass = column_mass(axial_ratio, section)
     k0 = tangent_lateral_stiffness(ops, mass)
     a0, a1 = rayleigh_coefficients(math.sqrt(k0 / mass))
 
@@ -366,7 +440,9 @@ def transient(
         if not math.isfinite(u):
             return nan, "failed", f"non-finite displacement at step {k}"
         if abs(u) > collapse_drift * height:
-            return nan, "collapsed", (
+            displacement[k] = u
+            displacement[k + 1:] = np.nan
+            return displacement, "collapsed", (
                 f"drift {abs(u) / height:.1%} > collapse limit {collapse_drift:.1%} at t = {k * dt:.2f} s"
             )
         displacement[k] = u
@@ -381,15 +457,41 @@ def transient(
 # --- cyclic pushover ---------------------------------------------------------------------------
 
 PUSHOVER_FALLBACK = (("NewtonLineSearch", "-type", "Bisection"), ("KrylovNewton",), ("ModifiedNewton", "-initial"))
+PUSHOVER_SUBSTEPS = 10
+"""A pushover step that no algorithm of `PUSHOVER_FALLBACK` completes is retried in this many
+sub-increments (crushing of the core at the section's edge can need them)."""
+
+
+def _pushover_fallback(ops, du: float) -> bool:
+    """Complete one displacement increment ``du`` (m) that Newton failed; True when done."""
+    done = False
+    for algorithm in PUSHOVER_FALLBACK:
+        ops.algorithm(*algorithm)
+        if ops.analyze(1) == 0:
+            done = True
+            break
+    if not done:
+        ops.integrator("DisplacementControl", TOP, 1, du / PUSHOVER_SUBSTEPS)
+        done = True
+        for _ in range(PUSHOVER_SUBSTEPS):
+            if not any(ops.algorithm(*algorithm) or ops.analyze(1) == 0
+                       for algorithm in (("Newton",), *PUSHOVER_FALLBACK)):
+                done = False
+                break
+        ops.integrator("DisplacementControl", TOP, 1, du)
+    ops.algorithm("Newton")
+    return done
 
 
 def cyclic_pushover(
     height: float, axial_ratio: float, drift_amplitudes=(0.0025, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04),
-    cycles: int = 2, drift_increment: float = 0.0005,
+    cycles: int = 2, drift_increment: float = 0.0005, section: ColumnSection = SECTION,
+    geometric_transformation: str = "pdelta",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Quasi-static displacement-controlled cycles at the top under constant gravity.
 
     Args:
+        section, geometric_transformation: the model (see `build`).
         drift_amplitudes: peak drift ratios u/H, each run ``cycles`` times (+ then -).
         drift_increment: drift per step.
 
@@ -397,7 +499,7 @@ def cyclic_pushover(
         (drift ratio [N], base shear N [N]) with base shear = -horizontal base reaction.
     """
     ops = import_opensees()
-    build(ops, height, axial_ratio)
+    build(ops, height, axial_ratio, section, geometric_transformation)
     ops.timeSeries("Linear", 3)
     ops.pattern("Plain", 3, 3)
     ops.load(TOP, 1.0, 0.0, 0.0)
@@ -415,15 +517,8 @@ def cyclic_pushover(
         ops.integrator("DisplacementControl", TOP, 1, du)
         ops.analysis("Static")
         for _ in range(n):
-            if ops.analyze(1) != 0:
-                for algorithm in PUSHOVER_FALLBACK:
-                    ops.algorithm(*algorithm)
-                    ok = ops.analyze(1)
-                    if ok == 0:
-                        break
-                ops.algorithm("Newton")
-                if ok != 0:
-                    raise RuntimeError(f"cyclic pushover did not converge at drift {drifts[-1]:.2%}")
+            if ops.analyze(1) != 0 and not _pushover_fallback(ops, du):
+                raise RuntimeError(f"cyclic pushover did not converge at drift {drifts[-1]:.2%}")
             ops.reactions()
             drifts.append(ops.nodeDisp(TOP, 1) / height)
             shears.append(-ops.nodeReaction(1, 1))

@@ -18,7 +18,13 @@ one model in the calling process): ``import mcgru`` never loads it.
 Statuses: "ok"; "collapsed" (|drift| > ``collapse_drift``); "failed" (no convergence after the
 retry ladder `_column_model.RETRY_LADDER`, gravity not converging, or worker processes dying twice
 while it ran);
-"timeout" (``time_limit_s`` reached). Rows of non-ok analyses are NaN, never zeros.
+"timeout" (``time_limit_s`` reached). A collapsed analysis keeps its history up to and including
+the first step past the collapse drift (NaN after); failed and timed-out rows are all NaN, never
+zeros.
+
+Model options of every function: ``section`` (a `ColumnSection`, or a mapping of its fields, e.g.
+the ``section`` of `configs/structures/column.yaml`; None: Ang et al. No. 3 with the PEER
+database's confinement) and ``geometric_transformation`` ("pdelta", the default, or "linear").
 """
 
 from __future__ import annotations
@@ -38,10 +44,14 @@ import numpy as np
 from mcgru.simulate import _column_model as model
 from mcgru.simulate._inputs import check_batch
 
-CODE_VERSION = "1"
+CODE_VERSION = "2"
 """Enters the dataset hash: bump when the model or the analysis changes its numbers."""
 
 STATUSES = ("ok", "collapsed", "failed", "timeout")
+TRANSFORMATIONS = tuple(model.TRANSFORMATIONS)
+MODEL_OPTIONS = ("section", "geometric_transformation")
+"""Keyword arguments that change the model (and so `properties`), not only the analysis."""
+ColumnSection = model.ColumnSection
 
 COLLAPSE_DRIFT = 0.10
 """Default collapse limit: |top displacement| / height."""
@@ -56,7 +66,8 @@ OpenSees that the per-step clock check cannot see); the analysis is reported as 
 
 @dataclasses.dataclass(frozen=True)
 class ColumnResult:
-    """Batch result. displacement [n, T] float64 m (NaN rows unless ok); status, reason [n] str."""
+    """Batch result. displacement [n, T] float64 m (collapsed: NaN after the collapse step;
+    failed / timeout: NaN rows); status, reason [n] str."""
 
     displacement: np.ndarray
     status: np.ndarray
@@ -69,22 +80,32 @@ class ColumnResult:
 
 
 @functools.lru_cache(maxsize=None)
-def _properties(height: float, axial_ratio: float) -> tuple[float, float, float]:
-    return model.properties(height, axial_ratio)
+def _properties(height: float, axial_ratio: float, section: ColumnSection,
+                geometric_transformation: str) -> tuple[float, float, float]:
+    return model.properties(height, axial_ratio, section, geometric_transformation)
 
 
-def properties(height: float, axial_ratio: float) -> tuple[float, float, float]:
+def properties(height: float, axial_ratio: float, *, section=None,
+               geometric_transformation: str = "pdelta") -> tuple[float, float, float]:
     """Mass, initial lateral stiffness and natural frequency of one column, from the model.
 
     Args:
         height: column height H (m), > 0. axial_ratio: n = P / (f'c A_g), in (0, 1).
+        section, geometric_transformation: model options (module docstring).
 
     Returns:
         (mass = P / g in kg, k = m ω₁² in N/m from the tangent after gravity, f = ω₁ / 2π in Hz).
         Cached: the model build is deterministic.
     """
     height, axial_ratio = _check_column(height, axial_ratio)
-    return _properties(height, axial_ratio)
+    return _properties(height, axial_ratio, *_model_options(section, geometric_transformation))
+
+
+def _model_options(section, geometric_transformation) -> tuple[ColumnSection, str]:
+    if geometric_transformation not in TRANSFORMATIONS:
+        raise ValueError(f"geometric_transformation {geometric_transformation!r} is not valid; "
+                         f"valid: {', '.join(TRANSFORMATIONS)}")
+    return ColumnSection.from_settings(section), geometric_transformation
 
 
 def _check_column(height, axial_ratio) -> tuple[float, float]:
@@ -96,7 +117,8 @@ def _check_column(height, axial_ratio) -> tuple[float, float]:
     return height, axial_ratio
 
 
-def cyclic_pushover(height: float = 1.6, axial_ratio: float = 0.38, **cycles) -> tuple[np.ndarray, np.ndarray]:
+def cyclic_pushover(height: float = 1.6, axial_ratio: float = 0.38, *, section=None,
+                    geometric_transformation: str = "pdelta", **cycles) -> tuple[np.ndarray, np.ndarray]:
     """Quasi-static cyclic pushover (paper Fig. 'hysteresis curves'); see
     `_column_model.cyclic_pushover` for ``drift_amplitudes``, ``cycles``, ``drift_increment``.
 
@@ -104,7 +126,9 @@ def cyclic_pushover(height: float = 1.6, axial_ratio: float = 0.38, **cycles) ->
         (drift ratio u/H [N], base shear N [N]).
     """
     height, axial_ratio = _check_column(height, axial_ratio)
-    return model.cyclic_pushover(height, axial_ratio, **cycles)
+    section, geometric_transformation = _model_options(section, geometric_transformation)
+    return model.cyclic_pushover(height, axial_ratio, section=section,
+                                 geometric_transformation=geometric_transformation, **cycles)
 
 
 # --- worker side -------------------------------------------------------------------------------
@@ -132,7 +156,7 @@ def _run_one(index: int, ag: np.ndarray, dt: float, height: float, axial_ratio: 
 # --- parent side -------------------------------------------------------------------------------
 
 def _check_inputs(ground_acceleration, dt, height, axial_ratio, time_limit_s, collapse_drift,
-                  tolerance, workers):
+                  tolerance, workers, section, geometric_transformation):
     ag, dt, params = check_batch(ground_acceleration, dt, height=height, axial_ratio=axial_ratio)
     if np.any(params["axial_ratio"] >= 1):
         raise ValueError(f"axial_ratio must lie in (0, 1), got max {params['axial_ratio'].max()!r}")
@@ -144,7 +168,11 @@ def _check_inputs(ground_acceleration, dt, height, axial_ratio, time_limit_s, co
         raise ValueError(f"tolerance must be > 0 (m), got {tolerance!r}")
     if workers is not None and (int(workers) != workers or workers < 1):
         raise ValueError(f"workers must be None (all cores) or an integer >= 1, got {workers!r}")
-    return ag, dt, params["height"], params["axial_ratio"]
+    section, geometric_transformation = _model_options(section, geometric_transformation)
+    options = dict(time_limit_s=float(time_limit_s), collapse_drift=float(collapse_drift),
+                   tolerance=float(tolerance), section=section,
+                   geometric_transformation=geometric_transformation)
+    return ag, dt, params["height"], params["axial_ratio"], options
 
 
 def simulate_iter(
@@ -157,6 +185,8 @@ def simulate_iter(
     time_limit_s: float = TIME_LIMIT_S,
     collapse_drift: float = COLLAPSE_DRIFT,
     tolerance: float = model.DEFAULT_TOLERANCE,
+    section=None,
+    geometric_transformation: str = "pdelta",
 ) -> Iterator[tuple[int, np.ndarray, str, str]]:
     """Run the analyses in worker processes; the iterator yields each as it completes (any order).
 
@@ -166,11 +196,9 @@ def simulate_iter(
         An iterator of (row index, displacement [T] m, status, reason), exactly once per row.
         Inputs are checked (ValueError) when this is called, before any analysis starts.
     """
-    ag, dt, heights, ratios = _check_inputs(
-        ground_acceleration, dt, height, axial_ratio, time_limit_s, collapse_drift, tolerance, workers
-    )
-    options = dict(time_limit_s=float(time_limit_s), collapse_drift=float(collapse_drift),
-                   tolerance=float(tolerance))
+    ag, dt, heights, ratios, options = _check_inputs(
+        ground_acceleration, dt, height, axial_ratio, time_limit_s, collapse_drift, tolerance, workers,
+        section, geometric_transformation)
     n_workers = min(int(workers or os.cpu_count() or 1), ag.shape[0])
     return _iterate(ag, dt, heights, ratios, n_workers, options)
 
@@ -253,6 +281,8 @@ def simulate(
     progress=None,
     collapse_drift: float = COLLAPSE_DRIFT,
     tolerance: float = model.DEFAULT_TOLERANCE,
+    section=None,
+    geometric_transformation: str = "pdelta",
 ) -> ColumnResult:
     """Top displacement of RC columns under horizontal ground motion, one analysis per row.
 
@@ -266,15 +296,18 @@ def simulate(
         collapse_drift: |u| / H beyond which an analysis stops as "collapsed".
         tolerance: NormDispIncr tolerance of the Newton iterations (m); the retry ladder relaxes
             it at most tenfold, so an unreachable value (e.g. 1e-300) plants a "failed" case.
+        section, geometric_transformation: model options (module docstring).
 
     Returns:
-        ColumnResult(displacement [n, T] float64 m relative to the base with x[:, 0] = 0, NaN rows
-        where status != "ok"; status [n] in `STATUSES`; reason [n]: why not ok, or for an ok
-        analysis how many steps the retry ladder rescued, "" when none).
+        ColumnResult(displacement [n, T] float64 m relative to the base with x[:, 0] = 0; a
+        collapsed row holds its history up to the step past the collapse drift, NaN after;
+        failed / timeout rows are NaN; status [n] in `STATUSES`; reason [n]: why not ok, or for
+        an ok analysis how many steps the retry ladder rescued, "" when none).
     """
     ag = np.asarray(ground_acceleration, dtype=np.float64)
     results = simulate_iter(ag, dt, height, axial_ratio, workers=workers, time_limit_s=time_limit_s,
-                            collapse_drift=collapse_drift, tolerance=tolerance)
+                            collapse_drift=collapse_drift, tolerance=tolerance, section=section,
+                            geometric_transformation=geometric_transformation)
     n = ag.shape[0]
     displacement = np.full(ag.shape, np.nan)
     status = np.empty(n, dtype=object)
