@@ -37,6 +37,27 @@ STOP_REASON_TAG = "mcgru.stop_reason"
 SCHEDULERS = ("none", "cosine", "plateau")
 
 
+class PooledR2(R2Score):
+    """R² = 1 − RSS / TSS pooled over every value seen, at any scale (NaN for a constant target).
+
+    torchmetrics' `R2Score` scores RSS or TSS within an absolute 1e-4 of zero as exactly 0
+    (torchmetrics 1.x, "near constant targets"): displacements in metres have RSS of that size
+    for any small or accurate subset, which silently became R² = 1.0. Same states, update and
+    distributed reduction as `R2Score`; only the final formula differs.
+    """
+
+    def compute(self) -> torch.Tensor:
+        tss = self.sum_squared_error - self.sum_error ** 2 / self.total
+        return 1 - self.residual / tss
+
+
+def r2_score(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """`PooledR2` of one set of values (any shape)."""
+    metric = PooledR2()
+    metric.update(prediction.flatten(), target.flatten())
+    return metric.compute()
+
+
 def displacement_metrics(prefix: str, *, sync: bool = True) -> MetricCollection:
     """MSE (m²), MAE (m) and R² pooled over every time step of every sample.
 
@@ -45,8 +66,17 @@ def displacement_metrics(prefix: str, *, sync: bool = True) -> MetricCollection:
     """
     options = {"sync_on_compute": sync}
     return MetricCollection({"mse": MeanSquaredError(**options),
-                             "mae": MeanAbsoluteError(**options), "r2": R2Score(**options)},
+                             "mae": MeanAbsoluteError(**options), "r2": PooledR2(**options)},
                             prefix=f"{prefix}/")
+
+
+def valid_steps(mask: torch.Tensor, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The valid steps (``mask`` [B, T, 1] True) of each tensor [B, T, 1], flattened; the whole
+    tensors when every step is valid (SDOF cases: the same numbers, digit for digit, as
+    without a mask)."""
+    if bool(mask.all()):
+        return tensors
+    return tuple(tensor[mask] for tensor in tensors)
 
 
 class SurrogateModule(pl.LightningModule):
@@ -123,8 +153,7 @@ class SurrogateModule(pl.LightningModule):
     def _loss(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """(MSE over the valid steps, prediction [B, T, 1])."""
         prediction = self(batch["ground_motion"], batch["structure"])
-        mask = batch["mask"]
-        return nn.functional.mse_loss(prediction[mask], batch["response"][mask]), prediction
+        return nn.functional.mse_loss(*valid_steps(batch["mask"], prediction, batch["response"])), prediction
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         if self.train_window is not None:  # [B, T, 1] -> [B, train_window, 1]
@@ -144,8 +173,8 @@ class SurrogateModule(pl.LightningModule):
         batch_size = len(batch["response"])
         self.log(VAL_LOSS, loss, on_epoch=True, sync_dist=True, prog_bar=True,
                  batch_size=batch_size)
-        mask = batch["mask"]
-        self.val_metrics.update(self._metres(prediction[mask]), self._metres(batch["response"][mask]))
+        prediction, target = valid_steps(batch["mask"], prediction, batch["response"])
+        self.val_metrics.update(self._metres(prediction), self._metres(target))
         self.log_dict(self.val_metrics, on_epoch=True, batch_size=batch_size)
 
     def configure_optimizers(self):

@@ -1,0 +1,204 @@
+"""Every analysis kept, valid up to the truncation drift: exact prefixes, masked scores, outcomes.
+
+The column tests run real OpenSees analyses (test column 1 under three test records at 0.5 g:
+one stays below the truncation drift, one passes it and ends ok, one collapses).
+"""
+
+from __future__ import annotations
+
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from torchmetrics.functional import mean_absolute_error, mean_squared_error, pearson_corrcoef
+
+from mcgru import reports
+from mcgru.data import CaseDataModule, build_dataset, cache, cases
+from mcgru.evaluation import evaluate, masked_pearson
+from mcgru.lightning_module import SurrogateModule
+from mcgru.simulate import column
+
+
+@pytest.fixture(scope="module")
+def column_case(tmp_path_factory):
+    """A column dataset (smoke preset at 0.5 g, 3 test records) and its configs folder."""
+    root = tmp_path_factory.mktemp("column")
+    configs = root / "configs"
+    shutil.copytree(cases.CONFIG_DIR, configs)
+    path = configs / "cases" / "column.yaml"
+    smoke = "    records: {train: 2, val: 1, test: 1}\n    pga_g: [0.2]"
+    assert smoke in path.read_text()
+    path.write_text(path.read_text().replace(smoke, "    records: {train: 1, val: 1, test: 3}\n    pga_g: [0.5]"))
+    patch = pytest.MonkeyPatch()
+    patch.setattr(cases, "CONFIG_DIR", configs)
+    cases.load_case.cache_clear()
+    try:
+        yield build_dataset("column", "smoke", data_dir=root / "data", progress=False), root / "data"
+    finally:
+        patch.undo()
+        cases.load_case.cache_clear()
+
+
+def test_every_column_history_is_the_simulators_up_to_the_truncation_drift(column_case):
+    path, _ = column_case
+    with h5py.File(path) as f:
+        records, pga = f["ground_motions"][...], f["pga_g"][...]
+        height = f["structure_properties"]["height"][...]
+        ratio = f["structure_properties"]["axial_ratio"][...]
+        cells = f["test"]["cells"][...]
+        stored, valid = f["test"]["responses"][...], f["test"]["valid_steps"][...]
+        status = [cache.STATUS[code] for code in f["test"]["status"][...]]
+        drift = f.attrs["truncation_drift"]
+    s = cells[:, 0]
+    truth = column.simulate(records[cells[:, 1]] * pga[cells[:, 2], None], 0.02, height[s], ratio[s],
+                            progress=False, **cases.simulator_options("column"))
+    assert sorted(status) == ["collapsed", "ok", "ok"] and status == list(truth.status)
+    n_steps = stored.shape[1]
+    for row in range(len(cells)):
+        beyond = np.flatnonzero(np.abs(truth.displacement[row]) > drift * height[s[row]])
+        expected = beyond[0] if len(beyond) else n_steps
+        assert valid[row] == expected
+        np.testing.assert_array_equal(stored[row, :expected], truth.displacement[row, :expected].astype(np.float32))
+        assert np.isnan(stored[row, expected:]).all()
+    assert sorted(valid < n_steps) == [False, True, True]  # one complete, one truncated ok, one collapse
+    summary = cache.load_summary(path)
+    test_column = next(row for row in summary["structures"] if row["split"] == "test")
+    assert {k: test_column[k] for k in cache.OUTCOMES} == {
+        "ok": 1, "truncated": 1, "collapsed": 1, "failed": 0, "timeout": 0}
+    assert summary["splits"]["test"] == {"samples": 3, "kept": 3, "excluded": 0}
+    assert max(test_column["peak_drift_pct"]) <= 100 * drift
+
+
+def test_the_datamodule_serves_every_kept_history_with_its_mask(column_case):
+    path, data_dir = column_case
+    dm = CaseDataModule("column", "smoke", data_dir=data_dir, batch_size=3)
+    dm.setup("test")
+    batch = next(iter(dm.test_dataloader()))
+    with h5py.File(path) as f:
+        valid = f["test"]["valid_steps"][...]
+        height = f["structure_properties"]["height"][...]
+    assert len(dm.dataset("test")) == 3 and dm.excluded("test") == 0
+    assert batch["mask"][..., 0].sum(dim=1).tolist() == valid.tolist()
+    assert (batch["response"][~batch["mask"]] == 0).all()  # invalid steps hold 0, not NaN
+    test_column = dm.structure_table("test")[0]["structure_id"]
+    assert batch["truncation_displacement"].tolist() == pytest.approx([0.05 * height[test_column]] * 3)
+    assert dm.truncation_drift == 0.05
+
+
+def test_masked_scores_equal_the_scores_of_the_valid_steps_by_hand():
+    """evaluate(), the subset table and the exceedance counts over the valid steps, in numpy."""
+    rng = np.random.default_rng(0)
+    n, steps = 6, 40
+    target = np.cumsum(rng.standard_normal((n, steps)), axis=1) * 1e-3
+    prediction = target + 3e-4 * rng.standard_normal((n, steps))
+    valid = np.array([40, 25, 7, 40, 12, 33])
+    limit = np.full(n, 0.008)
+    mask = np.arange(steps)[None, :] < valid[:, None]
+    structure = np.array([0, 0, 0, 1, 1, 1])
+    batch = {"ground_motion": torch.zeros(n, steps, 1), "structure": torch.zeros(n, 2),
+             "response": torch.tensor(np.where(mask, target, 0.0), dtype=torch.float32)[..., None],
+             "mask": torch.tensor(mask)[..., None], "status": torch.zeros(n, dtype=torch.long),
+             "structure_id": torch.tensor(structure), "record_id": torch.arange(n),
+             "pga": torch.full((n,), 0.5), "truncation_displacement": torch.tensor(limit, dtype=torch.float32)}
+
+    class Fixed(torch.nn.Module):
+        def forward(self, ground_motion, structure):
+            return torch.tensor(prediction, dtype=torch.float32)[..., None]
+
+    unit = {"ground_motion_scale": torch.tensor(1.0, dtype=torch.float64),
+            "response_scale": torch.tensor(1.0, dtype=torch.float64),
+            "structure_min": torch.zeros(2, dtype=torch.float64), "structure_max": torch.ones(2, dtype=torch.float64)}
+    result = evaluate(Fixed(), [batch], unit)
+    p, t = prediction.astype(np.float32)[mask], target.astype(np.float32)[mask]
+    assert result.metrics["test/mse"] == pytest.approx(np.mean((p - t) ** 2), rel=1e-5)
+    assert result.metrics["test/mae"] == pytest.approx(np.mean(np.abs(p - t)), rel=1e-5)
+    assert result.metrics["test/r2"] == pytest.approx(1 - np.sum((p - t) ** 2) / np.sum((t - t.mean()) ** 2), rel=1e-5)
+    ci = [np.corrcoef(prediction[i, :valid[i]], target[i, :valid[i]])[0, 1] for i in range(n)]
+    np.testing.assert_allclose(result.ci, ci, rtol=1e-5)
+    assert np.isnan(result.target[~mask]).all() and result.valid_steps.tolist() == valid.tolist()
+
+    exceeded = valid < steps
+    flagged = np.abs(prediction.astype(np.float32)).max(axis=1) > limit
+    assert result.metrics["test/exceed_tp"] == np.sum(exceeded & flagged)
+    assert result.metrics["test/exceed_fn"] == np.sum(exceeded & ~flagged)
+    assert result.metrics["test/exceed_fp"] == np.sum(~exceeded & flagged)
+    tp = np.sum(exceeded & flagged)
+    assert result.metrics["test/exceed_recall"] == pytest.approx(tp / exceeded.sum())
+
+    table = reports.subset_table(result, [{"structure_id": 0, "mass": 1.0, "stiffness": 1.0},
+                                          {"structure_id": 1, "mass": 2.0, "stiffness": 2.0}])
+    for row in table.itertuples():
+        rows = structure == row.structure_id
+        error = (prediction[rows] - target[rows]).astype(np.float32)[mask[rows]]
+        assert row.mae == pytest.approx(np.abs(error).mean(), rel=1e-5)
+        assert row.n_truncated == exceeded[rows].sum() and row.n_collapsed == 0
+        assert row.exceed_tp + row.exceed_fn == exceeded[rows].sum()
+
+
+def test_sdof_scores_are_those_of_every_step(tmp_path):
+    """An SDOF case's mask is all True: the loss is nn.functional.mse_loss of the whole batch and
+    the scores equal those of every step computed without a mask, digit for digit."""
+    build_dataset("linear", "smoke", data_dir=tmp_path, progress=False)
+    dm = CaseDataModule("linear", "smoke", data_dir=tmp_path, batch_size=8)
+    dm.setup("test")
+    torch.manual_seed(0)
+    network = torch.nn.GRU(1, 4, batch_first=True)
+
+    class Net(torch.nn.Module):
+        def forward(self, ground_motion, structure):
+            return network(ground_motion)[0][..., :1]
+
+    batch = next(iter(dm.test_dataloader()))
+    assert batch["mask"].all()
+    module = SurrogateModule(Net())
+    loss, prediction = module._loss(batch)
+    assert torch.equal(loss, torch.nn.functional.mse_loss(prediction, batch["response"]))
+
+    result = evaluate(Net(), dm.test_dataloader(), dm.scalers)
+    prediction = torch.from_numpy(result.prediction).flatten()
+    target = torch.from_numpy(result.target).flatten()
+    assert result.metrics["test/mse"] == float(mean_squared_error(prediction, target))
+    assert result.metrics["test/mae"] == float(mean_absolute_error(prediction, target))
+    r2 = 1 - torch.sum((prediction - target) ** 2) / torch.sum((target - target.mean()) ** 2)
+    assert result.metrics["test/r2"] == pytest.approx(float(r2), rel=1e-5)
+    unmasked_ci = pearson_corrcoef(torch.from_numpy(result.prediction).T.double(),
+                                   torch.from_numpy(result.target).T.double())
+    np.testing.assert_allclose(result.ci, unmasked_ci.numpy(), rtol=1e-12)
+    assert not any(key.startswith("test/exceed") for key in result.metrics)
+    assert "n_truncated" not in reports.subset_table(result, dm.structure_table("test"))
+
+
+def test_r2_of_millimetre_displacements_is_not_rounded_to_one():
+    """torchmetrics' R2Score scores a residual sum below 1e-4 as a perfect 1.0; ours does not."""
+    from mcgru.lightning_module import r2_score
+
+    target = torch.linspace(-1e-3, 1e-3, 200) ** 3 * 1e6  # metres, |x| <= 1 mm
+    prediction = target + 1e-4 * torch.sin(torch.arange(200.0))
+    by_hand = 1 - torch.sum((prediction - target) ** 2) / torch.sum((target - target.mean()) ** 2)
+    assert 0.5 < by_hand < 0.999
+    assert float(r2_score(prediction, target)) == pytest.approx(float(by_hand), rel=1e-5)
+
+
+def test_masked_pearson_of_full_rows_is_pearson():
+    x, y = torch.randn(3, 50, dtype=torch.float64), torch.randn(3, 50, dtype=torch.float64)
+    full = torch.ones(3, 50, dtype=torch.bool)
+    torch.testing.assert_close(masked_pearson(x, y, full), pearson_corrcoef(x.T, y.T), rtol=1e-12, atol=0)
+
+
+def test_quick_and_paper_column_presets_keep_every_analysis_count():
+    assert cases.resolve("column", "quick").sample_counts() == {"train": 300, "val": 60, "test": 150}
+    assert cases.resolve("column", "paper").sample_counts() == {"train": 3000, "val": 240, "test": 150}
+
+
+@pytest.mark.slow
+def test_quick_column_dataset_keeps_every_analysis(tmp_path):
+    """`mcgru data column --preset quick` from an empty cache: every analysis is a sample."""
+    path = build_dataset("column", "quick", data_dir=tmp_path, progress=False)
+    dm = CaseDataModule("column", "quick", data_dir=tmp_path)
+    dm.setup("fit")
+    assert {s: len(dm.dataset(s)) for s in cases.SPLITS} == {"train": 300, "val": 60, "test": 150}
+    assert all(dm.excluded(s) == 0 for s in cases.SPLITS)
+    summary = cache.load_summary(path)
+    assert all(row["failed"] == row["timeout"] == 0 for row in summary["structures"])
