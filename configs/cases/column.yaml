@@ -22,11 +22,11 @@ presets:
     structures: {train: all, val: all, test: all}
     records: {train: all, val: all, test: all}
   quick:                    # 300 / 60 / 150 analyses: minutes to build and to train on a CPU
-    structures:
-      train: [1, 6, 15, 16, 25, 30]   # Table 8: the corners of the grid and two inside
+    structures:             # Table 8, a checkerboard of its 6 heights x 5 axial ratios: every
+      train: [2, 4, 6, 7, 9, 11, 14, 16, 18, 19, 21, 23, 26, 28, 30]   # height and ratio, both tall corners
       val: all
       test: all
-    records: {train: 10, val: 4, test: all}
+    records: {train: 4, val: 4, test: all}
   smoke:                    # 2 / 1 / 1 analyses: seconds, for tests
     structures: {train: [7], val: [1], test: [1]}
     records: {train: 2, val: 1, test: 1}
