@@ -10,6 +10,7 @@ data:
   fixed_structure: null        # a case's fixed structure (e.g. baseline) for the GRU/LSTM baselines
   sign_flip: false             # training augmentation: (-ground motion, -response), exact for systems at rest
   train_window: null           # train on the first N steps of each sample (exact from rest); null: all T
+  structure_scaling: linear    # linear | log: mass and stiffness (or their logs) mapped to [-1, 1]
 optim:                         # Adam on MSE of the normalised displacement, as in the paper
   lr: 1.0e-3
   weight_decay: 0.0

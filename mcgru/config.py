@@ -20,6 +20,7 @@ from lightning.pytorch.accelerators import AcceleratorRegistry
 from lightning.pytorch.strategies import StrategyRegistry
 
 from mcgru.data.cases import CASES, GROUND_MOTION_SETS, PRESETS, fixed_structure_names
+from mcgru.data.scaling import STRUCTURE_SCALINGS
 from mcgru.lightning_module import SCHEDULERS
 from mcgru.models import MODELS, build_model
 
@@ -95,6 +96,7 @@ SCHEMA: dict[str, Any] = {
         "fixed_structure": _text(optional=True),
         "sign_flip": _flag,
         "train_window": _number(int, low=1, optional=True),
+        "structure_scaling": _choice(STRUCTURE_SCALINGS),
     },
     "optim": {
         "lr": _number(float, low=0, low_open=True),

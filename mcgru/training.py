@@ -45,7 +45,7 @@ def datamodule(config: dict, *, scalers: dict | None = None, ground_motion_set: 
         num_workers=data["num_workers"], data_dir=data["data_dir"],
         ground_motion_set=ground_motion_set or data["ground_motion_set"],
         fixed_structure=data["fixed_structure"] if fixed_structure == "config" else fixed_structure,
-        scalers=scalers, seed=config["seed"])
+        scalers=scalers, structure_scaling=data["structure_scaling"], seed=config["seed"])
 
 
 def train_ranges(dm: CaseDataModule) -> dict[str, list[float]]:

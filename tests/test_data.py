@@ -301,6 +301,20 @@ def test_scalers_map_training_data_into_unit_range_and_invert():
         torch.testing.assert_close(back, tensor, rtol=1e-5, atol=1e-7)
 
 
+def test_log_structure_scaling_maps_the_logs_into_unit_range_and_back():
+    """structure_log: log(mass), log(stiffness) min-max mapped; a log-midpoint lands on 0."""
+    columns = np.array([[77e3, 16.4e6], [231e3, 336e6]])
+    scalers = Scalers.fit(np.array([1.0]), columns, np.ones((1, 3)), structure_log=True)
+    midpoint = np.sqrt(columns[0] * columns[1])  # geometric mean: 0 in log coordinates
+    np.testing.assert_allclose(scalers.normalize("structure", np.vstack([columns, midpoint])),
+                               [[-1, -1], [1, 1], [0, 0]], atol=1e-12)
+    rebuilt = Scalers.from_state(scalers.state_dict())
+    assert rebuilt.structure_log and not Scalers.from_state(Scalers.fit(
+        np.array([1.0]), columns, np.ones((1, 3))).state_dict()).structure_log
+    x = torch.tensor([[146e3, 38e6], [250e3, 13.4e6]], dtype=torch.float64)  # test columns 1, 2
+    torch.testing.assert_close(rebuilt.denormalize("structure", rebuilt.normalize("structure", x)), x)
+
+
 def test_degenerate_structure_column_maps_to_zero_and_back():
     scalers = Scalers.fit(np.array([1.0]), np.array([[220.0, 90e3]]), np.ones((1, 3)))
     assert scalers.normalize("structure", np.array([[220.0, 90e3]])).tolist() == [[0.0, 0.0]]

@@ -33,7 +33,7 @@ from torch.utils.data import DataLoader, Dataset
 from mcgru.data import cases
 from mcgru.data.cache import KEPT_STATUS, STATUS, build_dataset, frequency_hz
 from mcgru.data.cases import SPLITS
-from mcgru.data.scaling import Scalers
+from mcgru.data.scaling import STRUCTURE_SCALINGS, Scalers
 
 logger = logging.getLogger(__name__)
 
@@ -124,6 +124,8 @@ class CaseDataModule(pl.LightningDataModule):
         fixed_structure: name of a case's fixed structure ("baseline"): one structure in
             every split (the paper's GRU/LSTM baselines).
         scalers: a `Scalers` or its state dict (from a checkpoint) instead of fitting.
+        structure_scaling: "linear" or "log": the map of mass and stiffness to [-1, 1]
+            (`mcgru.data.scaling`) when the scalers are fitted here.
         seed: seed of the training loader's shuffling.
     """
 
@@ -138,10 +140,13 @@ class CaseDataModule(pl.LightningDataModule):
         ground_motion_set: str = "farfield",
         fixed_structure: str | None = None,
         scalers=None,
+        structure_scaling: str = "linear",
         seed: int = 0,
     ):
         super().__init__()
         cases.check_request(case, preset, ground_motion_set, fixed_structure)
+        cases.check_choice("structure scaling", structure_scaling, STRUCTURE_SCALINGS)
+        self.structure_scaling = structure_scaling
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 0:
@@ -187,7 +192,7 @@ class CaseDataModule(pl.LightningDataModule):
         else:
             peaks = np.max(np.abs(train["records"]), axis=1)[train["cells"][:, 1]] * train["pga_g"][train["cells"][:, 2]]
             self.fitted_scalers = Scalers.fit(peaks, train["structures"][np.unique(train["cells"][:, 0])],
-                                              train["responses"])
+                                              train["responses"], structure_log=self.structure_scaling == "log")
         sc = self.fitted_scalers
         for split, data in self._splits.items():
             self._datasets[split] = CaseDataset(

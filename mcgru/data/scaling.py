@@ -4,7 +4,10 @@
   (sign-preserving, 0 stays 0).
 * ``structure`` [.., 2] (mass, stiffness): per column 2 (x - min) / (max - min) - 1 over the
   training structures; a column with a single value (one training structure, the fixed-structure
-  baselines) maps to 0 and back to that value.
+  baselines) maps to 0 and back to that value. With ``structure_log`` the same map acts on
+  log(x): for the column, whose stiffness spans 16-336 MN/m (k ∝ 1/H³), a linear map puts the
+  flexible columns, which respond most, within 5 % of -1; in log coordinates they spread evenly,
+  and the natural frequency log ω = (log k − log m) / 2 is a linear function of the inputs.
 
 Validation and test values may fall outside [-1, 1] (Table 2 spans more than Table 1): they
 are scaled with the training statistics, never refitted. `Scalers.state_dict` gives plain
@@ -17,6 +20,7 @@ import numpy as np
 import torch
 
 NAMES = ("ground_motion", "structure", "response")
+STRUCTURE_SCALINGS = ("linear", "log")
 
 
 class Scalers:
@@ -24,11 +28,15 @@ class Scalers:
 
     _STATE_KEYS = ("ground_motion_scale", "response_scale", "structure_min", "structure_max")
 
-    def __init__(self, ground_motion_scale: float, response_scale: float, structure_min, structure_max):
+    def __init__(self, ground_motion_scale: float, response_scale: float, structure_min, structure_max,
+                 structure_log: bool = False):
         self.ground_motion_scale = float(ground_motion_scale)
         self.response_scale = float(response_scale)
         self.structure_min = np.asarray(structure_min, dtype=np.float64).reshape(-1)
         self.structure_max = np.asarray(structure_max, dtype=np.float64).reshape(-1)
+        self.structure_log = bool(structure_log)
+        if self.structure_log and np.any(self.structure_min <= 0):
+            raise ValueError("structure_log needs structures > 0")
         for name, value in (("ground_motion_scale", self.ground_motion_scale), ("response_scale", self.response_scale)):
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {value!r}")
@@ -36,19 +44,21 @@ class Scalers:
             raise ValueError("structure_min and structure_max must have one shape and min <= max")
 
     @classmethod
-    def fit(cls, ground_motion_peaks, structures, responses) -> Scalers:
+    def fit(cls, ground_motion_peaks, structures, responses, structure_log: bool = False) -> Scalers:
         """Fit on training data.
 
         Args:
             ground_motion_peaks: [N] max |ground acceleration| (m/s²) of each training sample.
             structures: [n_s, 2] (mass kg, stiffness N/m) of the training structures.
             responses: [N, T] training displacements (m), NaN on invalid steps.
+            structure_log: map log(mass), log(stiffness) instead of mass, stiffness.
         """
         return cls(
             np.max(np.abs(ground_motion_peaks)),
             np.nanmax(np.abs(responses)),
             np.min(structures, axis=0),
             np.max(structures, axis=0),
+            structure_log,
         )
 
     def state_dict(self) -> dict[str, torch.Tensor]:
@@ -57,6 +67,7 @@ class Scalers:
             "response_scale": torch.tensor(self.response_scale, dtype=torch.float64),
             "structure_min": torch.tensor(self.structure_min, dtype=torch.float64),
             "structure_max": torch.tensor(self.structure_max, dtype=torch.float64),
+            "structure_log": torch.tensor(self.structure_log),
         }
 
     @classmethod
@@ -68,7 +79,7 @@ class Scalers:
             value = state[key]
             return value.detach().cpu().double().numpy() if isinstance(value, torch.Tensor) else np.asarray(value, float)
 
-        return cls(*(plain(key) for key in cls._STATE_KEYS))
+        return cls(*(plain(key) for key in cls._STATE_KEYS), structure_log=bool(state.get("structure_log", False)))
 
     def _affine(self, name: str):
         """(offset, scale) with normalized = (x - offset) / scale; a degenerate column has scale inf."""
@@ -77,9 +88,11 @@ class Scalers:
         if name == "response":
             return np.zeros(1), np.array([self.response_scale])
         if name == "structure":
-            half_range = (self.structure_max - self.structure_min) / 2
-            centre = (self.structure_max + self.structure_min) / 2
-            return centre, np.where(half_range > 0, half_range, np.inf)
+            low, high = self.structure_min, self.structure_max
+            if self.structure_log:
+                low, high = np.log(low), np.log(high)
+            half_range = (high - low) / 2
+            return (high + low) / 2, np.where(half_range > 0, half_range, np.inf)
         raise ValueError(f"unknown scaler {name!r}; valid: {', '.join(NAMES)}")
 
     @staticmethod
@@ -88,13 +101,21 @@ class Scalers:
             return torch.as_tensor(values, dtype=x.dtype if x.is_floating_point() else torch.float32, device=x.device)
         return values.astype(x.dtype if np.issubdtype(np.asarray(x).dtype, np.floating) else np.float64)
 
+    def _logged(self, name: str) -> bool:
+        return name == "structure" and self.structure_log
+
     def normalize(self, name: str, x):
         """Physical units -> [-1, 1] (on the training split); same type, dtype and device as ``x``."""
         offset, scale = self._affine(name)
+        if self._logged(name):
+            x = x.log() if isinstance(x, torch.Tensor) else np.log(x)
         return (x - self._like(offset, x)) / self._like(scale, x)
 
     def denormalize(self, name: str, x):
         """Inverse of `normalize`; a degenerate structure column returns its single value."""
         offset, scale = self._affine(name)
         finite_scale = np.where(np.isfinite(scale), scale, 0.0)
-        return x * self._like(finite_scale, x) + self._like(offset, x)
+        y = x * self._like(finite_scale, x) + self._like(offset, x)
+        if self._logged(name):
+            return y.exp() if isinstance(y, torch.Tensor) else np.exp(y)
+        return y
