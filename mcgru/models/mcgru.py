@@ -17,14 +17,25 @@ products stay inside the time loop, which runs in a custom autograd function wit
 hand-written backward (back-propagation through time) so autograd holds one node per layer
 instead of ~10 per time step. Weight gradients are summed over time in one product after the
 loop. Tensors inside a layer are time-major, [T, B, F].
+
+On CUDA the loop would launch ~36,000 small kernels per training step (T = 1500, two layers);
+there `MCGRULayer` runs `mcgru.models.fused_scan.FusedMCGRUScan` instead (two Triton kernels,
+the whole time loop inside each; its docstring gives the design and limits). Outside those
+limits, without triton, and on a CPU, `_MCGRUScan` runs: it is the CPU path and the reference.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from torch import nn
+
+from mcgru.models import fused_scan  # imports triton only when a CUDA tensor asks for it
+
+FUSED_ON_CPU = False
+"""Tests only: run the fused Triton scan on CPU tensors too (needs TRITON_INTERPRET=1, slow)."""
 
 
 def check_sizes(**sizes: int) -> None:
@@ -115,6 +126,27 @@ class _MCGRUScan(torch.autograd.Function):
         return grad_gates, grad_w_hrz, grad_w_hh, None
 
 
+_warned_no_triton = False
+
+
+def _fused_scan(gates_x: torch.Tensor, *weights: torch.Tensor):
+    """`FusedMCGRUScan` where it applies (CUDA, triton importable, size and dtype in its limits).
+
+    None otherwise; triton is imported only when a CUDA tensor (or FUSED_ON_CPU) asks for it.
+    """
+    global _warned_no_triton
+    if not (gates_x.is_cuda or FUSED_ON_CPU):
+        return None
+    if not fused_scan.available():
+        if not _warned_no_triton:
+            warnings.warn(f"MC-GRU runs its torch time loop on CUDA, slowly: "
+                          f"{fused_scan.unavailable_reason()}; `pip install mcgru[gpu]` brings it",
+                          RuntimeWarning, stacklevel=3)
+            _warned_no_triton = True
+        return None
+    return fused_scan.FusedMCGRUScan if fused_scan.supports(gates_x, *weights) else None
+
+
 class MCGRULayer(nn.Module):
     """One MC-GRU layer (eq. 2-6) over a whole sequence.
 
@@ -149,10 +181,16 @@ class MCGRULayer(nn.Module):
         zeros = s.new_zeros(s.shape[0], 2 * hidden)
         bias = self.bias_x + torch.cat((zeros, s), dim=1)  # [B, 3H]: S enters the candidate only
         gates_x = nn.functional.linear(x, self.weight_x).add_(bias)  # all steps, [T, B, 3H]
+        keep_for_backward = torch.is_grad_enabled() and any(
+            t.requires_grad for t in (gates_x, self.weight_hrz, self.weight_hh))
+        fused = _fused_scan(gates_x, self.weight_hrz, self.weight_hh)
+        if fused is not None:  # float32 weights and arithmetic whatever gates_x's dtype
+            try:
+                return fused.apply(gates_x, self.weight_hrz, self.weight_hh, keep_for_backward)
+            except fused_scan.launch_errors() as err:  # cannot compile on this GPU: the loop
+                fused_scan.refuse(gates_x, err)
         # under autocast gates_x comes in half precision: the recurrence runs in that dtype
         w_hrz, w_hh = self.weight_hrz.to(gates_x.dtype), self.weight_hh.to(gates_x.dtype)
-        keep_for_backward = torch.is_grad_enabled() and any(
-            t.requires_grad for t in (gates_x, w_hrz, w_hh))
         return _MCGRUScan.apply(gates_x, w_hrz, w_hh, keep_for_backward)
 
 
