@@ -1,7 +1,7 @@
 """The fused Triton scan against the torch scan (the reference), on CPU tensors in Triton's interpreter.
 
 `TRITON_INTERPRET=1` is read when a kernel is decorated, i.e. when `mcgru.models._triton_kernels`
-is first imported; mcgru imports it lazily (only for CUDA tensors or `FUSED_ON_CPU`), so setting
+is first imported; mcgru imports it lazily (only for CUDA tensors or `USE_FUSED = True`), so setting
 the variable here, before the first use, is early enough even when another package imported
 triton itself. Where triton is not importable the interpreter tests skip with the reason; the
 fallback tests run everywhere.
@@ -113,7 +113,7 @@ def test_fused_scan_takes_bfloat16_gates_and_computes_in_float32():
 @pytest.fixture
 def fused_on_cpu(monkeypatch):
     """MCGRULayer takes the fused path on CPU tensors (as it does on CUDA ones)."""
-    monkeypatch.setattr(mcgru_module, "FUSED_ON_CPU", True)
+    monkeypatch.setattr(mcgru_module, "USE_FUSED", True)
 
 
 @interpreted
@@ -134,7 +134,7 @@ def test_mcgru_through_the_fused_scan_equals_the_cpu_path(num_layers, hidden, mo
 
     weights = torch.randn(5, 10, 3)
     reference = outputs_and_gradients()
-    monkeypatch.setattr(mcgru_module, "FUSED_ON_CPU", True)
+    monkeypatch.setattr(mcgru_module, "USE_FUSED", True)
     calls = []
     monkeypatch.setattr(FusedMCGRUScan, "apply",
                         lambda *a, _apply=FusedMCGRUScan.apply: calls.append(1) or _apply(*a))
@@ -162,13 +162,15 @@ def test_mcgru_trains_under_bf16_autocast_through_the_fused_scan(fused_on_cpu):
 def test_cpu_tensors_take_the_torch_loop_unless_asked(monkeypatch):
     gates_x, w = torch.zeros(2, 1, 3 * 4), torch.zeros(4, 4)
     assert mcgru_module._fused_scan(gates_x, w, w) is None  # what users get on a CPU
-    monkeypatch.setattr(mcgru_module, "FUSED_ON_CPU", True)
+    monkeypatch.setattr(mcgru_module, "USE_FUSED", True)
     expected = FusedMCGRUScan if fused_scan.available() else None
     assert mcgru_module._fused_scan(gates_x, w, w) is expected
     # outside the kernel's limits: the loop
     big = torch.zeros(2, 1, 3 * (fused_scan.MAX_HIDDEN + 1))
     assert mcgru_module._fused_scan(big, w, w) is None
     assert mcgru_module._fused_scan(gates_x.double(), w.double(), w.double()) is None
+    monkeypatch.setattr(mcgru_module, "USE_FUSED", False)  # the loop everywhere
+    assert mcgru_module._fused_scan(gates_x, w, w) is None
 
 
 @interpreted
@@ -188,7 +190,7 @@ def test_a_kernel_that_cannot_compile_falls_back_to_the_loop(fused_on_cpu, monke
     x, s = torch.randn(2, 5, 1), torch.randn(2, 2)
     with pytest.warns(RuntimeWarning, match="OutOfResources.*torch loop"):
         out = net(x, s)
-    monkeypatch.setattr(mcgru_module, "FUSED_ON_CPU", False)
+    monkeypatch.setattr(mcgru_module, "USE_FUSED", None)
     torch.testing.assert_close(out, net(x, s), rtol=0, atol=0)
     assert not fused_scan.supports(torch.zeros(1, 1, 12), torch.zeros(4, 4))
 
@@ -213,7 +215,7 @@ def test_without_triton_mcgru_trains_on_the_torch_loop():
         net = MCGRU(hidden_size=8, num_layers=2)
         x, s = torch.randn(3, 7, 1), torch.randn(3, 2)
         reference = net(x, s)
-        m.FUSED_ON_CPU = True  # as a CUDA tensor would: ask for the fused scan
+        m.USE_FUSED = True  # as a CUDA tensor would: ask for the fused scan
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             out = net(x, s)

@@ -26,21 +26,24 @@ module runs the whole loop inside one kernel per direction:
   ∂L/∂W_hh = Σ_t g_h[t]^T (r_t ⊙ h_{t-1}).
 
 Limits (anything outside them runs `_MCGRUScan`, the torch loop, which stays the reference):
-- hidden size 1 .. MAX_HIDDEN = 128 (three [HP, HP] float32 weight tiles live in registers /
-  shared memory for the whole loop; above 128 they would spill). Any size, power of two or not.
+- hidden size 1 .. MAX_HIDDEN = 128, power of two or not. The three [HP, HP] float32 weight
+  tiles stay in shared memory for the whole loop: ~50 KB at HP = 64, ~200 KB at HP = 128, which
+  fits an H100 (227 KB per block) but not an A100 (164 KB) or smaller GPUs, where those sizes
+  fail to launch (OutOfResources) and fall back to the loop (below).
 - gates_x float32, bfloat16 or float16 (autocast gives half precision); weights any of those.
   Arithmetic and the saved activations are float32 whatever the input dtype; the states come
   back in gates_x's dtype, the gradients in each input's dtype. float64 runs the torch loop.
-- float32 inputs use IEEE float32 products (`input_precision="ieee"`: no TF32, so results match
-  the CPU scan to ~1e-6 relative); half-precision inputs use TF32 products, finer than their
-  own rounding.
+- float32 inputs use IEEE float32 products (`input_precision="ieee"`: FMA, no TF32, so results
+  match the CPU scan to ~1e-6 relative; `FLOAT32_PRECISION = "tf32x3"` is the faster option);
+  half-precision inputs use TF32 tensor-core products, finer than their own rounding.
 - batch: any size; rows are tiled by BLOCK_B = 16 (tl.dot needs >= 16 rows), the last tile
   masked. One program per tile: B = 64 runs 4 programs, so small batches leave most of a big
   GPU idle; the loop is latency-bound, not throughput-bound.
 - memory for training: the saved activations, 4 float32 values per step, row and hidden unit
   (states and r, z, h̃), as the CPU scan keeps.
-- launch configuration (BLOCK_B, NUM_WARPS) is a first guess, not tuned on a GPU yet;
-  `scripts/gpu_check.py` times the alternatives. A kernel that fails to compile on a GPU
+- launch configuration: BLOCK_B = 16 and `WARPS` (warps per program by precision and padded
+  hidden size) are chosen from sm_90 builds made without a GPU (the fewest warps whose time loop
+  has no register spills), not from GPU timings yet; `scripts/gpu_check.py` times alternatives. A kernel that fails to compile on a GPU
   (Triton's CompilationError or OutOfResources) is refused for that size and dtype with a
   warning, and the torch loop runs instead. No CUDA-graph variant of the loop exists yet.
 
@@ -48,7 +51,7 @@ triton is imported only when a CUDA tensor first reaches `MCGRULayer` (module
 `mcgru.models._triton_kernels`); where it is not importable, `available()` is False,
 `unavailable_reason()` says why, and CUDA runs the torch loop (a warning once). Tests run these
 kernels on CPU tensors under Triton's interpreter (`TRITON_INTERPRET=1`, set before triton is
-imported) through `mcgru.models.mcgru.FUSED_ON_CPU`.
+imported) through `mcgru.models.mcgru.USE_FUSED = True`.
 """
 
 from __future__ import annotations
@@ -63,7 +66,22 @@ MAX_HIDDEN = 128
 BLOCK_B = 16
 """Batch rows per program (>= 16, a power of two: tl.dot's minimum tile)."""
 NUM_WARPS: int | None = None
-"""Warps per program; None: 4, or 8 for hidden sizes above 64."""
+"""Warps per program; None: `WARPS[precision][padded hidden]`."""
+FLOAT32_PRECISION = "ieee"
+"""`tl.dot` precision for float32 gates_x: "ieee" (exact float32 products, the default) or
+"tf32x3" (three TF32 tensor-core products, about twice fewer instructions per step on sm_90;
+its accuracy against the CPU scan is measured by scripts/gpu_check.py, not yet on a GPU)."""
+HALF_PRECISION = "tf32"
+"""`tl.dot` precision for bf16/fp16 gates_x (TF32 products: finer than the inputs' rounding)."""
+WARPS = {
+    "ieee": {16: 4, 32: 8, 64: 16, 128: 32},
+    "tf32": {16: 4, 32: 4, 64: 8, 128: 16},
+    "tf32x3": {16: 4, 32: 4, 64: 8, 128: 16},
+}
+"""Warps per program by dot precision and padded hidden size: the fewest at which the sm_90
+build keeps the time loop free of register spills (local-memory loads and stores), read off
+`triton.compile(..., target=GPUTarget("cuda", 90, 32))` on a machine without a GPU. Fewer warps
+spill massively for float32 FMA dots (a 6 KB stack per thread at hidden 64, 4 warps)."""
 DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 """Dtypes of gates_x the kernels accept."""
 
@@ -124,16 +142,52 @@ def _block_hidden(hidden: int) -> int:
     return max(16, 1 << (hidden - 1).bit_length())
 
 
-def _num_warps(block_hidden: int) -> int:
-    if NUM_WARPS is not None:
-        return NUM_WARPS
-    return 8 if block_hidden >= 128 else 4
-
-
-def _launch_options(gates_x: torch.Tensor, hidden: int) -> dict:
+def launch_options(dtype: torch.dtype, hidden: int) -> dict:
+    """Constexprs and num_warps of both kernels for gates_x of `dtype` and `hidden` units."""
     block_h = _block_hidden(hidden)
-    precision = "ieee" if gates_x.dtype == torch.float32 else "tf32"
-    return dict(BLOCK_B=BLOCK_B, BLOCK_H=block_h, PRECISION=precision, num_warps=_num_warps(block_h))
+    precision = FLOAT32_PRECISION if dtype == torch.float32 else HALF_PRECISION
+    warps = NUM_WARPS if NUM_WARPS is not None else WARPS[precision][block_h]
+    return dict(BLOCK_B=BLOCK_B, BLOCK_H=block_h, PRECISION=precision, num_warps=warps)
+
+
+_SIGNATURE_DTYPES = {torch.float32: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}
+
+
+def compile_for(dtype: torch.dtype, hidden: int, keep: bool = True, arch: int = 90,
+                **options) -> dict:
+    """Build both kernels ahead of time for CUDA compute capability `arch` (no GPU needed).
+
+    The launch options are `launch_options(dtype, hidden)`, overridden by `options` (BLOCK_B,
+    PRECISION, num_warps). Returns {"forward": CompiledKernel, "backward": CompiledKernel}: their
+    `.asm` holds ttgir, ptx and cubin, `.metadata.shared` the shared memory. Tests use it to
+    check that the kernels build for a GPU and keep their time loop free of register spills.
+    """
+    import triton
+    from triton.backends.compiler import GPUTarget
+    from triton.compiler import ASTSource
+
+    kernels = _load()[0]
+    if kernels is None:
+        raise RuntimeError(unavailable_reason())
+    constants = {**launch_options(dtype, hidden), **options}
+    num_warps = constants.pop("num_warps")
+    gates, f32 = f"*{_SIGNATURE_DTYPES[dtype]}", "*fp32"
+    scalars = {"steps": "i32", "batch": "i32", "hidden": "i32"}
+    signatures = {
+        "forward": {"gates_x_ptr": gates, "w_hrz_ptr": f32, "w_hh_ptr": f32, "states_ptr": f32,
+                    "act_ptr": f32, **scalars},
+        "backward": {"grad_states_ptr": gates, "states_ptr": f32, "act_ptr": f32, "w_hrz_ptr": f32,
+                     "w_hh_ptr": f32, "grad_gates_ptr": f32, **scalars},
+    }
+    built = {}
+    for name, signature in signatures.items():
+        constexprs = {**constants, **({"KEEP": keep} if name == "forward" else {})}
+        source = ASTSource(fn=getattr(kernels, f"{name}_kernel"),
+                           signature={**signature, **dict.fromkeys(constexprs, "constexpr")},
+                           constexprs=constexprs)
+        built[name] = triton.compile(source, target=GPUTarget("cuda", arch, 32),
+                                     options={"num_warps": num_warps})
+    return built
 
 
 class _Device:
@@ -169,7 +223,7 @@ class FusedMCGRUScan(torch.autograd.Function):
         states[0] = 0  # the initial state; states[t + 1] = h_t
         act = gates_x.new_empty(steps if keep_for_backward else 1, batch, hidden3,
                                 dtype=torch.float32)
-        options = _launch_options(gates_x, hidden)
+        options = launch_options(gates_x.dtype, hidden)
         with _Device(gates_x):
             _load()[0].forward_kernel[(-(-batch // options["BLOCK_B"]),)](
                 gates_x, w_hrz32, w_hh32, states, act, steps, batch, hidden,

@@ -34,8 +34,10 @@ from torch import nn
 
 from mcgru.models import fused_scan  # imports triton only when a CUDA tensor asks for it
 
-FUSED_ON_CPU = False
-"""Tests only: run the fused Triton scan on CPU tensors too (needs TRITON_INTERPRET=1, slow)."""
+USE_FUSED: bool | None = None
+"""Which scan `MCGRULayer` runs: None (default) the fused Triton scan on CUDA tensors, the
+torch loop elsewhere; False the torch loop everywhere (the benchmark's baseline); True the fused
+scan on CPU tensors too (tests only: needs TRITON_INTERPRET=1, and is slow)."""
 
 
 def check_sizes(**sizes: int) -> None:
@@ -132,10 +134,10 @@ _warned_no_triton = False
 def _fused_scan(gates_x: torch.Tensor, *weights: torch.Tensor):
     """`FusedMCGRUScan` where it applies (CUDA, triton importable, size and dtype in its limits).
 
-    None otherwise; triton is imported only when a CUDA tensor (or FUSED_ON_CPU) asks for it.
+    None otherwise; triton is imported only when a CUDA tensor (or USE_FUSED) asks for it.
     """
     global _warned_no_triton
-    if not (gates_x.is_cuda or FUSED_ON_CPU):
+    if USE_FUSED is False or not (gates_x.is_cuda or USE_FUSED):
         return None
     if not fused_scan.available():
         if not _warned_no_triton:
