@@ -11,6 +11,11 @@ On CPU it runs with torch's default thread count and with one thread.
 Inference per response: the surrogate's forward pass over a batch divided by its size, against
 each case's simulator (`mcgru.simulate.linear`, `.bouc_wen`, `.column`) on the paper's
 validation/test structures; a simulator module that is missing is reported "unavailable".
+
+On CUDA `gpu_benchmarks` adds the GPU rows (key "gpu" of bench.json): training step and
+inference at B = 64, T = 1500, hidden 64, 2 layers in float32 and bf16-mixed for MC-GRU (the
+fused Triton scan), MC-GRU's torch loop and cuDNN's nn.GRU, and MC-GRU's responses per second
+at a batch of 1024 against the OpenSees column's seconds per analysis.
 """
 
 from __future__ import annotations
@@ -253,6 +258,8 @@ def run(out: str | Path = "bench.json", *, quick: bool = False, device: str | No
         entry["surrogate_s_per_response"] = surrogate
         if entry["status"] == "ok":
             entry["speedup"] = entry["simulator_s_per_response"] / surrogate
+    gpu = gpu_benchmarks(GPU_QUICK if quick else GPU_FULL, torch_device, cases) \
+        if device == "cuda" else None
     results = {
         "device": device,
         "device_name": _device_name(torch_device),
@@ -263,6 +270,8 @@ def run(out: str | Path = "bench.json", *, quick: bool = False, device: str | No
         "training_step": training,
         "inference": cases,
     }
+    if gpu is not None:
+        results["gpu"] = gpu
     print(format_table(results))
     Path(out).write_text(json.dumps(results, indent=2) + "\n")
     print(f"\nwritten {out}")
@@ -300,4 +309,158 @@ def format_table(results: dict) -> str:
             notes += f", analyses: {', '.join(entry['analysis_status'])}"
         lines.append(f"  {case:<9}  {entry['simulator_s_per_response']:>13.3e}  {surrogate}  "
                      f"{entry['speedup']:>9.3g}  {notes}")
+    if "gpu" in results:
+        lines += ["", format_gpu_table(results["gpu"])]
     return "\n".join(lines)
+
+
+# --- GPU rows (`make bench` on a CUDA machine): the fused scan against cuDNN and the loop ------
+
+GPU_FULL = dict(batch=64, steps=1500, hidden=64, layers=2, repeats=5, warmup=2,
+                surrogate_batch=1024)
+GPU_QUICK = dict(batch=4, steps=50, hidden=8, layers=2, repeats=2, warmup=1, surrogate_batch=32)
+"""Sizes of the GPU rows: the issue's B = 64, T = 1500, hidden 64, 2 layers; batch 1024 for the
+surrogate's throughput (GPU_QUICK: seconds, for tests)."""
+GPU_PRECISIONS = {"float32": None, "bf16-mixed": torch.bfloat16}
+"""Lightning's precision name -> autocast dtype (None: no autocast)."""
+
+
+def gpu_benchmarks(sizes: dict, device: torch.device, cases: dict | None = None) -> dict:
+    """Per precision (float32, bf16-mixed): training step and inference seconds of
+    `mcgru` (what MCGRU runs on `device`: the fused Triton scan on CUDA), `mcgru_loop` (the
+    torch loop, `USE_FUSED = False`) and `gru` (nn.GRU: cuDNN on CUDA) at B, T of `sizes`;
+    MC-GRU responses per second at `surrogate_batch`, and its speed-up over the column
+    simulator's seconds per analysis taken from `cases` (`simulator_seconds_per_response`).
+    A model that fails records its error instead of its time. Runs on a CPU too (for tests).
+    """
+    from mcgru.models import mcgru as mcgru_module
+
+    probe = torch.empty(1, 1, 3 * sizes["hidden"], device=device)
+    weight = torch.empty(sizes["hidden"], sizes["hidden"], device=device)
+    scan = "fused" if mcgru_module._fused_scan(probe, weight, weight) is not None else "loop"
+    column = (cases or {}).get("column", {})
+    rows = []
+    for precision, dtype in GPU_PRECISIONS.items():
+        row = {"precision": precision}
+        for name in ("mcgru", "mcgru_loop", "gru"):
+            try:
+                row[f"{name}_train_s"], row[f"{name}_infer_s"] = _timed_model(
+                    name, sizes, device, dtype)
+            except Exception as err:  # noqa: BLE001 — a row's failure is a result, not a crash
+                row[f"{name}_error"] = f"{type(err).__name__}: {err}"
+        for key in ("train", "infer"):
+            if f"mcgru_{key}_s" in row and f"gru_{key}_s" in row:
+                row[f"mcgru_over_gru_{key}"] = row[f"mcgru_{key}_s"] / row[f"gru_{key}_s"]
+            if f"mcgru_{key}_s" in row and f"mcgru_loop_{key}_s" in row:
+                row[f"loop_over_mcgru_{key}"] = row[f"mcgru_loop_{key}_s"] / row[f"mcgru_{key}_s"]
+        try:
+            seconds = _surrogate_batch_seconds(sizes, device, dtype)
+            row["surrogate_responses_per_s"] = sizes["surrogate_batch"] / seconds
+            if column.get("status") == "ok":
+                row["speedup_vs_column"] = (column["simulator_s_per_response"]
+                                            * row["surrogate_responses_per_s"])
+        except Exception as err:  # noqa: BLE001
+            row["surrogate_error"] = f"{type(err).__name__}: {err}"
+        rows.append(row)
+    return {"sizes": dict(sizes), "mcgru_scan": scan, "device_name": _device_name(device),
+            "column_s_per_analysis": column.get("simulator_s_per_response"), "rows": rows}
+
+
+def _network(name: str, sizes: dict, device: torch.device) -> nn.Module:
+    """`mcgru_loop` is MCGRU whose forward runs with `USE_FUSED = False`."""
+    network = build_model("gru" if name == "gru" else "mcgru", hidden_size=sizes["hidden"],
+                          num_layers=sizes["layers"]).to(device)
+    if name == "mcgru_loop":
+        network.forward = _with_loop(network.forward)
+    return network
+
+
+def _with_loop(forward: Callable) -> Callable:
+    from mcgru.models import mcgru as mcgru_module
+
+    def loop_forward(*args):
+        previous, mcgru_module.USE_FUSED = mcgru_module.USE_FUSED, False
+        try:
+            return forward(*args)
+        finally:
+            mcgru_module.USE_FUSED = previous
+
+    return loop_forward
+
+
+def _timed_model(name: str, sizes: dict, device: torch.device, dtype) -> tuple[float, float]:
+    """Median seconds of one Adam training step and of one inference forward, under autocast
+    with `dtype` (None: float32)."""
+    generator = torch.Generator().manual_seed(0)
+    shape = (sizes["batch"], sizes["steps"], 1)
+    ground_motion = torch.rand(shape, generator=generator).mul(2).sub(1).to(device)
+    structure = torch.rand(sizes["batch"], 2, generator=generator).mul(2).sub(1).to(device)
+    target = torch.rand(shape, generator=generator).mul(2).sub(1).to(device)
+    network = _network(name, sizes, device).train()
+    optimizer = torch.optim.Adam(network.parameters(), lr=1e-3)
+    autocast = dict(device_type=device.type, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
+
+    def train():
+        optimizer.zero_grad(set_to_none=True)
+        with torch.autocast(**autocast):
+            loss = nn.functional.mse_loss(network(ground_motion, structure).float(), target)
+        loss.backward()
+        optimizer.step()
+
+    def infer():
+        with torch.inference_mode(), torch.autocast(**autocast):
+            network(ground_motion, structure)
+
+    seconds = _median_seconds({"train": train, "infer": infer}, sizes["repeats"], sizes["warmup"],
+                              device)
+    return seconds["train"], seconds["infer"]
+
+
+def _surrogate_batch_seconds(sizes: dict, device: torch.device, dtype) -> float:
+    """Median seconds of MC-GRU inference on `surrogate_batch` responses of T steps."""
+    network = build_model("mcgru", hidden_size=sizes["hidden"], num_layers=sizes["layers"])
+    network.to(device).eval()
+    batch = sizes["surrogate_batch"]
+    ground_motion = torch.zeros(batch, sizes["steps"], 1, device=device).uniform_(-1, 1)
+    structure = torch.zeros(batch, 2, device=device).uniform_(-1, 1)
+    autocast = dict(device_type=device.type, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
+
+    def infer():
+        with torch.inference_mode(), torch.autocast(**autocast):
+            network(ground_motion, structure)
+
+    return _median_seconds({"infer": infer}, sizes["repeats"], sizes["warmup"], device)["infer"]
+
+
+def format_gpu_table(gpu: dict) -> str:
+    """The GPU rows as a text table (seconds; ratios; surrogate throughput)."""
+    s = gpu["sizes"]
+    lines = [f"GPU rows ({gpu['device_name']}): B = {s['batch']}, T = {s['steps']}, hidden "
+             f"{s['hidden']}, {s['layers']} layers, median of {s['repeats']}; mcgru = the "
+             f"{gpu['mcgru_scan']} scan, mcgru_loop = the torch loop, gru = nn.GRU (cuDNN)",
+             f"  {'precision':<10}  {'':5}  {'mcgru [s]':>10}  {'loop [s]':>10}  {'nn.GRU [s]':>10}"
+             f"  {'mcgru/GRU':>9}  {'loop/mcgru':>10}"]
+
+    def cell(row, key, width, spec):
+        value = row.get(key)
+        return f"{value:>{width}{spec}}" if isinstance(value, float) else f"{'error':>{width}}"
+
+    for row in gpu["rows"]:
+        for key, label in (("train", "train"), ("infer", "infer")):
+            lines.append(f"  {row['precision']:<10}  {label:5}  {cell(row, f'mcgru_{key}_s', 10, '.4f')}"
+                         f"  {cell(row, f'mcgru_loop_{key}_s', 10, '.4f')}"
+                         f"  {cell(row, f'gru_{key}_s', 10, '.4f')}"
+                         f"  {cell(row, f'mcgru_over_gru_{key}', 9, '.2f')}"
+                         f"  {cell(row, f'loop_over_mcgru_{key}', 10, '.1f')}")
+    column = gpu["column_s_per_analysis"]
+    lines += ["", f"surrogate throughput, batch {s['surrogate_batch']}, against the OpenSees column "
+              f"({'%.3f s per analysis' % column if column else 'unavailable'})"]
+    for row in gpu["rows"]:
+        rate = row.get("surrogate_responses_per_s")
+        speedup = row.get("speedup_vs_column")
+        lines.append(f"  {row['precision']:<10}  "
+                     + (f"{rate:>10.4g} responses/s" if rate else f"{'error':>10}")
+                     + (f"  speed-up {speedup:>9.4g}x" if speedup else ""))
+    errors = [f"  {row['precision']} {k}: {v}" for row in gpu["rows"] for k, v in row.items()
+              if k.endswith("_error")]
+    return "\n".join(lines + (["", "errors:", *errors] if errors else []))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
 from mcgru import bench
 from mcgru.cli import main
@@ -50,3 +51,20 @@ def test_bench_refuses_an_unknown_device(tmp_path):
     with pytest.raises(ValueError, match="cpu, cuda"):
         bench.run(tmp_path / "x.json", quick=True, device="tpu")
     assert not (tmp_path / "x.json").exists()
+
+
+def test_gpu_rows_run_and_compare_the_three_recurrences():
+    """`gpu_benchmarks` at quick sizes (it runs on a CPU too): every time positive, the ratios
+    consistent, the speed-up over the column taken from the simulator's entry."""
+    cases = {"column": {"status": "ok", "simulator_s_per_response": 2.0}}
+    gpu = bench.gpu_benchmarks(bench.GPU_QUICK, torch.device("cpu"), cases)
+    assert gpu["mcgru_scan"] == "loop"  # CPU tensors: the torch loop
+    assert [row["precision"] for row in gpu["rows"]] == ["float32", "bf16-mixed"]
+    for row in gpu["rows"]:
+        assert not [k for k in row if k.endswith("_error")], row
+        for name in ("mcgru", "mcgru_loop", "gru"):
+            assert row[f"{name}_train_s"] > 0 and row[f"{name}_infer_s"] > 0
+        assert row["mcgru_over_gru_train"] == row["mcgru_train_s"] / row["gru_train_s"]
+        assert row["speedup_vs_column"] == 2.0 * row["surrogate_responses_per_s"]
+    table = bench.format_gpu_table(gpu)
+    assert "bf16-mixed" in table and "responses/s" in table
