@@ -25,7 +25,7 @@ TRAIN_FLAGS = --model $(MODEL) --preset $(PRESET) \
 	$(if $(TUNED),--tuned) $(foreach s,$(SET),--set $(s))
 
 .DEFAULT_GOAL := help
-.PHONY: help venv test test-slow data train compare tune ui bench clean
+.PHONY: help venv test test-slow data train compare tune ui bench gpu-check clean
 
 help: ## list the targets
 	@awk 'BEGIN {FS = ":.*## "} /^[a-z-]+:.*## / {printf "  make %-10s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -64,6 +64,9 @@ ui: $(STAMP) ## open the MLflow UI on 127.0.0.1 over ./mlruns
 
 bench: $(STAMP) ## speed benchmarks: MC-GRU vs GRU training step, surrogate vs simulator per response -> bench.json
 	$(MCGRU) bench --out bench.json
+
+gpu-check: $(STAMP) ## on a CUDA machine: the fused scan against the CPU scan, bf16 + DDP, then bench -> gpu-check/
+	PYTHON=$(PY) bash scripts/gpu_check.sh gpu-check
 
 clean: ## remove caches of the tests (keeps data/, mlruns/ and .venv)
 	rm -rf .pytest_cache build *.egg-info
