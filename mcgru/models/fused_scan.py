@@ -6,8 +6,10 @@ layers. MC-GRU's reset-before-W_hh and its structural channel rule out cuDNN's G
 module runs the whole loop inside one kernel per direction:
 
 - **Forward** (`forward_kernel`): a persistent program per tile of BLOCK_B = 16 batch rows.
-  It loads W_hr^T, W_hz^T, W_hh^T once ([HP, HP] tiles, HP = hidden padded to a power of two
-  >= 16, the padding masked to zero), keeps h_{t-1} [BLOCK_B, HP] in registers in float32, and
+  It loads W_hr^T, W_hz^T, W_hh^T from global memory once ([HP, HP] tiles, HP = hidden padded
+  to a power of two >= 16, the padding masked to zero; Triton keeps them in shared memory, each
+  step reads its `tl.dot` operands from there), keeps h_{t-1} [BLOCK_B, HP] in registers in
+  float32, and
   for t = 0 .. T-1 reads the three pre-activation blocks of gates_x[t] (the layer's one input
   projection, S and the biases already in it), computes
 
@@ -21,9 +23,9 @@ module runs the whole loop inside one kernel per direction:
 - **Backward** (`backward_kernel`): the same tiling, the time loop reversed, W_hr, W_hz, W_hh
   loaded once; per step it forms ∂L/∂(pre-activations) of r, z, h̃ from the saved activations,
   writes them to grad_gates[t] (= ∂L/∂gates_x) and carries ∂L/∂h_{t-1} in registers through
-  two recurrent `tl.dot`s plus the one of W_hh; step t-1's loads are prefetched likewise. The weight gradients are then two GEMMs over
-  all steps in torch (cuBLAS), as the CPU backward does: ∂L/∂W_hrz = Σ_t g_rz[t]^T h_{t-1},
-  ∂L/∂W_hh = Σ_t g_h[t]^T (r_t ⊙ h_{t-1}).
+  two recurrent `tl.dot`s plus the one of W_hh; step t-1's loads are prefetched likewise. The
+  weight gradients are then two GEMMs over all steps in torch (cuBLAS), as the CPU backward
+  does: ∂L/∂W_hrz = Σ_t g_rz[t]^T h_{t-1}, ∂L/∂W_hh = Σ_t g_h[t]^T (r_t ⊙ h_{t-1}).
 
 Limits (anything outside them runs `_MCGRUScan`, the torch loop, which stays the reference):
 - hidden size 1 .. MAX_HIDDEN = 128, power of two or not. The three [HP, HP] float32 weight
@@ -43,9 +45,10 @@ Limits (anything outside them runs `_MCGRUScan`, the torch loop, which stays the
   (states and r, z, h̃), as the CPU scan keeps.
 - launch configuration: BLOCK_B = 16 and `WARPS` (warps per program by precision and padded
   hidden size) are chosen from sm_90 builds made without a GPU (the fewest warps whose time loop
-  has no register spills), not from GPU timings yet; `scripts/gpu_check.py` times alternatives. A kernel that fails to compile on a GPU
-  (Triton's CompilationError or OutOfResources) is refused for that size and dtype with a
-  warning, and the torch loop runs instead. No CUDA-graph variant of the loop exists yet.
+  has no register spills), not from GPU timings yet; `scripts/gpu_check.py` times
+  alternatives. A kernel that fails to compile on a GPU (Triton's CompilationError or
+  OutOfResources) is refused for that size and dtype with a warning, and the torch loop runs
+  instead. No CUDA-graph variant of the loop exists yet.
 
 triton is imported only when a CUDA tensor first reaches `MCGRULayer` (module
 `mcgru.models._triton_kernels`); where it is not importable, `available()` is False,
