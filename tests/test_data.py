@@ -222,6 +222,64 @@ def test_damaged_file_is_detected_and_rebuilt(tmp_path, damage, caplog):
         np.testing.assert_array_equal(f["val"]["responses"][...], original)
 
 
+def _edit_record_id(f):
+    f["record_ids"][0] = "farfield/99z"
+
+
+def _edit_metadata(f):
+    f.attrs["record_metadata"] = f.attrs["record_metadata"].replace("Northridge", "Northbridge", 1)
+
+
+def _zero_ground_motions(f):  # what two unlocked builds once left, marked complete
+    f["ground_motions"][...] = 0.0
+
+
+def _edit_reason(f):
+    f["val"]["reason"][1] = "collapsed?"
+
+
+@pytest.mark.parametrize("edit", [_edit_record_id, _edit_metadata, _zero_ground_motions, _edit_reason])
+def test_any_edited_field_fails_verification(smoke_dir, tmp_path, edit):
+    """The content checksum covers every dataset, string and attribute, not only the arrays."""
+    original = build_dataset("linear", "smoke", data_dir=smoke_dir)
+    path = tmp_path / original.name
+    shutil.copy(original, path)
+    assert cache.verify(path) is None
+    with h5py.File(path, "r+") as f:
+        edit(f)
+    assert "contents differ from those written" in cache.verify(path)
+
+
+def test_the_checksum_covers_datasets_it_does_not_name(smoke_dir, tmp_path):
+    """A dataset a later layout adds is covered without changes to `verify` (the checksum walks
+    the HDF5 tree); a file without the checksum (an older mcgru's) is not trusted."""
+    path = tmp_path / build_dataset("linear", "smoke", data_dir=smoke_dir).name
+    shutil.copy(smoke_dir / path.name, path)
+    with h5py.File(path, "r+") as f:
+        f["test"].create_dataset("valid_steps", data=np.full(8, 1500, dtype=np.int32))
+        f["test"]["valid_steps"].attrs["unit"] = "steps"
+        f.attrs[cache.CONTENT_DIGEST_ATTR] = cache.content_digest(f)
+    assert cache.verify(path) is None
+    with h5py.File(path, "r+") as f:
+        f["test"]["valid_steps"].attrs["unit"] = "samples"
+    assert "contents differ" in cache.verify(path)
+    with h5py.File(path, "r+") as f:
+        del f.attrs[cache.CONTENT_DIGEST_ATTR]
+    assert "no content checksum" in cache.verify(path)
+
+
+def test_an_edited_dataset_is_rebuilt(tmp_path, caplog):
+    path = build_dataset("linear", "smoke", data_dir=tmp_path, progress=False)
+    with h5py.File(path, "r+") as f:
+        f["record_ids"][0] = "farfield/99z"
+    with caplog.at_level(logging.WARNING, logger="mcgru.data.cache"):
+        rebuilt, built = cache.find_or_build("linear", "smoke", data_dir=tmp_path, progress=False)
+    assert built and rebuilt == path and cache.verify(path) is None
+    assert f"dataset {path} cannot be used: its contents differ" in caplog.text
+    with h5py.File(path) as f:
+        assert f["record_ids"].asstr()[0] != "farfield/99z"
+
+
 @pytest.mark.parametrize("interruption", [KeyboardInterrupt, RuntimeError])
 def test_interrupted_build_resumes_to_the_same_data(tmp_path, monkeypatch, interruption):
     clean = build_dataset("linear", "smoke", data_dir=tmp_path / "clean", progress=False)

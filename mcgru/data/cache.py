@@ -17,8 +17,17 @@ environment variable ``MCGRU_DATA_DIR``, else ``data/``). Layout:
 * attributes: ``hash`` (sha256 hex), ``inputs`` (the canonical JSON that was hashed),
   ``format``, ``case``, ``preset``, ``variant``, ``dt``, ``n_steps``, ``complete`` (True).
 
-Every numeric dataset carries an HDF5 fletcher32 checksum. `verify` reads everything, so a
-truncated or damaged file fails on open or on read and is rebuilt with a message.
+Every numeric dataset carries an HDF5 fletcher32 checksum, and the attribute ``content_sha256``
+is a sha256 over every group, dataset (numbers and strings), and attribute of the file, walking
+the HDF5 tree (`content_digest`), written last. `verify` recomputes it, so a truncated, damaged or
+edited file (a record id, a metadata attribute) fails and is rebuilt with a message; datasets
+added to the layout later are covered without changes here.
+
+One writer per dataset: a build holds the inter-process lock ``<case>-<preset>[-<variant>].lock``
+in the data directory (`mcgru.locking`), taken before the records are prepared; another process
+asking for the same dataset meanwhile waits for it ("waiting for the build of X by pid N") and
+then finds the finished file; the lock of a process that died is taken over, resuming from its
+saved parts.
 
 Builds are resumable: the triples are cut into fixed chunks (``chunk_size`` of the case
 config); each simulated chunk is saved atomically as ``<file>.parts/part-NNNNN.npz``; an
@@ -51,6 +60,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from mcgru import locking
 from mcgru.data import cases
 from mcgru.data.cases import SPLITS, DatasetSpec
 
@@ -116,16 +126,90 @@ def input_key(case: str, preset: str, ground_motion_set: str, fixed_structure: s
     return key
 
 
+CONTENT_DIGEST_ATTR = "content_sha256"
+"""Root attribute holding `content_digest` of everything else in the file."""
+
+
+def _framed(hasher, data: bytes) -> None:
+    hasher.update(len(data).to_bytes(8, "little"))
+    hasher.update(data)
+
+
+def _value_bytes(value) -> bytes:
+    """Bytes of an attribute value or a string element that differ whenever the value differs."""
+    if isinstance(value, str):
+        return b"s" + value.encode()
+    if isinstance(value, bytes):
+        return b"b" + value
+    array = np.asarray(value)
+    if array.dtype.kind == "O":
+        hasher = hashlib.sha256()
+        for item in array.ravel():
+            _framed(hasher, _value_bytes(item))
+        return b"o" + repr(array.shape).encode() + hasher.digest()
+    return b"n" + array.dtype.str.encode() + repr(array.shape).encode() + array.tobytes()
+
+
+def content_digest(f: h5py.File, *, block_bytes: int = 1 << 23) -> str:
+    """sha256 hex over every group, dataset and attribute of an open HDF5 file, except the
+    attribute `CONTENT_DIGEST_ATTR` itself: names, kinds, dtypes, shapes, values (numbers as
+    stored, strings as UTF-8), in name order. Large datasets are read in blocks of rows."""
+    hasher = hashlib.sha256()
+
+    def attributes(obj):
+        for name in sorted(obj.attrs):
+            if obj.name == "/" and name == CONTENT_DIGEST_ATTR:
+                continue
+            _framed(hasher, name.encode())
+            _framed(hasher, _value_bytes(obj.attrs[name]))
+
+    def walk(group):
+        attributes(group)
+        for name in sorted(group):
+            item = group[name]
+            if isinstance(item, h5py.Group):
+                _framed(hasher, b"G" + item.name.encode())
+                walk(item)
+                continue
+            _framed(hasher, b"D" + item.name.encode() + item.dtype.str.encode() + repr(item.shape).encode())
+            attributes(item)
+            if item.shape is None:  # an empty (null) dataspace holds no values
+                continue
+            if not item.shape:
+                _framed(hasher, _value_bytes(item[()]))
+                continue
+            strings = h5py.check_string_dtype(item.dtype) is not None
+            row_bytes = max(1, item.dtype.itemsize * int(np.prod(item.shape[1:], dtype=np.int64)))
+            rows = max(1, block_bytes // row_bytes)
+            for start in range(0, item.shape[0], rows):
+                block = item[start:start + rows]
+                if strings or block.dtype.kind == "O":
+                    for element in block.ravel():
+                        _framed(hasher, _value_bytes(element))
+                else:
+                    hasher.update(np.ascontiguousarray(block).tobytes())
+
+    walk(f)
+    return hasher.hexdigest()
+
+
 def verify(path: Path) -> str | None:
     """None if ``path`` is a complete, undamaged dataset, else the reason it is not.
 
     Checks the ``complete`` flag, that the stored hash is the hash of the stored inputs and
-    matches the file name, the shapes, and reads every dataset (fletcher32 checksums).
+    matches the file name, the shapes, and that `content_digest` of everything in the file
+    (every dataset, string and attribute; fletcher32 checksums on read) is the one stored when
+    the file was written.
     """
     try:
         with h5py.File(path, "r") as f:
             if not f.attrs.get("complete", False):
                 return "it is not marked complete"
+            stored = f.attrs.get(CONTENT_DIGEST_ATTR)
+            if stored is None:
+                return "it has no content checksum (written by an older mcgru)"
+            if content_digest(f) != stored:
+                return "its contents differ from those written (a dataset, string or attribute was changed)"
             digest, _ = _sha256_json(json.loads(f.attrs["inputs"]))
             if digest != f.attrs["hash"] or not path.stem.endswith(digest[:12]):
                 return "its hash does not match its contents or its name"
@@ -218,6 +302,23 @@ def find_or_build(
                          fixed_structure=fixed_structure)
     if found is not None:
         return found, False
+    directory = resolve_data_dir(data_dir)
+    directory.mkdir(parents=True, exist_ok=True)
+    stem = _stem(case, preset, cases.variant_name(ground_motion_set, fixed_structure))
+    # one writer per dataset: another process asking for it waits here, then finds the finished file
+    lock = directory / f"{stem}.lock"
+    with locking.exclusive(lock, f"the build of {stem} in {directory}", log=logger) as stale:
+        found = find_dataset(case, preset, data_dir=data_dir, ground_motion_set=ground_motion_set,
+                             fixed_structure=fixed_structure)
+        if found is not None:
+            return found, False
+        return _build(case, preset, directory, ground_motion_set, fixed_structure, progress, on_chunk, stale)
+
+
+def _build(case, preset, directory, ground_motion_set, fixed_structure, progress, on_chunk, stale):
+    """`find_or_build` under the dataset's lock: resolve the dataset in full (records, hash);
+    reuse a verified file of that hash, else build it, resuming saved parts. `stale` is the
+    owner record of a process that died holding the lock (None normally)."""
     key = input_key(case, preset, ground_motion_set, fixed_structure)
     spec = cases.resolve(case, preset, ground_motion_set=ground_motion_set, fixed_structure=fixed_structure)
     records, metadata = _load_records(spec)
@@ -230,16 +331,17 @@ def find_or_build(
             "records_sha256": hashlib.sha256(records.tobytes()).hexdigest(),
         }
     )
-    directory = resolve_data_dir(data_dir)
-    directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"{_stem(case, preset, spec.variant)}-{digest[:12]}.h5"
     if path.exists():
         problem = verify(path)
         if problem is None:
             _write_atomic(_sidecar(path, ".inputs"), key)
             return path, False
-        logger.warning("dataset %s is damaged: %s; rebuilding it", path, problem)
+        logger.warning("dataset %s cannot be used: %s; rebuilding it", path, problem)
         path.unlink()
+    if stale is not None:
+        logger.warning("taking over the build of %s from %s, which stopped without finishing; "
+                       "resuming from its saved parts", path.name, locking.describe(stale))
 
     structures, properties = _structure_inputs(spec)
     cells = _cells(spec)
@@ -252,6 +354,8 @@ def find_or_build(
         f.attrs.update(hash=digest, inputs=inputs_json, format=FORMAT_VERSION, case=case, preset=preset,
                        variant=spec.variant, dt=spec.dt, n_steps=spec.n_steps)
         f.attrs["complete"] = True
+        f.attrs[CONTENT_DIGEST_ATTR] = content_digest(f)  # last: it covers everything above
+    _fsync(tmp)  # on the disk before it gets its final name
     os.replace(tmp, path)
     _write_atomic(_sidecar(path, ".summary.json"), json.dumps(summarize(path), indent=1))
     _write_atomic(_sidecar(path, ".inputs"), key)
@@ -259,8 +363,14 @@ def find_or_build(
     return path, True
 
 
+def _fsync(path: Path) -> None:
+    """Flush a written file to the disk, so a rename never publishes a file still in the cache."""
+    with open(path, "rb") as raw:
+        os.fsync(raw.fileno())
+
+
 def _write_atomic(path: Path, text: str) -> None:
-    tmp = _sidecar(path, ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # per process: readers may write it too
     tmp.write_text(text)
     os.replace(tmp, path)
 

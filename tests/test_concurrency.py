@@ -1,0 +1,121 @@
+"""Commands run side by side, or stopped: real `mcgru` processes on smoke presets.
+
+Three builds of one uncached dataset give one build and two readers of the same file; the lock
+of a process that died is taken over.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from mcgru import locking
+from mcgru.data import cache, cases
+
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+class Command:
+    """`python -m mcgru ARGS` in a new process, its stdout and stderr going to files."""
+
+    def __init__(self, folder: Path, name: str, *args: str, **popen):
+        self.out, self.err = folder / f"{name}.out", folder / f"{name}.err"
+        with open(self.out, "w") as out, open(self.err, "w") as err:
+            self.process = subprocess.Popen([sys.executable, "-m", "mcgru", *args], stdout=out,
+                                            stderr=err, env=ENV, **popen)
+
+    def stdout(self) -> str:
+        return self.out.read_text()
+
+    def stderr(self) -> str:
+        return self.err.read_text()
+
+    def wait(self, timeout: float = 300) -> int:
+        return self.process.wait(timeout)
+
+
+@pytest.fixture(scope="module")
+def smoke_data(tmp_path_factory) -> Path:
+    """A data directory holding the linear smoke dataset (built here, in this process)."""
+    directory = tmp_path_factory.mktemp("data")
+    cache.build_dataset("linear", "smoke", data_dir=directory, progress=False)
+    return directory
+
+
+def wait_until(condition, commands, what: str, timeout: float = 180.0) -> None:
+    """Poll `condition()` until true; fail if a command exits first or time runs out."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        for c in commands:
+            if c.process.poll() is not None:
+                raise AssertionError(f"{what}: a process exited ({c.process.returncode}) first: {c.stderr()}")
+        assert time.monotonic() < deadline, f"{what}: timed out"
+        time.sleep(0.1)
+
+
+def test_three_builds_of_one_dataset_give_one_build_and_two_readers(tmp_path, smoke_data):
+    """5 times over (side by side, in 5 data directories), 3 `mcgru data` processes start on an
+    empty data directory while this test holds the dataset's lock, so that all three surely
+    contend for it (without the lock, 2 of 5 such starts crashed or left a file marked complete
+    with zeros in it). Released, exactly one builds; the other two wait for it and read the
+    same file, which verifies and holds the data of an undisturbed build."""
+    reference = cache.build_dataset("linear", "smoke", data_dir=smoke_data)
+    with h5py.File(reference) as f:
+        expected = {name: f[name][...] for name in ("ground_motions", "structures", "train/responses",
+                                                     "val/responses", "test/responses")}
+    directories = [tmp_path / f"attempt{attempt}" for attempt in range(5)]
+    with contextlib.ExitStack() as held:
+        commands = []
+        for directory in directories:
+            directory.mkdir()
+            held.enter_context(locking.exclusive(directory / "linear-smoke.lock", "the test's hold"))
+            commands.append([Command(tmp_path, f"{directory.name}-{i}", "data", "linear", "--preset", "smoke",
+                                     "--data-dir", str(directory)) for i in range(3)])
+        everyone = [(c, f"waiting for the build of linear-smoke in {d} by pid {os.getpid()}")
+                    for d, group in zip(directories, commands) for c in group]
+        wait_until(lambda: all(waiting in c.stderr() for c, waiting in everyone), [c for c, _ in everyone],
+                   "15 builds waiting for their dataset's lock")
+    for directory, group in zip(directories, commands):
+        path, lock = directory / reference.name, directory / "linear-smoke.lock"
+        assert [c.wait() for c in group] == [0, 0, 0]
+        assert not any("Traceback" in c.stderr() for c in group)
+        first_lines = sorted(c.stdout().splitlines()[0] for c in group)
+        assert first_lines == [f"built {path}", f"found {path}", f"found {path}"]
+        assert len({"\n".join(c.stdout().splitlines()[1:]) for c in group}) == 1  # the same summary
+        assert cache.verify(path) is None
+        with h5py.File(path) as f:
+            for name, values in expected.items():
+                np.testing.assert_array_equal(f[name][...], values)
+        assert not path.with_name(path.name + ".parts").exists() and locking.read_owner(lock) is None
+
+
+def test_lock_of_a_dead_builder_is_taken_over(tmp_path, smoke_data, caplog):
+    """A process that dies holding a dataset's lock (SIGKILL) leaves its owner record; the next
+    build takes the lock at once, says whose build it takes over, and builds the file."""
+    name = cache.build_dataset("linear", "smoke", data_dir=smoke_data).name
+    directory = tmp_path / "data"
+    directory.mkdir()
+    lock = directory / "linear-smoke.lock"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from mcgru import locking\n"
+         "with locking.exclusive(sys.argv[1], 'a build'):\n"
+         "    print('held', flush=True); time.sleep(600)", str(lock)],
+        stdout=subprocess.PIPE, text=True, env=ENV)
+    assert holder.stdout.readline().strip() == "held"
+    holder.kill()
+    holder.wait()
+    assert locking.read_owner(lock)["pid"] == holder.pid
+    with caplog.at_level(logging.INFO):
+        path, built = cache.find_or_build("linear", "smoke", data_dir=directory, progress=False)
+    assert built and cache.verify(path) is None
+    assert f"taking over the build of {name} from pid {holder.pid}" in caplog.text
+    assert "waiting" not in caplog.text and locking.read_owner(lock) is None
