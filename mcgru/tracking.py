@@ -3,13 +3,16 @@
 Default store: `sqlite:///mlruns/mlflow.db` with artifacts under `mlruns/artifacts` (MLflow >= 3.14
 refuses a plain `./mlruns` file store); `tracking.tracking_uri` may name a remote server instead.
 All calls go through an explicit `MlflowClient(tracking_uri)`, never the global MLflow state, so
-runs of different stores can be made in one process.
+runs of different stores can be made in one process. A new local SQLite store is created by one
+process at a time, under the lock `<db>.lock` (`mcgru.locking`): processes started together
+against a new store otherwise race inside MLflow's table migrations.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime
+import logging
 import subprocess
 import tempfile
 from pathlib import Path
@@ -20,7 +23,7 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_GIT_COMMIT
 
-from mcgru import reports
+from mcgru import locking, reports
 from mcgru.config import flatten
 from mcgru.evaluation import Evaluation
 
@@ -28,6 +31,20 @@ _SQLITE = "sqlite:///"
 CHECKPOINT_ARTIFACT = "checkpoint/best.pt"
 CONFIG_ARTIFACT = "config.yaml"
 TAG_CHECKPOINT_DIR = "mcgru.checkpoint_dir"
+_CREATED_STORES: set[str] = set()
+
+
+def create_store(tracking_uri: str) -> None:
+    """Make sure the store of `tracking_uri` exists, creating a local SQLite one (MLflow's table
+    migrations) under the lock `<db>.lock`, once per process; other URIs are left to MLflow."""
+    if not tracking_uri.startswith(_SQLITE) or tracking_uri in _CREATED_STORES:
+        return
+    db = Path(tracking_uri[len(_SQLITE):])
+    db.parent.mkdir(parents=True, exist_ok=True)
+    lock = db.with_name(db.name + ".lock")
+    with locking.exclusive(lock, f"the creation of the MLflow store {db}", level=logging.INFO):
+        MlflowClient(tracking_uri)  # builds the store: creates and migrates its tables if needed
+    _CREATED_STORES.add(tracking_uri)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +72,7 @@ class Store:
         return cls(uri, artifacts, Path(checkpoints).resolve())
 
     def client(self) -> MlflowClient:
+        create_store(self.tracking_uri)
         return MlflowClient(self.tracking_uri)
 
     def experiment_id(self, name: str) -> str:
@@ -137,6 +155,7 @@ def download(store: Store, run_id: str, artifact_path: str) -> Path:
     Raises:
         ValueError: no such run in the store, or the run has no such artifact.
     """
+    create_store(store.tracking_uri)
     try:
         return Path(mlflow.artifacts.download_artifacts(
             run_id=run_id, artifact_path=artifact_path, tracking_uri=store.tracking_uri,

@@ -23,6 +23,7 @@ resumed; the study is).
 from __future__ import annotations
 
 import collections
+import contextlib
 import copy
 import datetime
 import logging
@@ -52,7 +53,7 @@ from optuna.visualization import matplotlib as optuna_plots
 from optuna_integration import PyTorchLightningPruningCallback
 from sqlalchemy.engine import make_url
 
-from mcgru import tracking, training
+from mcgru import locking, tracking, training
 from mcgru.config import CONFIG_DIR
 
 SEARCH_SPACE_PATH = CONFIG_DIR.parent / "tuning" / "search_space.yaml"
@@ -200,13 +201,21 @@ def _make_pruner(settings: dict[str, Any], max_epochs: int) -> optuna.pruners.Ba
 def open_storage(url: str) -> optuna.storages.RDBStorage:
     """Optuna RDB storage for `url`; SQLite files wait up to 30 s for a lock held by a worker.
 
+    A SQLite file is opened (its tables created when new) under the lock `<db>.lock`, so
+    processes started together against a new storage do not race creating its tables.
     Trials send a heartbeat, so one whose process died is marked FAIL by the next worker.
     """
     engine_kwargs: dict[str, Any] = {}
+    lock = contextlib.nullcontext()
     if url.startswith("sqlite:///"):
-        Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+        db = Path(url.removeprefix("sqlite:///"))
+        db.parent.mkdir(parents=True, exist_ok=True)
         engine_kwargs = {"connect_args": {"timeout": 30}}
-    with warnings.catch_warnings():
+        lock = locking.exclusive(
+            db.with_name(db.name + ".lock"), f"the creation of the Optuna storage {db}",
+            level=logging.INFO,
+        )
+    with lock, warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         return optuna.storages.RDBStorage(
             url, engine_kwargs=engine_kwargs, heartbeat_interval=60, grace_period=180

@@ -1,7 +1,8 @@
 """Commands run side by side, or stopped: real `mcgru` processes on smoke presets.
 
-Three builds of one uncached dataset give one build and two readers of the same file; the lock
-of a process that died is taken over.
+Three builds of one uncached dataset give one build and two readers of the same file; three
+trainings started together against a new MLflow store all finish; the lock of a process that
+died is taken over.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from mlflow.tracking import MlflowClient
 
 from mcgru import locking
 from mcgru.data import cache, cases
@@ -119,3 +121,25 @@ def test_lock_of_a_dead_builder_is_taken_over(tmp_path, smoke_data, caplog):
     assert built and cache.verify(path) is None
     assert f"taking over the build of {name} from pid {holder.pid}" in caplog.text
     assert "waiting" not in caplog.text and locking.read_owner(lock) is None
+
+
+def _store_args(root: Path, data: Path) -> list[str]:
+    return ["--set", f"tracking.tracking_uri=sqlite:///{root}/mlflow.db", "--set", f"data.data_dir={data}"]
+
+
+def _statuses(root: Path) -> list[str]:
+    client = MlflowClient(f"sqlite:///{root}/mlflow.db")
+    experiments = [e.experiment_id for e in client.search_experiments()]
+    return sorted(r.info.status for r in client.search_runs(experiments))
+
+
+def test_three_trainings_started_together_on_a_new_store_all_finish(tmp_path, smoke_data):
+    """3 `mcgru train` at once against an MLflow store that does not exist yet (its table
+    migrations raced without the store's lock: 'duplicate column name: step', 2 of 2 tries)."""
+    root = tmp_path / "mlruns"
+    commands = [Command(tmp_path, f"train{i}", "train", "linear", "--preset", "smoke", "--max-epochs", "1",
+                        *_store_args(root, smoke_data)) for i in range(3)]
+    codes = [c.wait() for c in commands]
+    assert codes == [0, 0, 0], [c.stderr()[-2000:] for c in commands]
+    assert _statuses(root) == ["FINISHED"] * 3
+    assert sum(c.stderr().count("Creating initial MLflow database tables") for c in commands) == 1
