@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import math
 import os
+import signal
 import sys
 import warnings
 from pathlib import Path
@@ -20,6 +21,7 @@ import lightning.pytorch as pl
 import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from mcgru import tracking
 from mcgru.config import load_config, network_kwargs, validate
@@ -29,10 +31,32 @@ from mcgru.lightning_module import (STOP_REASON_TAG, VAL_LOSS, NonFiniteLossErro
                                     StopOnNonFiniteLoss, SurrogateModule)
 from mcgru.models import build_model
 
-__all__ = ["train", "load_config", "datamodule", "train_ranges"]
+__all__ = ["train", "load_config", "datamodule", "train_ranges", "Interrupted"]
 
 RUN_ID_ENV = "MCGRU_RUN_ID"
 LAST_CHECKPOINT = "last.ckpt"
+
+
+class Interrupted(KeyboardInterrupt):
+    """A training stopped by SIGINT (Ctrl-C) or SIGTERM, after its run was marked KILLED.
+
+    `exit_code` is 128 + the signal's number (130, 143): what the command line exits with.
+    """
+
+    def __init__(self, run_id: str, signum: int):
+        self.run_id, self.signum, self.exit_code = run_id, signum, 128 + signum
+        super().__init__(f"run {run_id} stopped by {signal.Signals(signum).name} and marked KILLED; "
+                         f"continue it with --resume {run_id}")
+
+
+def _signal_of(err: BaseException) -> int | None:
+    """SIGTERM or SIGINT if `err` is how Lightning ends a fit on that signal, else None."""
+    if isinstance(err, SIGTERMException):  # raised by the loops after Lightning's SIGTERM handler
+        return signal.SIGTERM
+    if isinstance(err, KeyboardInterrupt) or (  # Lightning turns Ctrl-C into sys.exit(1)
+            isinstance(err, SystemExit) and isinstance(err.__context__, KeyboardInterrupt)):
+        return signal.SIGINT
+    return None
 
 
 def datamodule(config: dict, *, scalers: dict | None = None, ground_motion_set: str | None = None,
@@ -76,6 +100,7 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
     Raises:
         ValueError: bad config (before any data is built or run opened).
         FloatingPointError: the loss became NaN/inf before any checkpoint was written.
+        Interrupted: SIGINT or SIGTERM stopped the fit (the run is marked KILLED).
     """
     config = validate(copy.deepcopy(config))
     store = tracking.Store.from_config(config)
@@ -130,6 +155,9 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
         if not stopped:  # a non-finite loss goes on to test the best checkpoint so far
             if not relaunched:
                 client.set_terminated(run_id, "FAILED" if isinstance(err, Exception) else "KILLED")
+            signum = _signal_of(err)
+            if signum is not None:
+                raise Interrupted(run_id, signum) from err
             raise
     if relaunched or trainer.global_rank != 0:
         return {}

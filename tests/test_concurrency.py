@@ -2,7 +2,7 @@
 
 Three builds of one uncached dataset give one build and two readers of the same file; three
 trainings started together against a new MLflow store all finish; the lock of a process that
-died is taken over.
+died is taken over; SIGTERM and Ctrl-C end a training with 143 / 130 after marking its run.
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -143,3 +144,23 @@ def test_three_trainings_started_together_on_a_new_store_all_finish(tmp_path, sm
     assert codes == [0, 0, 0], [c.stderr()[-2000:] for c in commands]
     assert _statuses(root) == ["FINISHED"] * 3
     assert sum(c.stderr().count("Creating initial MLflow database tables") for c in commands) == 1
+
+
+def test_sigterm_and_ctrl_c_stop_a_training_with_143_and_130_after_marking_it(tmp_path, smoke_data):
+    """A long smoke training gets SIGTERM (or SIGINT, as Ctrl-C sends it) once it has saved an
+    epoch: the run is KILLED and the command exits 128 + the signal's number (it exited 0 on
+    SIGTERM, 1 on SIGINT)."""
+    data = smoke_data
+    long = ["train", "linear", "--preset", "smoke", "--max-epochs", "1000", "--set", "trainer.patience=1000"]
+    # a job started with & from a non-interactive shell ignores SIGINT: restore the default
+    commands = {sig: Command(tmp_path, sig.name, *long, *_store_args(tmp_path / sig.name, data),
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                for sig in (signal.SIGTERM, signal.SIGINT)}
+    for sig, command in commands.items():
+        wait_until(lambda: list((tmp_path / sig.name / "checkpoints").glob("*/last.ckpt")), [command],
+                   f"{sig.name}: first epoch")
+        command.process.send_signal(sig)
+    for sig, command in commands.items():
+        assert command.wait() == 128 + sig, command.stderr()[-2000:]
+        assert _statuses(tmp_path / sig.name) == ["KILLED"]
+        assert f"stopped by {sig.name} and marked KILLED" in command.stderr().splitlines()[-1]
