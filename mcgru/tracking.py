@@ -149,6 +149,17 @@ def log_evaluation(client: MlflowClient, run_id: str, evaluation: Evaluation,
         client.log_artifacts(run_id, str(tmp), folder)
 
 
+def delete_artifacts(client: MlflowClient, run_id: str, folder: str) -> bool:
+    """Delete a run's artifact folder (before logging it anew: MLflow's `log_table` appends to an
+    existing table); returns whether there was one."""
+    if not client.list_artifacts(run_id, folder):
+        return False
+    from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
+
+    get_artifact_repository(client.get_run(run_id).info.artifact_uri).delete_artifacts(folder)
+    return True
+
+
 def download(store: Store, run_id: str, artifact_path: str) -> Path:
     """Local path of a run's artifact (downloaded to a temporary folder when remote).
 

@@ -82,7 +82,7 @@ def train_ranges(dm: CaseDataModule) -> dict[str, list[float]]:
 
 def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
           run_name: str | None = None, log_checkpoint: bool = True,
-          resume_run_id: str | None = None) -> dict:
+          resume_run_id: str | None = None, continue_finished: bool = False) -> dict:
     """Train the config's model on its case, test it and log everything to one MLflow run.
 
     Args:
@@ -92,13 +92,16 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
         run_name: instead of `<case>-<model>-<time>`.
         log_checkpoint: log the portable checkpoint `checkpoint/best.pt` as an artifact.
         resume_run_id: continue that interrupted run from its `last.ckpt`, in the same run.
+        continue_finished: resume `resume_run_id` even if it is FINISHED (to train it further,
+            e.g. to a larger `trainer.max_epochs`); it is then tested and logged again.
 
     Returns:
         `val/loss` (best), `test/mse`, `test/mae`, `test/r2`, `test/ci_mean`, `test/ci_median`,
         `test/n_samples`, `best_epoch` and `run_id`; `{}` on DDP ranks > 0.
 
     Raises:
-        ValueError: bad config (before any data is built or run opened).
+        ValueError: bad config (before any data is built or run opened); `resume_run_id` is
+            FINISHED and `continue_finished` is not set.
         FloatingPointError: the loss became NaN/inf before any checkpoint was written.
         Interrupted: SIGINT or SIGTERM stopped the fit (the run is marked KILLED).
     """
@@ -108,6 +111,13 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
     pl.seed_everything(config["seed"], workers=True, verbose=False)
     dm = datamodule(config)
     client = store.client()
+    if resume_run_id is not None and not relaunched and not continue_finished:
+        status = client.get_run(resume_run_id).info.status
+        if status == "FINISHED":
+            raise ValueError(f"run {resume_run_id} is FINISHED: it was tested and its results are logged; "
+                             "resuming would train on from its last epoch and test and log it again. Pass "
+                             "--continue-finished (continue_finished=True) to do that, e.g. with a larger "
+                             "--max-epochs")
     if relaunched:
         run_id = os.environ[RUN_ID_ENV]
     else:
@@ -198,6 +208,7 @@ def _finish(config, store, run_id, checkpoint: ModelCheckpoint, log_checkpoint: 
     test_dm.setup("test")
     evaluation = evaluate(network, test_dm.test_dataloader(), scalers,
                           device=pick_device(config["trainer"]["accelerator"]))
+    tracking.delete_artifacts(client, run_id, "test")  # a continued run's results are replaced
     tracking.log_evaluation(client, run_id, evaluation, test_dm.structure_table("test"))
     history = client.get_metric_history(run_id, VAL_LOSS)
     metrics = {VAL_LOSS: min((m.value for m in history if math.isfinite(m.value)), default=math.nan),

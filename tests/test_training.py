@@ -5,6 +5,7 @@ whose test covers every test sample once; resume, NaN stop, compare, evaluate an
 
 from __future__ import annotations
 
+import json
 import math
 
 import lightning.pytorch as pl
@@ -187,22 +188,30 @@ def test_ddp_spawn_on_two_cpu_processes_gives_one_run_testing_every_sample_once(
     assert table["n_samples"].sum() == len(dm.dataset("test"))
 
 
-def test_resume_continues_the_same_run_from_its_last_checkpoint(tmp_path, data_dir):
+def test_resume_continues_the_same_run_from_its_last_checkpoint(tmp_path, data_dir, capsys):
+    """A FINISHED run is resumed (to more epochs) only when asked: plain --resume refuses, with
+    nothing trained or logged; --continue-finished trains on and replaces the test results."""
     overrides = store_overrides(tmp_path, data_dir)
     first = train(load_config("linear", "gru", "smoke", [*overrides, "trainer.max_epochs=2"]))
     last = tmp_path / "checkpoints" / first["run_id"] / "last.ckpt"
     assert torch.load(last, weights_only=True)["epoch"] == 1  # the last epoch, best or not
-    code = main(["train", "linear", "--model", "gru", "--preset", "smoke", "--resume",
-                 first["run_id"], "--max-epochs", "3",
-                 *[a for o in overrides for a in ("--set", o)]])
-    assert code == 0
+    resume = ["train", "linear", "--model", "gru", "--preset", "smoke", "--resume",
+              first["run_id"], "--max-epochs", "3", *[a for o in overrides for a in ("--set", o)]]
     client = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
-    assert len(client.search_runs([tracking.Store.from_config(load_config(
-        "linear", "gru", "smoke", overrides)).experiment_id("mcgru")])) == 1
+    store = tracking.Store.from_config(load_config("linear", "gru", "smoke", overrides))
+    assert main(resume) == 2
+    assert f"run {first['run_id']} is FINISHED" in capsys.readouterr().err
+    assert len(client.get_metric_history(first["run_id"], keys.TEST_MSE)) == 1
+    assert len(client.get_metric_history(first["run_id"], keys.VAL_LOSS)) == 2
+    code = main([*resume, "--continue-finished"])
+    assert code == 0
+    assert len(client.search_runs([store.experiment_id("mcgru")])) == 1
     epochs = {m.value for m in client.get_metric_history(first["run_id"], "epoch")}
     assert epochs == {0, 1, 2}  # epochs 0-1 from the first call, 2 after resuming
     assert len(client.get_metric_history(first["run_id"], keys.VAL_LOSS)) == 3  # none twice
     assert client.get_run(first["run_id"]).info.status == "FINISHED"
+    subsets = json.loads(tracking.download(store, first["run_id"], "test/subsets.json").read_text())
+    assert len(subsets["data"]) == 2  # replaced, not appended to (2 test structures)
 
 
 def test_validating_every_other_epoch_steps_plateau_after_each_validation(tmp_path, data_dir):

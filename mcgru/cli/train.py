@@ -25,6 +25,9 @@ def register(subparsers) -> None:
                        help="apply configs/tuned/<case>-<model>.yaml (from `mcgru tune`)")
     train.add_argument("--resume", metavar="RUN_ID",
                        help="continue an interrupted run from its last checkpoint, same run")
+    train.add_argument("--continue-finished", action="store_true",
+                       help="with --resume: continue a FINISHED run too (e.g. to a larger "
+                            "--max-epochs); it is tested and logged again (refused otherwise)")
     train.set_defaults(handler=_train)
 
     compare = subparsers.add_parser(
@@ -91,6 +94,8 @@ def _train(args) -> int:
     from mcgru.training import train
 
     config = load_config(args.case, args.model, args.preset, _overrides(args), tuned=args.tuned)
+    if args.continue_finished and not args.resume:
+        raise ValueError("--continue-finished needs --resume RUN_ID")
     if args.resume:
         stored = tracking.run_config(tracking.Store.from_config(config), args.resume)
         if (stored["case"], stored["model"]["name"]) != (args.case, args.model):
@@ -98,7 +103,7 @@ def _train(args) -> int:
                              f"{stored['case']}, not {args.model} on {args.case}")
         config = validate(apply_overrides(stored, _overrides(args)))
     try:
-        metrics = train(config, resume_run_id=args.resume)
+        metrics = train(config, resume_run_id=args.resume, continue_finished=args.continue_finished)
     except FloatingPointError as err:  # non-finite loss before any checkpoint
         print(f"mcgru train: error: {err}", file=sys.stderr)
         return 1
