@@ -277,14 +277,32 @@ def test_compare_logs_one_parent_with_a_child_per_model(tmp_path, data_dir, caps
 
 
 def test_evaluate_on_near_field_logs_into_the_run(mcgru_run, capsys):
+    """Logged once under nearfield_pulse/; the same evaluation again logs nothing; one of another
+    checkpoint or dataset replaces it (artifacts deleted first: MLflow appends to tables)."""
     config, metrics = mcgru_run
-    code = main(["evaluate", metrics["run_id"], "--ground-motions", "nearfield_pulse",
-                 "--tracking-uri", config["tracking"]["tracking_uri"]])
-    assert code == 0
+    command = ["evaluate", metrics["run_id"], "--ground-motions", "nearfield_pulse",
+               "--tracking-uri", config["tracking"]["tracking_uri"]]
+    assert main(command) == 0
     assert "nearfield_pulse/mae" in capsys.readouterr().out
     client = MlflowClient(config["tracking"]["tracking_uri"])
     assert "nearfield_pulse/r2" in client.get_run(metrics["run_id"]).data.metrics
     assert "nearfield_pulse/subsets.csv" in artifact_files(client, metrics["run_id"])
+    store = tracking.Store.from_config(config)
+
+    def logged():
+        rows = json.loads(tracking.download(store, metrics["run_id"], "nearfield_pulse/subsets.json")
+                          .read_text())["data"]
+        return len(client.get_metric_history(metrics["run_id"], "nearfield_pulse/mae")), len(rows)
+
+    assert logged() == (1, 2)  # 2 test structures
+    assert main(command) == 0
+    printed = capsys.readouterr()
+    assert "nearfield_pulse/mae" in printed.out and "not logged again" in printed.err
+    assert logged() == (1, 2)
+    client.set_tag(metrics["run_id"], "mcgru.evaluation.nearfield_pulse", "another checkpoint")
+    assert main(command) == 0
+    assert "replacing the earlier evaluation" in capsys.readouterr().err
+    assert logged() == (2, 2)  # the metrics' history holds both evaluations, the table the new one
 
 
 def test_predict_round_trips_an_at2_record_and_refuses_extrapolation(mcgru_run, tmp_path, capsys):

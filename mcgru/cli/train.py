@@ -137,7 +137,6 @@ def _checkpoint(source: str, tracking_uri: str | None) -> tuple[Path, str | None
 
 
 def _evaluate(args) -> int:
-    from mcgru import tracking
     from mcgru.evaluation import evaluate, load_checkpoint, pick_device
     from mcgru.training import datamodule
 
@@ -149,10 +148,35 @@ def _evaluate(args) -> int:
     evaluation = evaluate(network, dm.test_dataloader(), scalers, prefix=args.ground_motions,
                           device=pick_device(config["trainer"]["accelerator"]))
     if run_id is not None:
-        tracking.log_evaluation(store.client(), run_id, evaluation, dm.structure_table("test"),
-                                folder=args.ground_motions)
+        _log_evaluation_once(store.client(), run_id, evaluation, dm, path, args.ground_motions)
     _print_metrics(evaluation.metrics)
     return 0
+
+
+def _log_evaluation_once(client, run_id: str, evaluation, dm, checkpoint: Path, folder: str) -> None:
+    """Log an evaluation into run `run_id` under `folder`/ unless the run holds this very one.
+
+    The run's tag `mcgru.evaluation.<folder>` records what was evaluated (checkpoint sha256 and
+    test dataset file, whose name holds its hash): the same again logs nothing (the metrics would
+    repeat in their history and MLflow's `log_table` would append the rows again); a different
+    one (a continued run's new checkpoint, a rebuilt dataset) replaces the folder's artifacts and
+    logs its metrics as the latest values.
+    """
+    import hashlib
+
+    from mcgru import tracking
+
+    digest = hashlib.sha256(checkpoint.read_bytes()).hexdigest()
+    fingerprint = f"{digest[:16]} {dm.test_dataset_path.name}"
+    tag = f"mcgru.evaluation.{folder}"
+    if client.get_run(run_id).data.tags.get(tag) == fingerprint:
+        print(f"run {run_id} already holds this evaluation under {folder}/ (same checkpoint and data): "
+              "not logged again", file=sys.stderr)
+        return
+    if tracking.delete_artifacts(client, run_id, folder):
+        print(f"replacing the earlier evaluation under {folder}/ of run {run_id}", file=sys.stderr)
+    tracking.log_evaluation(client, run_id, evaluation, dm.structure_table("test"), folder=folder)
+    client.set_tag(run_id, tag, fingerprint)
 
 
 def _predict(args) -> int:
