@@ -110,16 +110,64 @@ def save_checkpoint(path: str | Path, network: nn.Module, *, config: dict,
     return path
 
 
+CHECKPOINT_KEYS = ("state_dict", "config", "scalers", "model_name", "model_kwargs", "train_ranges")
+"""What `save_checkpoint` writes and `read_checkpoint` requires."""
+
+
+def _file_kind(path: Path) -> str:
+    """What a file that `torch.load` cannot read looks like, for an error message."""
+    with open(path, "rb") as raw:
+        head = raw.read(4096)
+    if not head:
+        return "an empty file"
+    if head.startswith(b"PK\x03\x04"):
+        return "a zip archive (torch's format) that is damaged or holds more than tensors and plain containers"
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError:
+        return "binary data, not a torch file"
+    return "a text file" if b"\0" not in head else "binary data, not a torch file"
+
+
 def read_checkpoint(path: str | Path) -> dict:
-    """The portable checkpoint's dict, loaded with `weights_only=True`."""
-    return torch.load(Path(path), map_location="cpu", weights_only=True)
+    """The portable checkpoint's dict, loaded with `weights_only=True`.
+
+    Raises:
+        ValueError: one line naming the file and what it is, when it is not a portable mcgru
+            checkpoint (missing, a directory, not a torch file, a Lightning training checkpoint,
+            a torch file without the keys of `CHECKPOINT_KEYS`).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint {path}: {'is a directory' if path.is_dir() else 'no such file'}")
+    try:
+        content = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types, with messages of many lines
+        raise ValueError(f"checkpoint {path} is {_file_kind(path)}: torch.load(weights_only=True) "
+                         f"cannot read it ({type(err).__name__})") from None
+    if not isinstance(content, dict):
+        raise ValueError(f"checkpoint {path} holds a {type(content).__name__}, not an mcgru checkpoint")
+    if "pytorch-lightning_version" in content or "optimizer_states" in content:
+        raise ValueError(f"checkpoint {path} is a Lightning training checkpoint (epoch {content.get('epoch')}), "
+                         "which only --resume reads; predict and evaluate read a run's portable "
+                         "checkpoint/best.pt (or give the RUN_ID)")
+    missing = [key for key in CHECKPOINT_KEYS if key not in content]
+    if missing:
+        raise ValueError(f"checkpoint {path} is a torch file but not an mcgru checkpoint "
+                         f"(no {', '.join(missing)})")
+    return content
 
 
 def load_checkpoint(path: str | Path) -> tuple[nn.Module, dict, dict[str, torch.Tensor]]:
-    """(network in eval mode, config, scalers) from a portable checkpoint."""
+    """(network in eval mode, config, scalers) from a portable checkpoint (`ValueError` as
+    `read_checkpoint`, or when its weights do not fit its model)."""
     content = read_checkpoint(path)
     network = build_model(content["model_name"], **content["model_kwargs"])
-    network.load_state_dict(content["state_dict"])
+    try:
+        network.load_state_dict(content["state_dict"])
+    except RuntimeError as err:
+        raise ValueError(f"checkpoint {path}: its weights do not fit model {content['model_name']} "
+                         f"({str(err).splitlines()[0]})") from None
     return network.eval(), content["config"], content["scalers"]
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import lightning.pytorch as pl
 import numpy as np
@@ -20,7 +21,7 @@ from mcgru import tracking
 from mcgru.cli import main
 from mcgru.config import load_config
 from mcgru.evaluation import evaluate, load_checkpoint, predict_response
-from mcgru.groundmotions import prepare_record, write_at2
+from mcgru.groundmotions import load_set, prepare_record, write_at2
 from mcgru.models import MODELS
 from mcgru.training import datamodule, train
 
@@ -345,6 +346,59 @@ def test_predict_round_trips_an_at2_record_and_refuses_extrapolation(mcgru_run, 
     assert main([*args, *far, "--allow-extrapolation"]) == 0
     assert "warning: extrapolating" in capsys.readouterr().err
     assert (tmp_path / "far.csv").exists()
+
+
+def test_predict_takes_record_ids_like_simulate(mcgru_run, tmp_path):
+    config, metrics = mcgru_run
+    path = tracking.download(tracking.Store.from_config(config), metrics["run_id"],
+                             tracking.CHECKPOINT_ARTIFACT)
+    network, _, scalers = load_checkpoint(path)
+    assert main(["predict", str(path), "--record", "farfield/12a", "--pga", "0.6", "--mass", "150",
+                 "--stiffness", "40000", "--out", str(tmp_path / "out.csv")]) == 0
+    out = np.loadtxt(tmp_path / "out.csv", delimiter=",", skiprows=1)
+    farfield = load_set("farfield")
+    ground = farfield.acceleration[farfield.ids.index("farfield/12a")] * 0.6
+    np.testing.assert_allclose(out[:, 1], ground, rtol=1e-6)
+    np.testing.assert_allclose(out[:, 2], predict_response(network, scalers, ground[None],
+                                                           np.array([[150.0, 40000.0]]))[0],
+                               rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("garbage", "is binary data, not a torch file"),
+    ("text", "is a text file"),
+    ("empty", "is an empty file"),
+    ("tensor", "holds a Tensor, not an mcgru checkpoint"),
+    ("other_dict", "is a torch file but not an mcgru checkpoint (no state_dict, config"),
+    ("lightning", "is a Lightning training checkpoint (epoch 1)"),
+    ("directory", "is a directory"),
+    ("missing", "no such checkpoint file, and no run with that id in sqlite:///"),
+])
+def test_predict_answers_a_bad_checkpoint_in_one_line_naming_it(kind, message, mcgru_run, tmp_path,
+                                                                  capsys):
+    config, metrics = mcgru_run
+    path = tmp_path / "model.pt"
+    if kind == "garbage":
+        path.write_bytes(np.random.default_rng(0).bytes(4000))
+    elif kind == "text":
+        path.write_text("epoch,loss\n0,1.5\n")
+    elif kind == "empty":
+        path.touch()
+    elif kind == "tensor":
+        torch.save(torch.zeros(3), path)
+    elif kind == "other_dict":
+        torch.save({"weights": torch.zeros(3)}, path)
+    elif kind == "lightning":
+        path = Path(config["tracking"]["tracking_uri"].removeprefix("sqlite:///")).parent / \
+            "checkpoints" / metrics["run_id"] / "last.ckpt"
+    elif kind == "directory":
+        path.mkdir()
+    code = main(["predict", str(path), "--record", "farfield/12a", "--pga", "0.5", "--mass", "150",
+                 "--stiffness", "40000", "--out", str(tmp_path / "out.csv"),
+                 "--tracking-uri", config["tracking"]["tracking_uri"]])
+    err = capsys.readouterr().err
+    assert code == 2 and not (tmp_path / "out.csv").exists()
+    assert len(err.strip().splitlines()) == 1 and str(path) in err and message in err, err
 
 
 def test_schedulers_are_the_configured_torch_ones():

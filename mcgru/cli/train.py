@@ -57,7 +57,8 @@ def register(subparsers) -> None:
                     "PEER .AT2 record scaled to --pga; writes CSV (time_s, "
                     "ground_acceleration_m_s2, displacement_m).")
     predict.add_argument("source", metavar="CHECKPOINT", help="best.pt file or a RUN_ID")
-    predict.add_argument("--record", required=True, type=Path, help="PEER NGA .AT2 file")
+    predict.add_argument("--record", required=True,
+                         help="a PEER NGA .AT2 file or a record id such as farfield/12a (see `mcgru records`)")
     predict.add_argument("--pga", required=True, type=float, help="peak ground acceleration (g)")
     predict.add_argument("--mass", required=True, type=float, help="kg")
     predict.add_argument("--stiffness", required=True, type=float, help="N/m")
@@ -133,7 +134,23 @@ def _checkpoint(source: str, tracking_uri: str | None) -> tuple[Path, str | None
     store = tracking.Store.from_config(defaults)
     if Path(source).is_file():
         return Path(source), None, store
+    if Path(source).is_dir():
+        raise ValueError(f"{source} is a directory, not a checkpoint file or a run id")
+    uri = store.tracking_uri
+    no_store = uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).is_file()
+    if no_store or not _run_exists(store, source):
+        raise ValueError(f"{source}: no such checkpoint file, and no run with that id in {uri}")
     return tracking.download(store, source, tracking.CHECKPOINT_ARTIFACT), source, store
+
+
+def _run_exists(store, run_id: str) -> bool:
+    from mlflow.exceptions import MlflowException
+
+    try:
+        store.client().get_run(run_id)
+    except MlflowException:
+        return False
+    return True
 
 
 def _evaluate(args) -> int:
@@ -182,13 +199,14 @@ def _log_evaluation_once(client, run_id: str, evaluation, dm, checkpoint: Path, 
 def _predict(args) -> int:
     import numpy as np
 
+    from mcgru.cli.data import _load_record
     from mcgru.evaluation import load_checkpoint, outside_training, predict_response, read_checkpoint
-    from mcgru.groundmotions import DT, prepare_record, read_at2
+    from mcgru.groundmotions import DT
 
-    path, _, _ = _checkpoint(args.source, args.tracking_uri)
     for name in ("pga", "mass", "stiffness"):
         if not (np.isfinite(getattr(args, name)) and getattr(args, name) > 0):
             raise ValueError(f"--{name} must be a finite number > 0, got {getattr(args, name)!r}")
+    path, _, _ = _checkpoint(args.source, args.tracking_uri)
     problems = outside_training(read_checkpoint(path)["train_ranges"], mass=args.mass,
                                 stiffness=args.stiffness, pga=args.pga)
     if problems and not args.allow_extrapolation:
@@ -196,8 +214,8 @@ def _predict(args) -> int:
                          "--allow-extrapolation to predict anyway)")
     for problem in problems:
         print(f"mcgru predict: warning: extrapolating: {problem}", file=sys.stderr)
-    acceleration, dt, _ = read_at2(args.record)
-    ground = prepare_record(acceleration, dt) * args.pga  # [T] m/s² at the requested PGA
+    unit_record, _ = _load_record(args.record)  # [T] m/s² at 1 g, prepared at DT
+    ground = unit_record * args.pga  # [T] m/s² at the requested PGA
     network, _, scalers = load_checkpoint(path)
     displacement = predict_response(network, scalers, ground[None],
                                     np.array([[args.mass, args.stiffness]]))[0]
