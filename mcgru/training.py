@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import math
 import os
+import signal
 import sys
 import warnings
 from pathlib import Path
@@ -20,6 +21,7 @@ import lightning.pytorch as pl
 import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from mcgru import tracking
 from mcgru.config import load_config, network_kwargs, validate
@@ -29,10 +31,32 @@ from mcgru.lightning_module import (STOP_REASON_TAG, VAL_LOSS, NonFiniteLossErro
                                     StopOnNonFiniteLoss, SurrogateModule)
 from mcgru.models import build_model
 
-__all__ = ["train", "load_config", "datamodule", "train_ranges"]
+__all__ = ["train", "load_config", "datamodule", "train_ranges", "Interrupted"]
 
 RUN_ID_ENV = "MCGRU_RUN_ID"
 LAST_CHECKPOINT = "last.ckpt"
+
+
+class Interrupted(KeyboardInterrupt):
+    """A training stopped by SIGINT (Ctrl-C) or SIGTERM, after its run was marked KILLED.
+
+    `exit_code` is 128 + the signal's number (130, 143): what the command line exits with.
+    """
+
+    def __init__(self, run_id: str, signum: int):
+        self.run_id, self.signum, self.exit_code = run_id, signum, 128 + signum
+        super().__init__(f"run {run_id} stopped by {signal.Signals(signum).name} and marked KILLED; "
+                         f"continue it with --resume {run_id}")
+
+
+def _signal_of(err: BaseException) -> int | None:
+    """SIGTERM or SIGINT if `err` is how Lightning ends a fit on that signal, else None."""
+    if isinstance(err, SIGTERMException):  # raised by the loops after Lightning's SIGTERM handler
+        return signal.SIGTERM
+    if isinstance(err, KeyboardInterrupt) or (  # Lightning turns Ctrl-C into sys.exit(1)
+            isinstance(err, SystemExit) and isinstance(err.__context__, KeyboardInterrupt)):
+        return signal.SIGINT
+    return None
 
 
 def datamodule(config: dict, *, scalers: dict | None = None, ground_motion_set: str | None = None,
@@ -58,7 +82,7 @@ def train_ranges(dm: CaseDataModule) -> dict[str, list[float]]:
 
 def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
           run_name: str | None = None, log_checkpoint: bool = True,
-          resume_run_id: str | None = None) -> dict:
+          resume_run_id: str | None = None, continue_finished: bool = False) -> dict:
     """Train the config's model on its case, test it and log everything to one MLflow run.
 
     Args:
@@ -68,14 +92,18 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
         run_name: instead of `<case>-<model>-<time>`.
         log_checkpoint: log the portable checkpoint `checkpoint/best.pt` as an artifact.
         resume_run_id: continue that interrupted run from its `last.ckpt`, in the same run.
+        continue_finished: resume `resume_run_id` even if it is FINISHED (to train it further,
+            e.g. to a larger `trainer.max_epochs`); it is then tested and logged again.
 
     Returns:
         `val/loss` (best), `test/mse`, `test/mae`, `test/r2`, `test/ci_mean`, `test/ci_median`,
         `test/n_samples`, `best_epoch` and `run_id`; `{}` on DDP ranks > 0.
 
     Raises:
-        ValueError: bad config (before any data is built or run opened).
+        ValueError: bad config (before any data is built or run opened); `resume_run_id` is
+            FINISHED and `continue_finished` is not set.
         FloatingPointError: the loss became NaN/inf before any checkpoint was written.
+        Interrupted: SIGINT or SIGTERM stopped the fit (the run is marked KILLED).
     """
     config = validate(copy.deepcopy(config))
     store = tracking.Store.from_config(config)
@@ -83,6 +111,13 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
     pl.seed_everything(config["seed"], workers=True, verbose=False)
     dm = datamodule(config)
     client = store.client()
+    if resume_run_id is not None and not relaunched and not continue_finished:
+        status = client.get_run(resume_run_id).info.status
+        if status == "FINISHED":
+            raise ValueError(f"run {resume_run_id} is FINISHED: it was tested and its results are logged; "
+                             "resuming would train on from its last epoch and test and log it again. Pass "
+                             "--continue-finished (continue_finished=True) to do that, e.g. with a larger "
+                             "--max-epochs")
     if relaunched:
         run_id = os.environ[RUN_ID_ENV]
     else:
@@ -130,6 +165,9 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
         if not stopped:  # a non-finite loss goes on to test the best checkpoint so far
             if not relaunched:
                 client.set_terminated(run_id, "FAILED" if isinstance(err, Exception) else "KILLED")
+            signum = _signal_of(err)
+            if signum is not None:
+                raise Interrupted(run_id, signum) from err
             raise
     if relaunched or trainer.global_rank != 0:
         return {}
@@ -170,6 +208,7 @@ def _finish(config, store, run_id, checkpoint: ModelCheckpoint, log_checkpoint: 
     test_dm.setup("test")
     evaluation = evaluate(network, test_dm.test_dataloader(), scalers,
                           device=pick_device(config["trainer"]["accelerator"]))
+    tracking.delete_artifacts(client, run_id, "test")  # a continued run's results are replaced
     tracking.log_evaluation(client, run_id, evaluation, test_dm.structure_table("test"))
     history = client.get_metric_history(run_id, VAL_LOSS)
     metrics = {VAL_LOSS: min((m.value for m in history if math.isfinite(m.value)), default=math.nan),

@@ -5,7 +5,9 @@ whose test covers every test sample once; resume, NaN stop, compare, evaluate an
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import lightning.pytorch as pl
 import numpy as np
@@ -19,7 +21,7 @@ from mcgru import tracking
 from mcgru.cli import main
 from mcgru.config import load_config
 from mcgru.evaluation import evaluate, load_checkpoint, predict_response
-from mcgru.groundmotions import prepare_record, write_at2
+from mcgru.groundmotions import load_set, prepare_record, write_at2
 from mcgru.models import MODELS
 from mcgru.training import datamodule, train
 
@@ -187,22 +189,30 @@ def test_ddp_spawn_on_two_cpu_processes_gives_one_run_testing_every_sample_once(
     assert table["n_samples"].sum() == len(dm.dataset("test"))
 
 
-def test_resume_continues_the_same_run_from_its_last_checkpoint(tmp_path, data_dir):
+def test_resume_continues_the_same_run_from_its_last_checkpoint(tmp_path, data_dir, capsys):
+    """A FINISHED run is resumed (to more epochs) only when asked: plain --resume refuses, with
+    nothing trained or logged; --continue-finished trains on and replaces the test results."""
     overrides = store_overrides(tmp_path, data_dir)
     first = train(load_config("linear", "gru", "smoke", [*overrides, "trainer.max_epochs=2"]))
     last = tmp_path / "checkpoints" / first["run_id"] / "last.ckpt"
     assert torch.load(last, weights_only=True)["epoch"] == 1  # the last epoch, best or not
-    code = main(["train", "linear", "--model", "gru", "--preset", "smoke", "--resume",
-                 first["run_id"], "--max-epochs", "3",
-                 *[a for o in overrides for a in ("--set", o)]])
-    assert code == 0
+    resume = ["train", "linear", "--model", "gru", "--preset", "smoke", "--resume",
+              first["run_id"], "--max-epochs", "3", *[a for o in overrides for a in ("--set", o)]]
     client = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
-    assert len(client.search_runs([tracking.Store.from_config(load_config(
-        "linear", "gru", "smoke", overrides)).experiment_id("mcgru")])) == 1
+    store = tracking.Store.from_config(load_config("linear", "gru", "smoke", overrides))
+    assert main(resume) == 2
+    assert f"run {first['run_id']} is FINISHED" in capsys.readouterr().err
+    assert len(client.get_metric_history(first["run_id"], keys.TEST_MSE)) == 1
+    assert len(client.get_metric_history(first["run_id"], keys.VAL_LOSS)) == 2
+    code = main([*resume, "--continue-finished"])
+    assert code == 0
+    assert len(client.search_runs([store.experiment_id("mcgru")])) == 1
     epochs = {m.value for m in client.get_metric_history(first["run_id"], "epoch")}
     assert epochs == {0, 1, 2}  # epochs 0-1 from the first call, 2 after resuming
     assert len(client.get_metric_history(first["run_id"], keys.VAL_LOSS)) == 3  # none twice
     assert client.get_run(first["run_id"]).info.status == "FINISHED"
+    subsets = json.loads(tracking.download(store, first["run_id"], "test/subsets.json").read_text())
+    assert len(subsets["data"]) == 2  # replaced, not appended to (2 test structures)
 
 
 def test_validating_every_other_epoch_steps_plateau_after_each_validation(tmp_path, data_dir):
@@ -268,14 +278,32 @@ def test_compare_logs_one_parent_with_a_child_per_model(tmp_path, data_dir, caps
 
 
 def test_evaluate_on_near_field_logs_into_the_run(mcgru_run, capsys):
+    """Logged once under nearfield_pulse/; the same evaluation again logs nothing; one of another
+    checkpoint or dataset replaces it (artifacts deleted first: MLflow appends to tables)."""
     config, metrics = mcgru_run
-    code = main(["evaluate", metrics["run_id"], "--ground-motions", "nearfield_pulse",
-                 "--tracking-uri", config["tracking"]["tracking_uri"]])
-    assert code == 0
+    command = ["evaluate", metrics["run_id"], "--ground-motions", "nearfield_pulse",
+               "--tracking-uri", config["tracking"]["tracking_uri"]]
+    assert main(command) == 0
     assert "nearfield_pulse/mae" in capsys.readouterr().out
     client = MlflowClient(config["tracking"]["tracking_uri"])
     assert "nearfield_pulse/r2" in client.get_run(metrics["run_id"]).data.metrics
     assert "nearfield_pulse/subsets.csv" in artifact_files(client, metrics["run_id"])
+    store = tracking.Store.from_config(config)
+
+    def logged():
+        rows = json.loads(tracking.download(store, metrics["run_id"], "nearfield_pulse/subsets.json")
+                          .read_text())["data"]
+        return len(client.get_metric_history(metrics["run_id"], "nearfield_pulse/mae")), len(rows)
+
+    assert logged() == (1, 2)  # 2 test structures
+    assert main(command) == 0
+    printed = capsys.readouterr()
+    assert "nearfield_pulse/mae" in printed.out and "not logged again" in printed.err
+    assert logged() == (1, 2)
+    client.set_tag(metrics["run_id"], "mcgru.evaluation.nearfield_pulse", "another checkpoint")
+    assert main(command) == 0
+    assert "replacing the earlier evaluation" in capsys.readouterr().err
+    assert logged() == (2, 2)  # the metrics' history holds both evaluations, the table the new one
 
 
 def test_predict_round_trips_an_at2_record_and_refuses_extrapolation(mcgru_run, tmp_path, capsys):
@@ -318,6 +346,59 @@ def test_predict_round_trips_an_at2_record_and_refuses_extrapolation(mcgru_run, 
     assert main([*args, *far, "--allow-extrapolation"]) == 0
     assert "warning: extrapolating" in capsys.readouterr().err
     assert (tmp_path / "far.csv").exists()
+
+
+def test_predict_takes_record_ids_like_simulate(mcgru_run, tmp_path):
+    config, metrics = mcgru_run
+    path = tracking.download(tracking.Store.from_config(config), metrics["run_id"],
+                             tracking.CHECKPOINT_ARTIFACT)
+    network, _, scalers = load_checkpoint(path)
+    assert main(["predict", str(path), "--record", "farfield/12a", "--pga", "0.6", "--mass", "150",
+                 "--stiffness", "40000", "--out", str(tmp_path / "out.csv")]) == 0
+    out = np.loadtxt(tmp_path / "out.csv", delimiter=",", skiprows=1)
+    farfield = load_set("farfield")
+    ground = farfield.acceleration[farfield.ids.index("farfield/12a")] * 0.6
+    np.testing.assert_allclose(out[:, 1], ground, rtol=1e-6)
+    np.testing.assert_allclose(out[:, 2], predict_response(network, scalers, ground[None],
+                                                           np.array([[150.0, 40000.0]]))[0],
+                               rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("garbage", "is binary data, not a torch file"),
+    ("text", "is a text file"),
+    ("empty", "is an empty file"),
+    ("tensor", "holds a Tensor, not an mcgru checkpoint"),
+    ("other_dict", "is a torch file but not an mcgru checkpoint (no state_dict, config"),
+    ("lightning", "is a Lightning training checkpoint (epoch 1)"),
+    ("directory", "is a directory"),
+    ("missing", "no such checkpoint file, and no run with that id in sqlite:///"),
+])
+def test_predict_answers_a_bad_checkpoint_in_one_line_naming_it(kind, message, mcgru_run, tmp_path,
+                                                                  capsys):
+    config, metrics = mcgru_run
+    path = tmp_path / "model.pt"
+    if kind == "garbage":
+        path.write_bytes(np.random.default_rng(0).bytes(4000))
+    elif kind == "text":
+        path.write_text("epoch,loss\n0,1.5\n")
+    elif kind == "empty":
+        path.touch()
+    elif kind == "tensor":
+        torch.save(torch.zeros(3), path)
+    elif kind == "other_dict":
+        torch.save({"weights": torch.zeros(3)}, path)
+    elif kind == "lightning":
+        path = Path(config["tracking"]["tracking_uri"].removeprefix("sqlite:///")).parent / \
+            "checkpoints" / metrics["run_id"] / "last.ckpt"
+    elif kind == "directory":
+        path.mkdir()
+    code = main(["predict", str(path), "--record", "farfield/12a", "--pga", "0.5", "--mass", "150",
+                 "--stiffness", "40000", "--out", str(tmp_path / "out.csv"),
+                 "--tracking-uri", config["tracking"]["tracking_uri"]])
+    err = capsys.readouterr().err
+    assert code == 2 and not (tmp_path / "out.csv").exists()
+    assert len(err.strip().splitlines()) == 1 and str(path) in err and message in err, err
 
 
 def test_schedulers_are_the_configured_torch_ones():

@@ -25,6 +25,9 @@ def register(subparsers) -> None:
                        help="apply configs/tuned/<case>-<model>.yaml (from `mcgru tune`)")
     train.add_argument("--resume", metavar="RUN_ID",
                        help="continue an interrupted run from its last checkpoint, same run")
+    train.add_argument("--continue-finished", action="store_true",
+                       help="with --resume: continue a FINISHED run too (e.g. to a larger "
+                            "--max-epochs); it is tested and logged again (refused otherwise)")
     train.set_defaults(handler=_train)
 
     compare = subparsers.add_parser(
@@ -54,7 +57,8 @@ def register(subparsers) -> None:
                     "PEER .AT2 record scaled to --pga; writes CSV (time_s, "
                     "ground_acceleration_m_s2, displacement_m).")
     predict.add_argument("source", metavar="CHECKPOINT", help="best.pt file or a RUN_ID")
-    predict.add_argument("--record", required=True, type=Path, help="PEER NGA .AT2 file")
+    predict.add_argument("--record", required=True,
+                         help="a PEER NGA .AT2 file or a record id such as farfield/12a (see `mcgru records`)")
     predict.add_argument("--pga", required=True, type=float, help="peak ground acceleration (g)")
     predict.add_argument("--mass", required=True, type=float, help="kg")
     predict.add_argument("--stiffness", required=True, type=float, help="N/m")
@@ -91,6 +95,8 @@ def _train(args) -> int:
     from mcgru.training import train
 
     config = load_config(args.case, args.model, args.preset, _overrides(args), tuned=args.tuned)
+    if args.continue_finished and not args.resume:
+        raise ValueError("--continue-finished needs --resume RUN_ID")
     if args.resume:
         stored = tracking.run_config(tracking.Store.from_config(config), args.resume)
         if (stored["case"], stored["model"]["name"]) != (args.case, args.model):
@@ -98,7 +104,7 @@ def _train(args) -> int:
                              f"{stored['case']}, not {args.model} on {args.case}")
         config = validate(apply_overrides(stored, _overrides(args)))
     try:
-        metrics = train(config, resume_run_id=args.resume)
+        metrics = train(config, resume_run_id=args.resume, continue_finished=args.continue_finished)
     except FloatingPointError as err:  # non-finite loss before any checkpoint
         print(f"mcgru train: error: {err}", file=sys.stderr)
         return 1
@@ -128,11 +134,26 @@ def _checkpoint(source: str, tracking_uri: str | None) -> tuple[Path, str | None
     store = tracking.Store.from_config(defaults)
     if Path(source).is_file():
         return Path(source), None, store
+    if Path(source).is_dir():
+        raise ValueError(f"{source} is a directory, not a checkpoint file or a run id")
+    uri = store.tracking_uri
+    no_store = uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).is_file()
+    if no_store or not _run_exists(store, source):
+        raise ValueError(f"{source}: no such checkpoint file, and no run with that id in {uri}")
     return tracking.download(store, source, tracking.CHECKPOINT_ARTIFACT), source, store
 
 
+def _run_exists(store, run_id: str) -> bool:
+    from mlflow.exceptions import MlflowException
+
+    try:
+        store.client().get_run(run_id)
+    except MlflowException:
+        return False
+    return True
+
+
 def _evaluate(args) -> int:
-    from mcgru import tracking
     from mcgru.evaluation import evaluate, load_checkpoint, pick_device
     from mcgru.training import datamodule
 
@@ -144,22 +165,48 @@ def _evaluate(args) -> int:
     evaluation = evaluate(network, dm.test_dataloader(), scalers, prefix=args.ground_motions,
                           device=pick_device(config["trainer"]["accelerator"]))
     if run_id is not None:
-        tracking.log_evaluation(store.client(), run_id, evaluation, dm.structure_table("test"),
-                                folder=args.ground_motions)
+        _log_evaluation_once(store.client(), run_id, evaluation, dm, path, args.ground_motions)
     _print_metrics(evaluation.metrics)
     return 0
+
+
+def _log_evaluation_once(client, run_id: str, evaluation, dm, checkpoint: Path, folder: str) -> None:
+    """Log an evaluation into run `run_id` under `folder`/ unless the run holds this very one.
+
+    The run's tag `mcgru.evaluation.<folder>` records what was evaluated (checkpoint sha256 and
+    test dataset file, whose name holds its hash): the same again logs nothing (the metrics would
+    repeat in their history and MLflow's `log_table` would append the rows again); a different
+    one (a continued run's new checkpoint, a rebuilt dataset) replaces the folder's artifacts and
+    logs its metrics as the latest values.
+    """
+    import hashlib
+
+    from mcgru import tracking
+
+    digest = hashlib.sha256(checkpoint.read_bytes()).hexdigest()
+    fingerprint = f"{digest[:16]} {dm.test_dataset_path.name}"
+    tag = f"mcgru.evaluation.{folder}"
+    if client.get_run(run_id).data.tags.get(tag) == fingerprint:
+        print(f"run {run_id} already holds this evaluation under {folder}/ (same checkpoint and data): "
+              "not logged again", file=sys.stderr)
+        return
+    if tracking.delete_artifacts(client, run_id, folder):
+        print(f"replacing the earlier evaluation under {folder}/ of run {run_id}", file=sys.stderr)
+    tracking.log_evaluation(client, run_id, evaluation, dm.structure_table("test"), folder=folder)
+    client.set_tag(run_id, tag, fingerprint)
 
 
 def _predict(args) -> int:
     import numpy as np
 
+    from mcgru.cli.data import _load_record
     from mcgru.evaluation import load_checkpoint, outside_training, predict_response, read_checkpoint
-    from mcgru.groundmotions import DT, prepare_record, read_at2
+    from mcgru.groundmotions import DT
 
-    path, _, _ = _checkpoint(args.source, args.tracking_uri)
     for name in ("pga", "mass", "stiffness"):
         if not (np.isfinite(getattr(args, name)) and getattr(args, name) > 0):
             raise ValueError(f"--{name} must be a finite number > 0, got {getattr(args, name)!r}")
+    path, _, _ = _checkpoint(args.source, args.tracking_uri)
     problems = outside_training(read_checkpoint(path)["train_ranges"], mass=args.mass,
                                 stiffness=args.stiffness, pga=args.pga)
     if problems and not args.allow_extrapolation:
@@ -167,8 +214,8 @@ def _predict(args) -> int:
                          "--allow-extrapolation to predict anyway)")
     for problem in problems:
         print(f"mcgru predict: warning: extrapolating: {problem}", file=sys.stderr)
-    acceleration, dt, _ = read_at2(args.record)
-    ground = prepare_record(acceleration, dt) * args.pga  # [T] m/s² at the requested PGA
+    unit_record, _ = _load_record(args.record)  # [T] m/s² at 1 g, prepared at DT
+    ground = unit_record * args.pga  # [T] m/s² at the requested PGA
     network, _, scalers = load_checkpoint(path)
     displacement = predict_response(network, scalers, ground[None],
                                     np.array([[args.mass, args.stiffness]]))[0]
