@@ -256,12 +256,12 @@ def test_the_checksum_covers_datasets_it_does_not_name(smoke_dir, tmp_path):
     path = tmp_path / build_dataset("linear", "smoke", data_dir=smoke_dir).name
     shutil.copy(smoke_dir / path.name, path)
     with h5py.File(path, "r+") as f:
-        f["test"].create_dataset("valid_steps", data=np.full(8, 1500, dtype=np.int32))
-        f["test"]["valid_steps"].attrs["unit"] = "steps"
+        f["test"].create_dataset("added_later", data=np.full(8, 1500, dtype=np.int32))
+        f["test"]["added_later"].attrs["unit"] = "steps"
         f.attrs[cache.CONTENT_DIGEST_ATTR] = cache.content_digest(f)
     assert cache.verify(path) is None
     with h5py.File(path, "r+") as f:
-        f["test"]["valid_steps"].attrs["unit"] = "samples"
+        f["test"]["added_later"].attrs["unit"] = "samples"
     assert "contents differ" in cache.verify(path)
     with h5py.File(path, "r+") as f:
         del f.attrs[cache.CONTENT_DIGEST_ATTR]

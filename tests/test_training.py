@@ -99,7 +99,7 @@ def test_checkpoint_loads_weights_only_and_reproduces_logged_metrics(mcgru_run):
     content = torch.load(path, weights_only=True)
     assert content["model_name"] == "mcgru" and content["config"] == config
     assert set(content["scalers"]) == {"ground_motion_scale", "response_scale",
-                                       "structure_min", "structure_max"}
+                                       "structure_min", "structure_max", "structure_log"}
     network, loaded_config, scalers = load_checkpoint(path)
     dm = datamodule(loaded_config, scalers=scalers)
     dm.setup("test")
