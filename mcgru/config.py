@@ -19,12 +19,12 @@ import yaml
 from lightning.pytorch.accelerators import AcceleratorRegistry
 from lightning.pytorch.strategies import StrategyRegistry
 
+from mcgru import resources
 from mcgru.data.cases import CASES, GROUND_MOTION_SETS, PRESETS, fixed_structure_names
 from mcgru.data.scaling import STRUCTURE_SCALINGS
 from mcgru.lightning_module import SCHEDULERS
 from mcgru.models import MODELS, build_model
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 PRECISIONS = ("32-true", "16-mixed", "bf16-mixed", "16-true", "bf16-true", "64-true", 16, 32, 64)
 
 Check = Callable[[str, Any], None]
@@ -170,7 +170,7 @@ def model_defaults(model: str) -> dict:
     """The model's default keyword arguments, from `configs/models/<model>.yaml`."""
     if model not in MODELS:
         raise ValueError(f"unknown model {model!r}; valid: {', '.join(MODELS)}")
-    defaults = _read(CONFIG_DIR / "models" / f"{model}.yaml")
+    defaults = _read(resources.config_path("models", f"{model}.yaml"))
     defaults.pop("name", None)
     return defaults
 
@@ -194,14 +194,14 @@ def load_config(case: str, model: str, preset: str = "paper", overrides: Iterabl
         raise ValueError(f"unknown case {case!r}; valid: {', '.join(CASES)}")
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
-    config = _read(CONFIG_DIR / "train.yaml")
+    config = _read(resources.config_path("train.yaml"))
     config["case"] = case
     config["model"] = {"name": model, **model_defaults(model)}
     config["data"]["preset"] = preset
-    layers = [(CONFIG_DIR / "train" / f"{case}.yaml", False),
-              (CONFIG_DIR / "train" / "presets" / f"{preset}.yaml", False)]
+    layers = [(resources.config_path("train", f"{case}.yaml"), False),
+              (resources.config_path("train", "presets", f"{preset}.yaml"), False)]
     if tuned:
-        layers.append((CONFIG_DIR / "tuned" / f"{case}-{model}.yaml", True))
+        layers.append((resources.TUNED_DIR / f"{case}-{model}.yaml", True))
     for path, required in layers:
         if path.exists():
             config = _merge(config, _read(path))

@@ -41,6 +41,7 @@ from scipy.integrate import cumulative_trapezoid
 from scipy.signal import resample_poly
 from scipy.signal.windows import hann
 
+from mcgru import resources
 from mcgru.units import G
 
 SETS = ("farfield", "nearfield_pulse", "nearfield_no_pulse")
@@ -61,8 +62,6 @@ TAPER_S = 0.5
 SPLIT_SIZES = {"train": 20, "val": 16, "test": 6}
 """Components per split (paper Section 4.1, Case 1: 20 / 16 / 6 of 42 records)."""
 
-SPLIT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "records.yaml"
-"""The record split, by FEMA record ID (= station pair)."""
 
 _MAX_RATIO_DENOMINATOR = 1000
 _RATIO_TOLERANCE = 1e-4  # relative error of up/down vs dt/dt_out: < 0.15 steps of drift over 1500
@@ -227,17 +226,18 @@ def _set_pairs(name: str) -> dict[int, list[str]]:
     return pairs
 
 
-def load_split(set: str = "farfield", *, config_path: str | Path = SPLIT_CONFIG) -> dict[str, list[str]]:
+def load_split(set: str = "farfield", *, config_path: str | Path | None = None) -> dict[str, list[str]]:
     """The train / val / test split of a set, by station pair -> {"train": [ids], "val": ..., "test": ...}.
 
-    Read from ``config_path`` (default `SPLIT_CONFIG`), where ``train``, ``val``, ``test`` and
+    Read from ``config_path`` (default: the shipped `records.yaml`), where ``train``, ``val``, ``test`` and
     ``excluded`` list FEMA record IDs; both components of a pair go to the same split. Validated:
     split sizes `SPLIT_SIZES` (components), every record ID exists, every pair of the set is in
     exactly one of the four lists (so no station pair is in two splits).
     """
     if set not in SETS:
         raise ValueError(f"unknown record set {set!r}; valid sets: {', '.join(SETS)}")
-    config = yaml.safe_load(Path(config_path).read_text()) or {}
+    config_path = Path(config_path) if config_path is not None else resources.config_path("records.yaml")
+    config = yaml.safe_load(config_path.read_text()) or {}
     if set not in config:
         raise ValueError(
             f"{config_path} defines no split for set {set!r}; sets with a split: {', '.join(config)}"

@@ -53,12 +53,7 @@ from optuna.visualization import matplotlib as optuna_plots
 from optuna_integration import PyTorchLightningPruningCallback
 from sqlalchemy.engine import make_url
 
-from mcgru import locking, tracking, training
-from mcgru.config import CONFIG_DIR
-
-SEARCH_SPACE_PATH = CONFIG_DIR.parent / "tuning" / "search_space.yaml"
-TUNED_DIR = CONFIG_DIR / "tuned"
-"""Where `load_config(..., tuned=True)` reads `<case>-<model>.yaml`."""
+from mcgru import locking, resources, tracking, training
 DEFAULT_STORAGE = "sqlite:///mlruns/optuna.db"
 PRUNERS = ("median", "hyperband", "none")
 DIRECTIONS = ("minimize", "maximize")
@@ -126,7 +121,7 @@ def load_search_space(model: str, path: str | Path | None = None) -> SearchSpace
 
     Raises `ValueError` naming the bad entry and the valid choices.
     """
-    path = Path(path) if path is not None else SEARCH_SPACE_PATH
+    path = Path(path) if path is not None else resources.config_path("search_space.yaml")
     if not path.is_file():
         raise ValueError(f"search space file {str(path)!r} does not exist")
     text = path.read_text()
@@ -583,7 +578,7 @@ def tune(
     workers = min(int(workers), int(n_trials))
     job = _Job(
         case=case, model=model, preset=preset, overrides=overrides,
-        search_space=str(Path(search_space) if search_space else SEARCH_SPACE_PATH),
+        search_space=str(Path(search_space) if search_space else resources.config_path("search_space.yaml")),
         study_name=study_name, storage=storage, config=config, parent_run_id=parent_run_id,
         threads=max(1, torch.get_num_threads() // workers),
     )
@@ -603,7 +598,7 @@ def tune(
     tuned_path = None
     if best is not None:
         _keep_best_checkpoint(study, client)
-        tuned_path = Path(tuned_dir or TUNED_DIR) / f"{case}-{model}.yaml"
+        tuned_path = Path(tuned_dir or resources.TUNED_DIR) / f"{case}-{model}.yaml"
         write_tuned_config(study, tuned_path, storage)
         client.log_artifact(parent_run_id, str(tuned_path), "tuned")
         client.log_metric(parent_run_id, "optuna.best_value", best.value)

@@ -17,7 +17,7 @@ import pytest
 import torch
 from scipy.signal import lsim
 
-from mcgru import groundmotions
+from mcgru import groundmotions, resources
 from mcgru.cli import main
 from mcgru.data import CaseDataModule, Scalers, build_dataset, cache, cases
 from mcgru.simulate import linear
@@ -121,11 +121,11 @@ def test_unknown_names_raise_listing_the_valid_choices(kwargs, named, tmp_path):
 )
 def test_bad_case_config_names_the_key(edit, key, tmp_path, monkeypatch):
     configs = tmp_path / "configs"
-    shutil.copytree(cases.CONFIG_DIR, configs)
+    shutil.copytree(resources.CONFIG_DIR, configs)
     config = configs / "cases" / "linear.yaml"
     assert edit[0] in config.read_text()
     config.write_text(config.read_text().replace(*edit))
-    monkeypatch.setattr(cases, "CONFIG_DIR", configs)
+    monkeypatch.setattr(resources, "CONFIG_DIR", configs)
     cases.load_case.cache_clear()
     try:
         with pytest.raises(ValueError, match=re.escape(f"linear.yaml: {key}")):
@@ -169,8 +169,8 @@ def test_summary_reports_each_structure_from_the_data(smoke_dir):
 
 def test_changed_parameter_makes_a_new_dataset_and_a_comment_does_not(tmp_path, monkeypatch):
     configs = tmp_path / "configs"
-    shutil.copytree(cases.CONFIG_DIR, configs)
-    monkeypatch.setattr(cases, "CONFIG_DIR", configs)
+    shutil.copytree(resources.CONFIG_DIR, configs)
+    monkeypatch.setattr(resources, "CONFIG_DIR", configs)
     for cached in (cases.load_case, cases.load_structure_tables):
         cached.cache_clear()
         monkeypatch.setattr(cases, cached.__name__, cached)

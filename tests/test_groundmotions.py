@@ -7,6 +7,7 @@ import pytest
 import yaml
 from scipy.integrate import cumulative_trapezoid
 
+from mcgru import resources
 from mcgru import groundmotions as gm
 from mcgru.cli import main
 from mcgru.units import G
@@ -261,7 +262,7 @@ def test_split_is_20_16_6_by_station_pair_and_earthquake_disjoint():
 
 
 def _write_split(tmp_path, **changes):
-    config = yaml.safe_load(gm.SPLIT_CONFIG.read_text())
+    config = yaml.safe_load(resources.config_path("records.yaml").read_text())
     config["farfield"].update(changes)
     path = tmp_path / "records.yaml"
     path.write_text(yaml.safe_dump(config))

@@ -14,7 +14,7 @@ import pytest
 import torch
 from torchmetrics.functional import mean_absolute_error, mean_squared_error, pearson_corrcoef
 
-from mcgru import reports
+from mcgru import reports, resources
 from mcgru.data import CaseDataModule, build_dataset, cache, cases
 from mcgru.evaluation import evaluate, masked_pearson
 from mcgru.lightning_module import SurrogateModule
@@ -26,13 +26,13 @@ def column_case(tmp_path_factory):
     """A column dataset (smoke preset at 0.5 g, 3 test records) and its configs folder."""
     root = tmp_path_factory.mktemp("column")
     configs = root / "configs"
-    shutil.copytree(cases.CONFIG_DIR, configs)
+    shutil.copytree(resources.CONFIG_DIR, configs)
     path = configs / "cases" / "column.yaml"
     smoke = "    records: {train: 2, val: 1, test: 1}\n    pga_g: [0.2]"
     assert smoke in path.read_text()
     path.write_text(path.read_text().replace(smoke, "    records: {train: 1, val: 1, test: 3}\n    pga_g: [0.5]"))
     patch = pytest.MonkeyPatch()
-    patch.setattr(cases, "CONFIG_DIR", configs)
+    patch.setattr(resources, "CONFIG_DIR", configs)
     cases.load_case.cache_clear()
     try:
         yield build_dataset("column", "smoke", data_dir=root / "data", progress=False), root / "data"

@@ -9,10 +9,10 @@ import pytest
 import torch
 import yaml
 
+from mcgru import resources
 from mcgru.models import MODELS, MCGRU, build_model, model_kwargs
 from mcgru.models.mcgru import _MCGRUScan
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs" / "models"
 
 
 def naive_mcgru(net: MCGRU, ground_motion: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
@@ -134,7 +134,7 @@ def test_registry_errors_list_valid_choices():
 
 @pytest.mark.parametrize("name", list(MODELS))
 def test_every_model_has_a_default_config_that_builds(name):
-    defaults = yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text())
+    defaults = yaml.safe_load((resources.config_path("models", f"{name}.yaml")).read_text())
     assert set(defaults) <= set(model_kwargs(name))
     assert {"hidden_size", "num_layers", "dropout"} <= set(defaults)
     net = build_model(name, **defaults)

@@ -7,31 +7,29 @@ from pathlib import Path
 
 import yaml
 
-from mcgru.data.cases import SECTION_KEY, load_case
-
-COLUMN_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "structures" / "column.yaml"
-"""The paper's Tables 8-10 (train / val / test columns), SI units."""
+from mcgru.data.cases import SECTION_KEY, load_case, structure_config_path
 
 
-def load_columns(path: str | Path = COLUMN_CONFIG) -> dict[str, list[dict]]:
+
+def load_columns(path: str | Path | None = None) -> dict[str, list[dict]]:
     """{split: [{index, height_m, axial_ratio, paper_mass_kg, paper_stiffness_N_per_m,
     paper_frequency_Hz}, ...]} for splits train / val / test."""
-    with open(path) as f:
+    with open(path or structure_config_path("column")) as f:
         content = yaml.safe_load(f)
     content.pop(SECTION_KEY, None)
     return content
 
 
-def model_options(path: str | Path = COLUMN_CONFIG) -> dict:
+def model_options(path: str | Path | None = None) -> dict:
     """The column model's options of the datasets: the file's ``section`` and the case's
     ``geometric_transformation``."""
-    with open(path) as f:
+    with open(path or structure_config_path("column")) as f:
         section = yaml.safe_load(f).get(SECTION_KEY)
     transformation = load_case("column")["simulator"]["params"].get("geometric_transformation", "pdelta")
     return {"section": section, "geometric_transformation": transformation}
 
 
-def properties_table(path: str | Path = COLUMN_CONFIG) -> list[dict]:
+def properties_table(path: str | Path | None = None) -> list[dict]:
     """One row per column of Tables 8-10: the model's mass, stiffness, frequency beside the paper's."""
     from mcgru.simulate import column
 
@@ -115,7 +113,7 @@ def register(subparsers) -> None:
     commands = parser.add_subparsers(dest="column_command", required=True, metavar="COMMAND")
 
     props = commands.add_parser("properties", help="model mass / stiffness / frequency vs Tables 8-10")
-    props.add_argument("--config", default=COLUMN_CONFIG, help="column table YAML (default: %(default)s)")
+    props.add_argument("--config", help="column table YAML (default: the shipped structures/column.yaml)")
     props.set_defaults(handler=_properties)
 
     push = commands.add_parser("pushover", help="cyclic pushover plot (base shear vs drift)")

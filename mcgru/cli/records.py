@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from mcgru import groundmotions
+from mcgru import groundmotions, resources
 
 _COLUMNS = (  # header, metadata key, format
     ("id", "id", "{}"),
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         print(
             "split by station pair ("
             + ", ".join(f"{name} {n}" for name, n in counts.items())
-            + f", unused {unused}) from {groundmotions.SPLIT_CONFIG}"
+            + f", unused {unused}) from {resources.config_path('records.yaml')}"
         )
     else:
         print("near-field sets are an out-of-distribution test set: all records are test records")

@@ -126,9 +126,9 @@ def _compare(args) -> int:
 def _checkpoint(source: str, tracking_uri: str | None) -> tuple[Path, str | None, object]:
     """(local checkpoint path, run id or None, store) of a checkpoint file or a run id."""
     from mcgru import tracking
-    from mcgru.config import CONFIG_DIR
+    from mcgru import resources
 
-    defaults = yaml.safe_load((CONFIG_DIR / "train.yaml").read_text())
+    defaults = yaml.safe_load((resources.config_path("train.yaml")).read_text())
     if tracking_uri:
         defaults["tracking"]["tracking_uri"] = tracking_uri
     store = tracking.Store.from_config(defaults)

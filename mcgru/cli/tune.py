@@ -31,7 +31,7 @@ def register(subparsers) -> None:
         help="config override applied to every trial, e.g. --set trainer.max_epochs=50",
     )
     parser.add_argument(
-        "--search-space", help="search-space YAML (default tuning/search_space.yaml)"
+        "--search-space", help="search-space YAML (default: the shipped configs/search_space.yaml)"
     )
     parser.add_argument(
         "--tuned-dir",

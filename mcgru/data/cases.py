@@ -29,7 +29,8 @@ from pathlib import Path
 
 import yaml
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+from mcgru import resources
+
 CASES = ("linear", "bouc_wen", "column")
 PRESETS = ("paper", "quick", "smoke")
 SPLITS = ("train", "val", "test")
@@ -52,11 +53,11 @@ def check_choice(name: str, value, choices) -> None:
 
 def case_config_path(case: str) -> Path:
     check_choice("case", case, CASES)
-    return CONFIG_DIR / "cases" / f"{case}.yaml"
+    return resources.config_path("cases", f"{case}.yaml")
 
 
 def structure_config_path(source: str) -> Path:
-    return CONFIG_DIR / "structures" / f"{source}.yaml"
+    return resources.config_path("structures", f"{source}.yaml")
 
 
 def _fail(path: Path, key: str, problem: str):

@@ -1,0 +1,52 @@
+"""mcgru as an installed package: a wheel, installed outside the checkout, runs from an empty folder.
+
+The wheel is built from this checkout and installed with its dependencies taken from the test
+environment (a ``.pth`` file; packages are not downloaded again), into a fresh virtual
+environment whose ``mcgru`` is the wheel's alone: the checkout is not on its path.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import sysconfig
+import zipfile
+from pathlib import Path
+
+REPOSITORY = Path(__file__).resolve().parents[1]
+
+
+def _run(command, **kwargs) -> subprocess.CompletedProcess:
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600, **kwargs)
+    assert done.returncode == 0, f"{command} exited {done.returncode}:\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
+    return done
+
+
+def test_a_wheel_installed_outside_the_checkout_trains_from_an_empty_directory(tmp_path):
+    dist = tmp_path / "dist"
+    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+          "-w", str(dist), str(REPOSITORY)])
+    wheel = next(dist.glob("mcgru-*.whl"))
+    names = zipfile.ZipFile(wheel).namelist()
+    for shipped in ("mcgru/configs/train.yaml", "mcgru/configs/cases/column.yaml",
+                    "mcgru/configs/records.yaml", "mcgru/configs/search_space.yaml"):
+        assert shipped in names
+
+    venv = tmp_path / "venv"
+    _run([sys.executable, "-m", "venv", "--without-pip", str(venv)])
+    python = venv / "bin" / "python"
+    site = Path(_run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"]).stdout.strip())
+    (site / "test-environment.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")  # the dependencies
+    _run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "-q", str(wheel)])
+
+    work = tmp_path / "empty"
+    work.mkdir()
+    environment = {key: value for key, value in os.environ.items()
+                   if key not in ("PYTHONPATH", "MCGRU_DATA_DIR")} | {"OMP_NUM_THREADS": "1"}
+    where = _run([str(python), "-c", "import mcgru, mcgru.resources as r; print(mcgru.__file__, r.CONFIG_DIR)"],
+                 cwd=work, env=environment).stdout
+    assert str(REPOSITORY) not in where and str(site) in where
+    run = _run([str(venv / "bin" / "mcgru"), "train", "linear", "--preset", "smoke"], cwd=work, env=environment)
+    assert "test/r2" in run.stdout
+    assert any((work / "data").glob("linear-smoke-*.h5")) and (work / "mlruns" / "mlflow.db").is_file()
