@@ -4,13 +4,14 @@ Training step = forward + MSE backward + Adam step on one batch [B, T, 1] (paper
 T = 1500), median of several repeats after warm-up, for
 - `mcgru` (this package's fused implementation of eq. 2-6),
 - `gru` (`torch.nn.GRU` of the same hidden size and layers: C++ loop on CPU, cuDNN on GPU),
-- `naive_mcgru` (eq. 2-6 as a per-step cell with per-step concatenation under autograd, the
-  straightforward formulation; the reference the fused version is measured against).
-On CPU it runs with torch's default thread count and with one thread.
+- `naive_mcgru` (eq. 2-6 one step at a time under autograd, `mcgru.models.reference`: the
+  straightforward formulation, and the reference the tests hold the fast one to).
+On CPU it runs with torch's default thread count and with one thread. Times are medians of
+`torch.utils.benchmark.Timer` measurements (which synchronise CUDA).
 
 Inference per response: the surrogate's forward pass over a batch divided by its size, against
-each case's simulator (`mcgru.simulate.linear`, `.bouc_wen`, `.column`) on the paper's
-validation/test structures; a simulator module that is missing is reported "unavailable".
+every registered simulator (`mcgru.simulate.REGISTRY`) on its example structures; a simulator
+that cannot be imported is reported "unavailable".
 
 On CUDA `gpu_benchmarks` adds the GPU rows (key "gpu" of bench.json): training step and
 inference at B = 64, T = 1500, hidden 64, 2 layers in float32 and bf16-mixed for MC-GRU (the
@@ -20,7 +21,7 @@ at a batch of 1024 against the OpenSees column's seconds per analysis.
 
 from __future__ import annotations
 
-import importlib
+import functools
 import json
 import platform
 import statistics
@@ -30,23 +31,14 @@ from typing import Callable
 
 import numpy as np
 import torch
+import torch.utils.benchmark as benchmark
 from torch import nn
 
+from mcgru import simulate
+from mcgru.groundmotions import DT
 from mcgru.models import build_model
+from mcgru.models.reference import reference_forward
 from mcgru.units import G
-
-DT = 0.02
-"""Sample interval of the paper's sequences, s."""
-SDOF_MASS_RANGE = (80.0, 300.0)
-"""kg, paper Table 2 (validation/test structures of cases 1-2)."""
-SDOF_STIFFNESS_RANGE = (20e3, 100e3)
-"""N/m, paper Table 2."""
-SDOF_PGA_G = 0.5
-"""PGA of the SDOF benchmark's ground motions, g (middle of cases 1-2's 0.2-1.0 g)."""
-TEST_COLUMNS = ((1.6, 0.38), (2.1, 0.15))
-"""(height m, axial ratio) of paper Table 10's test columns No. 1 and 3, cycled."""
-COLUMN_PGA_G = 0.3
-"""PGA of the column benchmark's ground motions, g (middle of case 3's 0.1-0.5 g)."""
 
 FULL = dict(batch=64, steps=1500, hidden=64, layers=2, repeats=3, warmup=1,
             sdof_responses=1000, column_analyses=2, surrogate_batch=64)
@@ -55,35 +47,10 @@ QUICK = dict(batch=4, steps=50, hidden=8, layers=2, repeats=2, warmup=1,
 """Sizes of a full (paper-sized) and a quick (seconds-long) run."""
 
 
-class NaiveMCGRU(nn.Module):
-    """Eq. 2-6 as a per-step cell: [x_t, h] concatenated each step, autograd through every step.
-
-    The speed reference only (same maths as `mcgru.models.MCGRU`, which tests prove exactly).
-    forward(ground_motion [B, T, I], structure [B, 2]) -> [B, T, 1].
-    """
-
-    def __init__(self, hidden_size: int, num_layers: int, input_size: int = 1):
-        super().__init__()
-        sizes = [input_size] + [hidden_size] * (num_layers - 1)
-        self.gates = nn.ModuleList(nn.Linear(i + hidden_size, 2 * hidden_size) for i in sizes)
-        self.candidates = nn.ModuleList(nn.Linear(i + hidden_size, hidden_size) for i in sizes)
-        self.structures = nn.ModuleList(nn.Linear(2, hidden_size) for _ in sizes)
-        self.head = nn.Linear(hidden_size, 1)
-
-    def forward(self, ground_motion: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
-        inputs = ground_motion
-        for gates, candidates, structures in zip(self.gates, self.candidates, self.structures):
-            h = inputs.new_zeros(inputs.shape[0], gates.out_features // 2)
-            s = structures(structure)  # eq. 4
-            outputs = []
-            for t in range(inputs.shape[1]):
-                x = inputs[:, t]
-                r, z = torch.sigmoid(gates(torch.cat((x, h), dim=1))).chunk(2, dim=1)  # eq. 2-3
-                candidate = torch.tanh(candidates(torch.cat((x, r * h), dim=1)) + s)  # eq. 5
-                h = (1 - z) * h + z * candidate  # eq. 6
-                outputs.append(h)
-            inputs = torch.stack(outputs, dim=1)
-        return self.head(inputs)
+def _naive(network: nn.Module) -> nn.Module:
+    """``network`` (an MC-GRU) computed by `mcgru.models.reference.reference_forward`."""
+    network.forward = functools.partial(reference_forward, network)
+    return network
 
 
 def _synchronize(device: torch.device) -> None:
@@ -93,19 +60,16 @@ def _synchronize(device: torch.device) -> None:
 
 def _median_seconds(runs: dict[str, Callable[[], object]], repeats: int, warmup: int,
                     device: torch.device) -> dict[str, float]:
-    """Median wall time of each callable; repeats run round-robin so load changes hit all alike."""
-    for run in runs.values():
+    """Median wall time of each callable (`torch.utils.benchmark.Timer`, which synchronises CUDA),
+    over ``repeats`` timed runs after ``warmup`` untimed ones."""
+    seconds = {}
+    for name, run in runs.items():
         for _ in range(warmup):
             run()
-    times: dict[str, list[float]] = {name: [] for name in runs}
-    for _ in range(repeats):
-        for name, run in runs.items():
-            _synchronize(device)
-            start = time.perf_counter()
-            run()
-            _synchronize(device)
-            times[name].append(time.perf_counter() - start)
-    return {name: statistics.median(t) for name, t in times.items()}
+        _synchronize(device)
+        timer = benchmark.Timer(stmt="run()", globals={"run": run}, num_threads=torch.get_num_threads())
+        seconds[name] = statistics.median(timer.timeit(1).mean for _ in range(repeats))
+    return seconds
 
 
 def training_step_seconds(sizes: dict, device: torch.device, seed: int = 0) -> dict[str, float]:
@@ -118,7 +82,7 @@ def training_step_seconds(sizes: dict, device: torch.device, seed: int = 0) -> d
     networks = {
         "mcgru": build_model("mcgru", hidden_size=sizes["hidden"], num_layers=sizes["layers"]),
         "gru": build_model("gru", hidden_size=sizes["hidden"], num_layers=sizes["layers"]),
-        "naive_mcgru": NaiveMCGRU(sizes["hidden"], sizes["layers"]),
+        "naive_mcgru": _naive(build_model("mcgru", hidden_size=sizes["hidden"], num_layers=sizes["layers"])),
     }
     steps = {name: _training_step(network.to(device).train(), ground_motion, structure, target)
              for name, network in networks.items()}
@@ -174,50 +138,40 @@ def ground_motions(n: int, steps: int, pga_g: float,
         return noise, f"band-limited noise 0.1-10 Hz ({type(err).__name__}: {err})"
 
 
-def _simulator(module: str):
-    """The module `mcgru.simulate.<module>`, or the reason it cannot be used."""
+def _simulator(name: str):
+    """The registered simulator `name`, or the reason it cannot be used."""
     try:
-        return importlib.import_module(f"mcgru.simulate.{module}"), None
+        return simulate.get(name), None
     except Exception as err:  # noqa: BLE001 — any import failure means "unavailable"
         return None, f"{type(err).__name__}: {err}"
 
 
 def simulator_seconds_per_response(sizes: dict, seed: int = 0) -> dict[str, dict]:
-    """Per case: seconds per response of its simulator (or status "unavailable").
+    """Per registered simulator: seconds per response (or status "unavailable").
 
-    SDOF cases: random structures of Table 2's ranges at SDOF_PGA_G, one batched call. Column:
-    TEST_COLUMNS at COLUMN_PGA_G, one worker process (its start is part of the time); an
-    analysis that stops early (collapse) shows in ``analysis_status``.
+    Each runs its `examples` structures (cycled) at its `example_pga_g` through `simulate_iter`:
+    ``sdof_responses`` rows in one call for batched simulators, ``column_analyses`` analyses on
+    one worker process otherwise (its start is part of the time); an analysis that stops early
+    (collapse) shows in ``analysis_status``.
     """
     rng = np.random.default_rng(seed)
     results = {}
-    n = sizes["sdof_responses"]
-    ag, source = ground_motions(n, sizes["steps"], SDOF_PGA_G, rng)
-    mass = rng.uniform(*SDOF_MASS_RANGE, n)
-    stiffness = rng.uniform(*SDOF_STIFFNESS_RANGE, n)
-    for case in ("linear", "bouc_wen"):
-        module, reason = _simulator(case)
-        if module is None:
-            results[case] = {"status": "unavailable", "reason": reason}
+    for name in simulate.REGISTRY:
+        simulator, reason = _simulator(name)
+        if simulator is None:
+            results[name] = {"status": "unavailable", "reason": reason}
             continue
+        n = sizes["sdof_responses"] if simulator.batched else sizes["column_analyses"]
+        ag, source = ground_motions(n, sizes["steps"], simulator.example_pga_g, rng)
+        structure = {k: np.resize(np.asarray(v, dtype=np.float64), n) for k, v in simulator.examples.items()}
+        options = {} if simulator.batched else {"workers": 1}
         start = time.perf_counter()
-        module.simulate(ag, DT, mass, stiffness)
+        statuses = [status for _, _, status, _ in simulator.simulate_iter(ag, DT, **structure, **options)]
         elapsed = time.perf_counter() - start
-        results[case] = {"status": "ok", "simulator_s_per_response": elapsed / n,
+        results[name] = {"status": "ok", "simulator_s_per_response": elapsed / n,
                          "responses": n, "steps": sizes["steps"], "ground_motions": source}
-    module, reason = _simulator("column")
-    if module is None:
-        results["column"] = {"status": "unavailable", "reason": reason}
-        return results
-    n = sizes["column_analyses"]
-    ag, source = ground_motions(n, sizes["steps"], COLUMN_PGA_G, rng)
-    height, axial_ratio = np.array([TEST_COLUMNS[i % len(TEST_COLUMNS)] for i in range(n)]).T
-    start = time.perf_counter()
-    result = module.simulate(ag, DT, height, axial_ratio, workers=1)
-    elapsed = time.perf_counter() - start
-    results["column"] = {"status": "ok", "simulator_s_per_response": elapsed / n,
-                         "responses": n, "steps": sizes["steps"], "ground_motions": source,
-                         "analysis_status": [str(s) for s in result.status]}
+        if not simulator.batched:
+            results[name]["analysis_status"] = statuses
     return results
 
 
@@ -338,7 +292,8 @@ def gpu_benchmarks(sizes: dict, device: torch.device, cases: dict | None = None)
     probe = torch.empty(1, 1, 3 * sizes["hidden"], device=device)
     weight = torch.empty(sizes["hidden"], sizes["hidden"], device=device)
     scan = "fused" if mcgru_module._fused_scan(probe, weight, weight) is not None else "loop"
-    column = (cases or {}).get("column", {})
+    column = next((entry for name, entry in (cases or {}).items()
+                   if name in simulate.REGISTRY and not simulate.get(name).batched), {})
     rows = []
     for precision, dtype in GPU_PRECISIONS.items():
         row = {"precision": precision}

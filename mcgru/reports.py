@@ -19,11 +19,10 @@ import torch  # noqa: E402
 from torchmetrics.functional import mean_absolute_error, mean_squared_error  # noqa: E402
 
 from mcgru.data.cache import STATUS  # noqa: E402
+from mcgru.groundmotions import DT  # noqa: E402
 from mcgru.evaluation import Evaluation, exceedance_scores  # noqa: E402
 from mcgru.lightning_module import r2_score  # noqa: E402
 
-DT = 0.02
-"""Time step of every prepared record (s)."""
 
 
 def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame:

@@ -35,10 +35,10 @@ def test_quick_bench_writes_positive_timings(tmp_path, capsys):
 def test_a_missing_simulator_is_reported_unavailable(monkeypatch):
     real = bench._simulator
 
-    def without_bouc_wen_and_column(module):
-        if module in ("bouc_wen", "column"):
+    def without_bouc_wen_and_column(name):
+        if name in ("bouc_wen", "column"):
             return None, "ModuleNotFoundError: not built"
-        return real(module)
+        return real(name)
 
     monkeypatch.setattr(bench, "_simulator", without_bouc_wen_and_column)
     results = bench.simulator_seconds_per_response({**bench.QUICK, "sdof_responses": 3})

@@ -510,7 +510,7 @@ def test_mcgru_simulate_writes_the_response_csv(tmp_path):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["column", "--mass", "100", "--stiffness", "1e5"], "--height and --axial-ratio"),
+        (["column", "--mass", "100", "--stiffness", "1e5"], "is given by --height and --axial-ratio, not --mass/--stiffness"),
         (["linear", "--mass", "100"], "--stiffness must be a finite number > 0"),
         (["linear", "--mass", "100", "--stiffness", "1e5", "--height", "2"], "--mass and --stiffness"),
         (["linear", "--mass", "100", "--stiffness", "-5"], "--stiffness must be"),

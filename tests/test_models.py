@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import pytest
 import torch
@@ -12,32 +11,8 @@ import yaml
 from mcgru import resources
 from mcgru.models import MODELS, MCGRU, build_model, model_kwargs
 from mcgru.models.mcgru import _MCGRUScan
+from mcgru.models.reference import reference_forward
 
-
-
-def naive_mcgru(net: MCGRU, ground_motion: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
-    """Eq. 2-6 step by step, with the paper's weights unpacked from the documented layout."""
-    mass, stiffness = structure[:, 0:1], structure[:, 1:2]
-    inputs = ground_motion  # [B, T, I]
-    for layer in net.layers:
-        W_xr, W_xz, W_xh = layer.weight_x.chunk(3)
-        b_r, b_z, b_h = layer.bias_x.chunk(3)
-        W_hr, W_hz = layer.weight_hrz.chunk(2)
-        W_hh = layer.weight_hh
-        W_mh, W_sh = layer.weight_s[:, 0:1], layer.weight_s[:, 1:2]
-        b_s = layer.bias_s
-        h = torch.zeros(ground_motion.shape[0], layer.hidden_size, dtype=ground_motion.dtype)
-        outputs = []
-        for t in range(inputs.shape[1]):
-            x = inputs[:, t]
-            r = torch.sigmoid(x @ W_xr.T + h @ W_hr.T + b_r)  # eq. 2
-            z = torch.sigmoid(x @ W_xz.T + h @ W_hz.T + b_z)  # eq. 3
-            S = stiffness @ W_sh.T + mass @ W_mh.T + b_s  # eq. 4
-            candidate = torch.tanh(x @ W_xh.T + (r * h) @ W_hh.T + S + b_h)  # eq. 5
-            h = (1 - z) * h + z * candidate  # eq. 6
-            outputs.append(h)
-        inputs = torch.stack(outputs, dim=1)
-    return net.head(inputs)
 
 
 @pytest.mark.parametrize("num_layers", [1, 3])
@@ -46,7 +21,7 @@ def test_mcgru_equals_naive_eq_2_to_6_outputs_and_gradients(num_layers):
     net = MCGRU(hidden_size=5, num_layers=num_layers, input_size=2, output_size=3).double()
     ground_motion = torch.randn(4, 11, 2, dtype=torch.float64, requires_grad=True)
     structure = torch.randn(4, 2, dtype=torch.float64, requires_grad=True)
-    fast, reference = net(ground_motion, structure), naive_mcgru(net, ground_motion, structure)
+    fast, reference = net(ground_motion, structure), reference_forward(net, ground_motion, structure)
     assert fast.shape == (4, 11, 3)
     torch.testing.assert_close(fast, reference, rtol=0, atol=1e-10)
     weights = torch.randn_like(fast)  # a loss that weighs every output differently

@@ -1,5 +1,6 @@
 # Case 2 of the paper (Section 3.2): Bouc-Wen hysteretic SDOF oscillator, eq. (11)-(12).
 # Read and validated by mcgru.data.cases; `mcgru data bouc_wen --preset ...` builds the dataset.
+paper_case: 2             # its number in the paper: the order cases are listed in
 simulator:
   name: bouc_wen            # mcgru.simulate.bouc_wen (restoring force in kN inside eq. 12)
   params:

@@ -2,6 +2,7 @@
 # Structures are (height, axial ratio) of Tables 8-10; the network's structural inputs are the
 # model's mass and initial lateral stiffness (mcgru.simulate.column.properties).
 # Read and validated by mcgru.data.cases; `mcgru data column --preset ...` builds the dataset.
+paper_case: 3             # its number in the paper: the order cases are listed in
 simulator:
   name: column              # mcgru.simulate.column (analyses in worker processes)
   params:

@@ -1,5 +1,6 @@
 # Case 1 of the paper (Section 3.1): linear SDOF oscillator, eq. (7).
 # Read and validated by mcgru.data.cases; `mcgru data linear --preset ...` builds the dataset.
+paper_case: 1             # its number in the paper: the order cases are listed in
 simulator:
   name: linear              # mcgru.simulate.linear
   params:

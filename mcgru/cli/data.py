@@ -39,10 +39,8 @@ def register(subparsers) -> None:
     simulate.add_argument("--record", required=True,
                           help="a record id such as farfield/12a (see `mcgru records`) or a PEER .AT2 file")
     simulate.add_argument("--pga", type=float, required=True, help="PGA the record is scaled to, g")
-    simulate.add_argument("--mass", type=float, help="kg (linear, bouc_wen)")
-    simulate.add_argument("--stiffness", type=float, help="N/m (linear, bouc_wen)")
-    simulate.add_argument("--height", type=float, help="m (column)")
-    simulate.add_argument("--axial-ratio", type=float, help="n = P / (f'c A_g) (column)")
+    for name, (unit, users) in _structure_options().items():
+        simulate.add_argument(f"--{name.replace('_', '-')}", type=float, help=f"{unit} ({', '.join(users)})")
     simulate.add_argument("--out", required=True, type=Path, help="CSV file to write")
     simulate.set_defaults(handler=run_simulate)
 
@@ -67,23 +65,32 @@ def _check_positive(name: str, value) -> None:
         raise ValueError(f"--{name} must be a finite number > 0, got {value}")
 
 
-def _structure_arguments(args) -> dict:
+def _structure_options() -> dict[str, tuple[str, list[str]]]:
+    """{structure input: (unit, simulators taking it)} over every registered simulator."""
+    from mcgru import simulate
+
+    options: dict[str, tuple[str, list[str]]] = {}
+    for name in simulate.REGISTRY:
+        for item in simulate.get(name).structure_inputs:
+            options.setdefault(item.name, (item.unit, []))[1].append(name)
+    return options
+
+
+def _flag(name: str) -> str:
+    return f"--{name.replace('_', '-')}"
+
+
+def _structure_arguments(args, simulator) -> dict:
     """The simulator's structure keywords from the arguments, checked for the case."""
-    sdof = {"mass": args.mass, "stiffness": args.stiffness}
-    column = {"height": args.height, "axial-ratio": args.axial_ratio}
-    if args.case == "column":
-        if any(v is not None for v in sdof.values()):
-            raise ValueError("a column is given by --height and --axial-ratio; its mass and stiffness follow "
-                             "from them (`mcgru column properties`), so --mass/--stiffness are not accepted")
-        wanted = column
-    else:
-        if any(v is not None for v in column.values()):
-            raise ValueError(f"case {args.case} is an SDOF oscillator: give --mass and --stiffness, "
-                             "not --height/--axial-ratio")
-        wanted = sdof
-    for name, value in wanted.items():
-        _check_positive(name, value)
-    return {name.replace("-", "_"): value for name, value in wanted.items()}
+    wanted = simulator.input_names
+    given = [name for name in _structure_options() if getattr(args, name) is not None]
+    foreign = [name for name in given if name not in wanted]
+    if foreign:
+        raise ValueError(f"case {args.case} ({simulator.name}) is given by {' and '.join(map(_flag, wanted))}, "
+                         f"not {'/'.join(map(_flag, foreign))}")
+    for name in wanted:
+        _check_positive(name.replace("_", "-"), getattr(args, name))
+    return {name: getattr(args, name) for name in wanted}
 
 
 def _load_record(record: str):
@@ -105,31 +112,25 @@ def _load_record(record: str):
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    import importlib
-
     import numpy as np
 
+    from mcgru import simulate
+
     _check_positive("pga", args.pga)
-    structure = _structure_arguments(args)
+    simulator = simulate.get(cases.load_case(args.case)["simulator"]["name"])
+    structure = _structure_arguments(args, simulator)
     if not args.out.parent.is_dir():
         raise ValueError(f"--out {args.out}: directory {args.out.parent} does not exist")
     unit_record, dt = _load_record(args.record)
     ground = unit_record * args.pga  # records are at 1 g
-    simulator = importlib.import_module(f"mcgru.simulate.{cases.load_case(args.case)['simulator']['name']}")
-    params = cases.simulator_options(args.case)
-    if args.case == "column":
-        result = simulator.simulate(ground[None], dt, structure["height"], structure["axial_ratio"],
-                                    progress=False, **params)
-        if result.status[0] not in ("ok", "collapsed"):
-            print(f"mcgru simulate: the analysis ended {result.status[0]!r}: {result.reason[0]}; "
-                  f"no response written", file=sys.stderr)
-            return 1
-        if result.status[0] == "collapsed":
-            print(f"mcgru simulate: the column collapsed ({result.reason[0]}); the history is "
-                  f"written up to there, NaN after", file=sys.stderr)
-        displacement = result.displacement[0]
-    else:
-        displacement = simulator.simulate(ground[None], dt, structure["mass"], structure["stiffness"], **params)[0]
+    [(_, displacement, status, reason)] = simulator.simulate_iter(
+        ground[None], dt, **{k: np.array([v]) for k, v in structure.items()}, **cases.simulator_options(args.case))
+    if status not in ("ok", "collapsed"):
+        print(f"mcgru simulate: the analysis ended {status!r}: {reason}; no response written", file=sys.stderr)
+        return 1
+    if status == "collapsed":
+        print(f"mcgru simulate: the structure collapsed ({reason}); the history is written up to there, "
+              f"NaN after", file=sys.stderr)
     table = np.column_stack([np.arange(len(ground)) * dt, ground, displacement])
     np.savetxt(args.out, table, delimiter=",", fmt="%.10g", comments="",
                header="time_s,ground_acceleration_m_s2,displacement_m")

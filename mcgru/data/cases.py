@@ -24,21 +24,24 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import importlib
 from pathlib import Path
 
 import yaml
 
-from mcgru import resources
+from mcgru import resources, simulate
 
-CASES = ("linear", "bouc_wen", "column")
+def _case_names() -> tuple[str, ...]:
+    """The cases: one config file each in `configs/cases/`, in the paper's order (``paper_case``)."""
+    files = resources.config_path("cases").glob("*.yaml")
+    return tuple(path.stem for path in sorted(files, key=lambda p: (yaml.safe_load(p.read_text()) or {}).get("paper_case", 99)))
+
+
+CASES = _case_names()
 PRESETS = ("paper", "quick", "smoke")
 SPLITS = ("train", "val", "test")
 GROUND_MOTION_SETS = ("farfield", "nearfield", "nearfield_pulse", "nearfield_no_pulse")
 """Record sets a dataset can test on; ``"nearfield"`` is pulse + no-pulse together."""
 
-SIMULATORS = ("linear", "bouc_wen", "column")
-"""Modules under `mcgru.simulate`; ``column`` is parametrised by height and axial ratio."""
 
 _SELECT_ALL = "all"
 SECTION_KEY = "section"
@@ -150,7 +153,7 @@ def load_case(case: str) -> dict:
     """
     path = case_config_path(case)
     config = yaml.safe_load(path.read_text()) or {}
-    required = ("simulator", "pga_g", "structures", "fixed_structures", "chunk_size", "presets")
+    required = ("paper_case", "simulator", "pga_g", "structures", "fixed_structures", "chunk_size", "presets")
     optional = ("truncation_drift",)
     for key in required:
         if key not in config:
@@ -159,8 +162,8 @@ def load_case(case: str) -> dict:
     if unknown:
         _fail(path, ", ".join(sorted(unknown)), f"unknown keys; valid: {', '.join(required + optional)}")
     simulator = config["simulator"]
-    if not isinstance(simulator, dict) or simulator.get("name") not in SIMULATORS:
-        _fail(path, "simulator.name", f"must be one of {', '.join(SIMULATORS)}")
+    if not isinstance(simulator, dict) or simulator.get("name") not in simulate.REGISTRY:
+        _fail(path, "simulator.name", f"must be one of {', '.join(simulate.REGISTRY)}")
     if not isinstance(simulator.get("params", {}), dict):
         _fail(path, "simulator.params", "must be a mapping of keyword arguments")
     _check_pgas(path, "pga_g", config["pga_g"])
@@ -178,8 +181,8 @@ def load_case(case: str) -> dict:
         collapse = (simulator.get("params") or {}).get("collapse_drift", drift)
         if isinstance(drift, bool) or not isinstance(drift, (int, float)) or not 0 < drift <= collapse:
             _fail(path, "truncation_drift", f"must be a drift ratio in (0, collapse_drift = {collapse}], got {drift!r}")
-        if not all("height_m" in row for split in SPLITS for row in tables[split_tables[split]]):
-            _fail(path, "truncation_drift", f"needs structures with a height (height_m); {source} has none")
+        if "height" not in simulate.get(simulator["name"]).input_names:
+            _fail(path, "truncation_drift", f"needs structures with a height; {simulator['name']} has none")
 
     for name, structure_id in (config["fixed_structures"] or {}).items():
         table, _, no = str(structure_id).partition("/")
@@ -287,8 +290,8 @@ class DatasetSpec:
             for s in SPLITS
         }
 
-    def simulator_module(self):
-        return importlib.import_module(f"mcgru.simulate.{self.simulator}")
+    def simulator_contract(self) -> simulate.Simulator:
+        return simulate.get(self.simulator)
 
 
 def _select(items: list, selection, key=None) -> list:
@@ -301,12 +304,9 @@ def _select(items: list, selection, key=None) -> list:
 
 
 def _structure_entry(source_table: str, row: dict, simulator: str) -> dict:
-    entry = {"id": f"{source_table}/{row['no']}"}
-    if simulator == "column":
-        entry.update(height=float(row["height_m"]), axial_ratio=float(row["axial_ratio"]))
-    else:
-        entry.update(mass=float(row["mass"]), stiffness=float(row["stiffness"]))
-    return entry
+    """``id`` ("table/no") and the simulator's structure inputs, read from their table columns."""
+    inputs = simulate.get(simulator).structure_inputs
+    return {"id": f"{source_table}/{row['no']}", **{i.name: float(row[i.table_column]) for i in inputs}}
 
 
 def resolve(

@@ -28,9 +28,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from mcgru.simulate import Simulator, in_batches, mass_and_stiffness
 from mcgru.simulate._inputs import check_batch
-
-CODE_VERSION = "1"
+from mcgru.simulate.linear import SDOF_EXAMPLES, SDOF_INPUTS
 
 KN = 1000.0
 """Newtons per kN: the restoring force f and the stiffness inside eq. (12) are in kN, kN/m."""
@@ -122,3 +122,15 @@ def simulate(
     if return_force:
         return displacement, np.ascontiguousarray(f_out.T) * KN
     return displacement
+
+
+def simulate_iter(ground_acceleration, dt, mass, stiffness, **options):
+    """`simulate` as the simulator contract's iterator of (row, displacement, status, reason)."""
+    return in_batches(simulate, ground_acceleration, dt, {"mass": mass, "stiffness": stiffness}, options)
+
+
+SIMULATOR = Simulator(
+    name="bouc_wen", structure_inputs=SDOF_INPUTS,
+    simulate_iter=simulate_iter, properties=mass_and_stiffness,
+    model_options=(), sources=("mcgru.simulate.bouc_wen", "mcgru.simulate._inputs"),
+    examples=SDOF_EXAMPLES, example_pga_g=0.5, batched=True)

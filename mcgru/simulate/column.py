@@ -41,13 +41,10 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from mcgru.simulate import STATUSES, Simulator, StructureInput
 from mcgru.simulate import _column_model as model
 from mcgru.simulate._inputs import check_batch
 
-CODE_VERSION = "2"
-"""Enters the dataset hash: bump when the model or the analysis changes its numbers."""
-
-STATUSES = ("ok", "collapsed", "failed", "timeout")
 TRANSFORMATIONS = tuple(model.TRANSFORMATIONS)
 MODEL_OPTIONS = ("section", "geometric_transformation")
 """Keyword arguments that change the model (and so `properties`), not only the analysis."""
@@ -329,3 +326,20 @@ def simulate(
     if bar is not None:
         bar.close()
     return ColumnResult(displacement, status.astype(str), reason.astype(str))
+
+
+def structure_properties(height, axial_ratio, *, section=None, geometric_transformation: str = "pdelta") -> np.ndarray:
+    """`properties` of every column [n]: (mass kg, initial lateral stiffness N/m) [n, 2]."""
+    rows = [properties(h, n, section=section, geometric_transformation=geometric_transformation)[:2]
+            for h, n in zip(np.atleast_1d(height), np.atleast_1d(axial_ratio))]
+    return np.array(rows, dtype=np.float64).reshape(-1, 2)
+
+
+SIMULATOR = Simulator(
+    name="column",
+    structure_inputs=(StructureInput("height", "height_m", "m"),
+                      StructureInput("axial_ratio", "axial_ratio", "P / (f'c A_g)")),
+    simulate_iter=simulate_iter, properties=structure_properties, model_options=MODEL_OPTIONS,
+    sources=("mcgru.simulate.column", "mcgru.simulate._column_model", "mcgru.simulate._inputs"),
+    examples={"height": (1.6, 2.1), "axial_ratio": (0.38, 0.15)},  # Table 10's test columns 1 and 3
+    example_pga_g=0.3, batched=False)

@@ -16,9 +16,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import expm
 
+from mcgru.simulate import Simulator, StructureInput, in_batches, mass_and_stiffness
 from mcgru.simulate._inputs import check_batch
-
-CODE_VERSION = "1"
 
 
 def _first_order_hold_coefficients(omega: np.ndarray, zeta: np.ndarray, dt: float):
@@ -82,3 +81,21 @@ def simulate(ground_acceleration, dt, mass, stiffness, damping_ratio=0.05) -> np
         x, v = p00 * x + p01 * v + forcing_x[k], p10 * x + p11 * v + forcing_v[k]
         out[k + 1] = x
     return np.ascontiguousarray(out.T)
+
+
+def simulate_iter(ground_acceleration, dt, mass, stiffness, **options):
+    """`simulate` as the simulator contract's iterator of (row, displacement, status, reason)."""
+    return in_batches(simulate, ground_acceleration, dt, {"mass": mass, "stiffness": stiffness}, options)
+
+
+SDOF_INPUTS = (StructureInput("mass", "mass", "kg"), StructureInput("stiffness", "stiffness", "N/m"))
+"""Per-structure inputs of the SDOF oscillators (columns of configs/structures/sdof.yaml)."""
+
+SDOF_EXAMPLES = {"mass": (80.0, 300.0, 160.0, 220.0), "stiffness": (20e3, 100e3, 60e3, 90e3)}
+"""Structures of Table 2's range (the validation / test structures of cases 1-2), for benchmarks."""
+
+SIMULATOR = Simulator(
+    name="linear", structure_inputs=SDOF_INPUTS,
+    simulate_iter=simulate_iter, properties=mass_and_stiffness,
+    model_options=(), sources=("mcgru.simulate.linear", "mcgru.simulate._inputs"),
+    examples=SDOF_EXAMPLES, example_pga_g=0.5, batched=True)

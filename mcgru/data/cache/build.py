@@ -1,0 +1,325 @@
+"""Find or build a dataset: one writer at a time, resumable, published only when complete.
+
+One writer per dataset: a build holds the inter-process lock ``<case>-<preset>[-<variant>].lock``
+in the data directory (`mcgru.locking`), taken before the records are prepared; another process
+asking for the same dataset meanwhile waits ("waiting for the build of X by pid N") and then
+finds the finished file; the lock of a process that died is taken over, resuming from its saved
+parts.
+
+Builds are resumable: the simulator's results are saved every ``chunk_size`` completions (the
+case config) as ``<file>.parts/part-NNNNN.npz``; an interrupted build (Ctrl-C, kill, an
+exception) leaves those parts, and the next call simulates only what is missing. Every row is an
+independent analysis, so the result equals an uninterrupted build bit for bit. The HDF5 file is
+written to ``<file>.tmp`` and renamed when complete, so a final name never holds a partial file.
+No branch on a case here: each simulator meets the contract of `mcgru.simulate.Simulator`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from mcgru import locking
+from mcgru.data import cases
+from mcgru.data.cache.hashing import dataset_digest, input_key
+from mcgru.data.cache.layout import (CONTENT_DIGEST_ATTR, FORMAT_VERSION, KEPT_STATUS, STATUS,
+                                     content_digest, valid_steps, verify, write)
+from mcgru.data.cache.paths import fsync, resolve_data_dir, sidecar, stem, write_atomic
+from mcgru.data.cache.summary import summarize
+from mcgru.data.cases import SPLITS, DatasetSpec
+
+logger = logging.getLogger("mcgru.data.cache")
+NETWORK_INPUTS = ("mass", "stiffness")
+"""What the networks are fed about a structure (`/structures`); a simulator's other structure
+inputs are stored as ``/structure_properties``."""
+
+
+def find_dataset(
+    case: str,
+    preset: str = "paper",
+    *,
+    data_dir=None,
+    ground_motion_set: str = "farfield",
+    fixed_structure: str | None = None,
+) -> Path | None:
+    """The verified dataset of a request if one exists for the current inputs, else None (fast)."""
+    cases.check_request(case, preset, ground_motion_set, fixed_structure)
+    key = input_key(case, preset, ground_motion_set, fixed_structure)
+    name = stem(case, preset, cases.variant_name(ground_motion_set, fixed_structure))
+    for marker in sorted(resolve_data_dir(data_dir).glob(f"{name}-*.h5.inputs")):
+        path = marker.with_name(marker.name.removesuffix(".inputs"))
+        if marker.read_text().strip() == key and path.is_file():
+            problem = verify(path)
+            if problem is None:
+                return path
+            logger.debug("dataset %s is damaged: %s", path, problem)  # find_or_build rebuilds it, saying so
+    return None
+
+
+def build_dataset(
+    case: str,
+    preset: str = "paper",
+    *,
+    data_dir=None,
+    ground_motion_set: str = "farfield",
+    fixed_structure: str | None = None,
+    progress: bool = True,
+    on_chunk=None,
+) -> Path:
+    """Find or build (resuming) the dataset of a case -> path of its HDF5 file (see `find_or_build`)."""
+    return find_or_build(case, preset, data_dir=data_dir, ground_motion_set=ground_motion_set,
+                         fixed_structure=fixed_structure, progress=progress, on_chunk=on_chunk)[0]
+
+
+def find_or_build(
+    case: str,
+    preset: str = "paper",
+    *,
+    data_dir=None,
+    ground_motion_set: str = "farfield",
+    fixed_structure: str | None = None,
+    progress: bool = True,
+    on_chunk=None,
+) -> tuple[Path, bool]:
+    """Find or build (resuming) the dataset of a case -> (path of its HDF5 file, built now).
+
+    Args:
+        case, preset: names in `cases.CASES`, `cases.PRESETS`.
+        data_dir: where datasets live (see `resolve_data_dir`).
+        ground_motion_set: one of `cases.GROUND_MOTION_SETS`; not "farfield" = the
+            out-of-distribution test dataset (test split only, see `mcgru.data.cases`).
+        fixed_structure: a name of the case's ``fixed_structures`` or None.
+        progress: show a tqdm progress bar while simulating.
+        on_chunk: called as ``on_chunk(analyses_saved, analyses_total)`` after each saved
+            part; an exception it raises interrupts the build like Ctrl-C (it stays resumable).
+
+    Raises:
+        ValueError: unknown names (listing the valid choices), before any work.
+    """
+    found = find_dataset(case, preset, data_dir=data_dir, ground_motion_set=ground_motion_set,
+                         fixed_structure=fixed_structure)
+    if found is not None:
+        return found, False
+    directory = resolve_data_dir(data_dir)
+    directory.mkdir(parents=True, exist_ok=True)
+    name = stem(case, preset, cases.variant_name(ground_motion_set, fixed_structure))
+    # one writer per dataset: another process asking for it waits here, then finds the finished file
+    lock = directory / f"{name}.lock"
+    with locking.exclusive(lock, f"the build of {name} in {directory}", log=logger) as stale:
+        found = find_dataset(case, preset, data_dir=data_dir, ground_motion_set=ground_motion_set,
+                             fixed_structure=fixed_structure)
+        if found is not None:
+            return found, False
+        return _build(case, preset, directory, ground_motion_set, fixed_structure, progress, on_chunk, stale)
+
+
+def _build(case, preset, directory, ground_motion_set, fixed_structure, progress, on_chunk, stale):
+    """`find_or_build` under the dataset's lock: resolve the dataset in full (records, hash);
+    reuse a verified file of that hash, else build it, resuming saved parts. `stale` is the
+    owner record of a process that died holding the lock (None normally)."""
+    key = input_key(case, preset, ground_motion_set, fixed_structure)
+    spec = cases.resolve(case, preset, ground_motion_set=ground_motion_set, fixed_structure=fixed_structure)
+    records, metadata = _load_records(spec)
+    digest, inputs_json = dataset_digest(spec, records)
+    path = directory / f"{stem(case, preset, spec.variant)}-{digest[:12]}.h5"
+    if path.exists():
+        problem = verify(path)
+        if problem is None:
+            write_atomic(sidecar(path, ".inputs"), key)
+            return path, False
+        logger.warning("dataset %s cannot be used: %s; rebuilding it", path, problem)
+        path.unlink()
+    if stale is not None:
+        logger.warning("taking over the build of %s from %s, which stopped without finishing; "
+                       "resuming from its saved parts", path.name, locking.describe(stale))
+
+    structures, properties = _structure_inputs(spec)
+    cells = _cells(spec)
+    responses, status, reason = _simulate_resumable(
+        spec, records, properties, cells, sidecar(path, ".parts"), progress, on_chunk
+    )
+    tmp = sidecar(path, ".tmp")
+    with h5py.File(tmp, "w") as f:
+        stored = {k: v for k, v in properties.items() if k not in NETWORK_INPUTS}
+        write(f, spec, records, metadata, structures, stored, cells, responses, status, reason)
+        f.attrs.update(hash=digest, inputs=inputs_json, format=FORMAT_VERSION, case=case, preset=preset,
+                       variant=spec.variant, dt=spec.dt, n_steps=spec.n_steps)
+        if spec.truncation_drift is not None:
+            f.attrs["truncation_drift"] = spec.truncation_drift
+        f.attrs["complete"] = True
+        f.attrs[CONTENT_DIGEST_ATTR] = content_digest(f)  # last: it covers everything above
+    fsync(tmp)  # on the disk before it gets its final name
+    os.replace(tmp, path)
+    write_atomic(sidecar(path, ".summary.json"), json.dumps(summarize(path), indent=1))
+    write_atomic(sidecar(path, ".inputs"), key)
+    shutil.rmtree(sidecar(path, ".parts"), ignore_errors=True)
+    return path, True
+
+
+def _load_records(spec: DatasetSpec) -> tuple[np.ndarray, list[dict]]:
+    """Unit-PGA records [n_gm, T] (m/s²) and their metadata, in ``spec.records`` order."""
+    from mcgru import groundmotions
+
+    rows, metadata = {}, {}
+    for name in sorted({record_id.split("/")[0] for record_id in spec.records}):
+        prepared = groundmotions.load_set(name)
+        for i, record_id in enumerate(prepared.ids):
+            rows[record_id], metadata[record_id] = prepared.acceleration[i], prepared.metadata[i]
+    records = np.stack([rows[r] for r in spec.records]) if spec.records else np.zeros((0, spec.n_steps))
+    return np.ascontiguousarray(records, dtype=np.float64), [metadata[r] for r in spec.records]
+
+
+def _structure_inputs(spec: DatasetSpec) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(mass kg, stiffness N/m) [n_s, 2] from the simulator's ``properties``, and the simulator's
+    structure inputs {name: [n_s]} (all of them: the simulation needs them)."""
+    simulator = spec.simulator_contract()
+    inputs = {name: np.array([s[name] for s in spec.structures], dtype=np.float64)
+              for name in simulator.input_names}
+    options = {k: v for k, v in spec.simulator_params.items() if k in simulator.model_options}
+    structures = simulator.properties(**inputs, **options) if spec.structures else np.zeros((0, 2))
+    return np.asarray(structures, dtype=np.float64).reshape(-1, 2), inputs
+
+
+def _cells(spec: DatasetSpec) -> dict[str, np.ndarray]:
+    """Index triples (structure, record, PGA) [n, 3] int32 per split, structure-major."""
+    out = {}
+    for split in SPLITS:
+        s_idx, r_idx = spec.splits[split]["structures"], spec.splits[split]["records"]
+        grid = np.array([(s, r, p) for s in s_idx for r in r_idx for p in range(len(spec.pga_g))], dtype=np.int32)
+        out[split] = grid.reshape(-1, 3)
+    return out
+
+
+def _checked(spec, displacement, status, reason, heights):
+    """Simulated rows as stored: float32 displacement [n, T] (NaN after each row's valid steps),
+    status and reason [n].
+
+    "ok" rows must be finite and "collapsed" rows a finite prefix (else they become "failed");
+    both are then cut at the first step whose |displacement| passes ``truncation_drift`` x
+    ``heights`` [n] (m; unused when the case has no truncation drift). "failed" and "timeout"
+    rows are NaN.
+    """
+    displacement = np.array(displacement, dtype=np.float32)
+    status, reason = np.array(status, dtype=object), np.array(reason, dtype=object)
+    unknown = set(status) - set(STATUS)
+    if unknown:
+        raise ValueError(f"simulator {spec.simulator} returned unknown statuses {sorted(unknown)}; valid: {STATUS}")
+    prefix = valid_steps(displacement)
+    complete = prefix == displacement.shape[1]
+    finite_after = np.array([np.isfinite(row[n:]).any() for row, n in zip(displacement, prefix)], dtype=bool)
+    broken = ((status == "ok") & ~complete) | ((status == "collapsed") & ((prefix == 0) | finite_after))
+    status[broken], reason[broken] = "failed", "non-finite displacement"
+    keep = np.isin(status, KEPT_STATUS)
+    if spec.truncation_drift is not None:
+        beyond = np.abs(displacement) > spec.truncation_drift * np.asarray(heights, dtype=np.float64)[:, None]
+        first = np.where(beyond.any(axis=1), np.argmax(beyond, axis=1), displacement.shape[1])
+        prefix = np.minimum(prefix, first)
+    steps = np.arange(displacement.shape[1])
+    displacement[~keep[:, None] | (steps >= prefix[:, None])] = np.nan
+    return displacement, status.astype(str), reason.astype(str)
+
+
+def _ground_motions(spec, records, cells):
+    """Ground accelerations [n, T] (m/s²) of index triples [n, 3]: unit records (at 1 g) x PGA (g)."""
+    return records[cells[:, 1]] * np.asarray(spec.pga_g)[cells[:, 2], None]
+
+
+def _load_parts(parts_dir: Path, n_rows: int) -> dict[int, tuple]:
+    """Saved analyses {row: (displacement [T], status, reason)}; unreadable parts are dropped."""
+    saved = {}
+    for part in sorted(parts_dir.glob("part-*.npz")):
+        try:
+            with np.load(part) as data:
+                rows, disp, status, reason = data["rows"], data["displacement"], data["status"], data["reason"]
+            if rows.min() < 0 or rows.max() >= n_rows or not len(rows) == len(disp) == len(status) == len(reason):
+                raise ValueError("rows outside the dataset")
+        except (OSError, ValueError, KeyError) as err:
+            logger.warning("dropping unreadable partial result %s (%s)", part, err)
+            part.unlink()
+            continue
+        saved.update({int(r): (disp[i], str(status[i]), str(reason[i])) for i, r in enumerate(rows)})
+    return saved
+
+
+def _simulate_resumable(spec, records, properties, cells, parts_dir, progress, on_chunk):
+    """Simulate every triple, saving results in parts; reuse the parts of an interrupted run.
+
+    The simulator's ``simulate_iter`` runs every missing analysis; each ``spec.chunk_size``
+    completions (and, on any interruption, those already finished) are saved as a part.
+    Returns per split: responses [n, T] float32, status codes [n] int8, reasons [n].
+    """
+    from tqdm.auto import tqdm
+
+    everything = np.concatenate([cells[s] for s in SPLITS])
+    split_of = np.concatenate([np.full(len(cells[s]), i, dtype=np.int8) for i, s in enumerate(SPLITS)])
+    n = len(everything)
+    parts_dir.mkdir(parents=True, exist_ok=True)
+    saved = _load_parts(parts_dir, n)
+    bar = tqdm(total=n, initial=len(saved), desc=f"simulating {spec.case} {spec.preset}", unit="analysis",
+               disable=not progress)
+
+    numbers = [int(p.stem.split("-")[1]) for p in parts_dir.glob("part-*.npz")]
+    next_number = iter(range(max(numbers, default=-1) + 1, 10**9))
+
+    def save(rows, displacement, status, reason):
+        rows = np.asarray(rows, dtype=np.int64)
+        heights = properties["height"][everything[rows, 0]] if "height" in properties else None
+        displacement, status, reason = _checked(spec, displacement, status, reason, heights)
+        part = parts_dir / f"part-{next(next_number):05d}.npz"
+        tmp = part.with_name(part.stem + ".tmp.npz")
+        np.savez(tmp, rows=rows, displacement=displacement, status=status, reason=reason)
+        os.replace(tmp, part)
+        saved.update({int(r): (displacement[i], status[i], reason[i]) for i, r in enumerate(rows)})
+        bar.update(len(rows))
+        if on_chunk is not None:
+            on_chunk(len(saved), n)
+
+    try:
+        missing = np.array([r for r in range(n) if r not in saved], dtype=np.int64)
+        if len(missing):
+            _simulate_missing(spec, records, properties, everything[missing], missing, save)
+    except BaseException:
+        logger.warning("build of %s %s interrupted with %d of %d analyses saved in %s; run it again to resume",
+                       spec.case, spec.preset, len(saved), n, parts_dir)
+        raise
+    finally:
+        bar.close()
+    displacement = np.stack([saved[r][0] for r in range(n)]) if n else np.zeros((0, spec.n_steps), np.float32)
+    codes = np.array([STATUS.index(saved[r][1]) for r in range(n)], dtype=np.int8)
+    reason = np.array([saved[r][2] for r in range(n)], dtype=object)
+    return ({s: displacement[split_of == i] for i, s in enumerate(SPLITS)},
+            {s: codes[split_of == i] for i, s in enumerate(SPLITS)},
+            {s: reason[split_of == i] for i, s in enumerate(SPLITS)})
+
+
+def _simulate_missing(spec, records, properties, triples, rows, save):
+    """Run the analyses of ``triples`` [m, 3] (dataset rows ``rows`` [m]) through the
+    simulator's ``simulate_iter``, saving every ``spec.chunk_size`` completions and, on any
+    interruption, those already finished."""
+    s = triples[:, 0]
+    results = spec.simulator_contract().simulate_iter(
+        _ground_motions(spec, records, triples), spec.dt, **{k: v[s] for k, v in properties.items()},
+        **spec.simulator_params)
+    buffer = []
+
+    def flush():
+        if buffer:
+            done, displacement, status, reason = zip(*buffer)
+            buffer.clear()
+            save(done, np.stack(displacement), status, reason)
+
+    try:
+        for local, displacement, status, reason in results:
+            buffer.append((rows[local], displacement, status, reason))
+            if len(buffer) >= spec.chunk_size:
+                flush()
+    finally:
+        if hasattr(results, "close"):
+            results.close()
+        flush()
