@@ -17,10 +17,10 @@ import numpy as np
 import pandas as pd
 from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME
 
-from mcgru import reports, tracking
-from mcgru.config import load_config
+from mcgru import checkpoints, reports, tracking
+from mcgru.config import load_config, print_config
 from mcgru.data.cases import fixed_structure_names
-from mcgru.evaluation import evaluate, load_checkpoint, pick_device
+from mcgru.evaluation import evaluate
 from mcgru.training import datamodule, train
 
 FIXED_STRUCTURE_MODELS = ("gru", "lstm")
@@ -30,8 +30,12 @@ PREFIX = "compare"
 
 def compare(case: str, preset: str = "paper", *, overrides=(),
             models=FIXED_STRUCTURE_MODELS + GENERALISING_MODELS,
-            fixed_structure: str | None = None) -> pd.DataFrame:
+            fixed_structure: str | None = None, config_files=(), print_only: bool = False) -> pd.DataFrame | None:
     """Train every model of `models` and score it on the fixed structure's test records.
+
+    Args:
+        config_files: the user's own YAML layers of every model's config.
+        print_only: print each model's merged config and return None, training nothing.
 
     Returns:
         One row per model: model, trained_on, mse (m²), mae (m), r2, ci_mean, ci_median,
@@ -48,13 +52,17 @@ def compare(case: str, preset: str = "paper", *, overrides=(),
     if fixed not in names:
         raise ValueError(f"unknown fixed structure {fixed!r}; valid: {', '.join(names)}")
     configs = {model: load_config(case, model, preset, [
-        *overrides, *([f"data.fixed_structure={fixed}"] if model in FIXED_STRUCTURE_MODELS else [])])
-        for model in models}
+        *overrides, *([f"data.fixed_structure={fixed}"] if model in FIXED_STRUCTURE_MODELS else [])],
+        config_files=config_files) for model in models}
+    if print_only:
+        for model, config in configs.items():
+            print(f"# {model}\n{print_config(config)}")
+        return None
     store = tracking.Store.from_config(next(iter(configs.values())))
     client = store.client()
     time = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d-%H%M%S")
     parent = client.create_run(
-        store.experiment_id(next(iter(configs.values()))["tracking"]["experiment"]),
+        store.experiment_id(next(iter(configs.values())).tracking.experiment),
         tags={MLFLOW_RUN_NAME: f"{case}-compare-{time}", "case": case, "preset": preset,
               "model": "compare", "fixed_structure": fixed, "git_commit": tracking.git_commit()},
     ).info.run_id
@@ -62,12 +70,9 @@ def compare(case: str, preset: str = "paper", *, overrides=(),
     try:
         for model, config in configs.items():
             result = train(config, parent_run_id=parent)
-            network, trained_config, scalers = load_checkpoint(
-                tracking.download(store, result["run_id"], tracking.CHECKPOINT_ARTIFACT))
-            dm = datamodule(trained_config, scalers=scalers, fixed_structure=fixed)
-            dm.setup("test")
-            evaluation = evaluate(network, dm.test_dataloader(), scalers, prefix=PREFIX,
-                                  device=pick_device(config["trainer"]["accelerator"]))
+            module = checkpoints.load(tracking.download(store, result["run_id"], tracking.CHECKPOINT_ARTIFACT))
+            dm = datamodule(config, scalers=module.scalers, fixed_structure=fixed)
+            evaluation = evaluate(module, dm, prefix=PREFIX, accelerator=config.trainer.accelerator)
             tracking.log_metrics(client, result["run_id"], evaluation.metrics)
             tracking.log_metrics(client, parent, {f"{model}/{k.split('/', 1)[1]}": v
                                                   for k, v in evaluation.metrics.items()})

@@ -1,128 +1,248 @@
-"""Training configuration: YAML layers in `configs/`, merged and validated before any work.
+"""The training configuration: one typed schema, YAML layers over it, validated once.
 
-Layers, later ones win:
-`configs/train.yaml` (defaults; its keys are the schema) <- `configs/models/<model>.yaml` (the
-`model` section) <- `configs/train/<case>.yaml` <- `configs/train/presets/<preset>.yaml` <-
-`configs/tuned/<case>-<model>.yaml` (with `tuned=True`, written by the tuner) <- `key=value`
-overrides (the value parsed as YAML). Every key is checked: unknown keys, wrong types and
-out-of-range values raise `ValueError` naming the key and the valid choices.
+`Config` and its sections are pydantic models: each field is a key with its type, default and
+range, and a section is what its user's constructor takes (`DataConfig` ->
+`mcgru.data.CaseDataModule`, `OptimConfig` and the model -> `mcgru.lightning_module.SurrogateModule`,
+`TrainerConfig.trainer_kwargs()` -> `lightning.pytorch.Trainer` as they are). Adding a Trainer
+option is one field of `TrainerConfig`: YAML, ``--set trainer.<name>=``, the CLI flag
+``--<name>`` (`cli_trainer_flags`), the MLflow params and the Trainer all follow from it. The
+model section is made from the network's own keyword arguments (`model_schema`).
+
+Layers, later ones win, each a partial YAML mapping: the schema's defaults <-
+`configs/models/<model>.yaml` (the `model` section) <- `configs/train/<case>.yaml` <-
+`configs/train/presets/<preset>.yaml` <- the user's own files (``--config FILE``) <-
+`configs/tuned/<case>-<model>.yaml` in the working directory (``--tuned``, written by the tuner)
+<- ``key=value`` overrides (the value parsed as YAML). Unknown keys, wrong types and values out
+of range raise `ValueError` naming the key, the bad value and what is valid, before any work.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
+import inspect
+import os
 import re
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, ClassVar, Literal, Union
 
 import yaml
-from lightning.pytorch.accelerators import AcceleratorRegistry
-from lightning.pytorch.strategies import StrategyRegistry
+from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationError, create_model, field_validator
 
 from mcgru import resources
 from mcgru.data.cases import CASES, GROUND_MOTION_SETS, PRESETS, fixed_structure_names
 from mcgru.data.scaling import STRUCTURE_SCALINGS
-from mcgru.lightning_module import SCHEDULERS
 from mcgru.models import MODELS, build_model
 
 PRECISIONS = ("32-true", "16-mixed", "bf16-mixed", "16-true", "bf16-true", "64-true", 16, 32, 64)
-
-Check = Callable[[str, Any], None]
-
-
-def _choice(options: Iterable) -> Check:
-    options = tuple(options)
-
-    def check(key, value):
-        if value not in options:
-            raise ValueError(f"{key} = {value!r} is not valid; valid: {', '.join(map(str, options))}")
-
-    return check
+SCHEDULERS = ("none", "cosine", "plateau")
+_DURATION = re.compile(r"\d{2}:\d{2}:\d{2}:\d{2}")
 
 
-def _number(kind: type, *, low=None, high=None, low_open=False, optional=False) -> Check:
-    def check(key, value):
-        if value is None and optional:
-            return
-        allowed = (int, float) if kind is float else (int,)
-        if isinstance(value, bool) or not isinstance(value, allowed):
-            raise ValueError(f"{key} must be {'a number' if kind is float else 'an integer'}"
-                             f"{' or null' if optional else ''}, got {value!r}")
-        if low is not None and (value <= low if low_open else value < low):
-            raise ValueError(f"{key} must be {'>' if low_open else '>='} {low}, got {value!r}")
-        if high is not None and value > high:
-            raise ValueError(f"{key} must be <= {high}, got {value!r}")
-
-    return check
+def _one_of(values) -> Any:
+    return Literal.__getitem__(tuple(values))
 
 
-def _text(optional=False) -> Check:
-    def check(key, value):
-        if not (isinstance(value, str) or (optional and value is None)):
-            raise ValueError(f"{key} must be a string{' or null' if optional else ''}, got {value!r}")
+class Section(BaseModel):
+    """A config section: unknown keys refused, no silent type conversion (an int may be a float)."""
 
-    return check
+    model_config = ConfigDict(extra="forbid", strict=True, validate_assignment=True)
 
 
-def _flag(key, value):
-    if not isinstance(value, bool):
-        raise ValueError(f"{key} must be true or false, got {value!r}")
+class DataConfig(Section):
+    """`data`: the case's dataset and its loaders (`mcgru.data.CaseDataModule`)."""
+
+    preset: _one_of(PRESETS) = "paper"
+    batch_size: int = Field(64, ge=1)
+    num_workers: int = Field(0, ge=0)
+    data_dir: str | None = None  # None: $MCGRU_DATA_DIR, else ./data
+    ground_motion_set: _one_of(GROUND_MOTION_SETS) = "farfield"  # the test records
+    fixed_structure: str | None = None  # a case's fixed structure (baseline) for the GRU/LSTM baselines
+    sign_flip: bool = False  # train on (-ground motion, -response) too: exact from rest
+    train_window: int | None = Field(None, ge=1)  # train on the first N steps (exact from rest)
+    structure_scaling: _one_of(STRUCTURE_SCALINGS) = "linear"  # mass, stiffness (or their logs) to [-1, 1]
+
+    @field_validator("data_dir", mode="before")
+    @classmethod
+    def _path(cls, value):
+        return os.fspath(value) if isinstance(value, os.PathLike) else value
 
 
-def _duration(key, value):
-    if value is None or (isinstance(value, str) and re.fullmatch(r"\d{2}:\d{2}:\d{2}:\d{2}", value)):
-        return
-    raise ValueError(f"{key} must be null or a duration DD:HH:MM:SS (e.g. 00:01:30:00), got {value!r}")
+class OptimConfig(Section):
+    """`optim`: Adam on the MSE of the normalised displacement (paper section 2.3) and its schedule."""
+
+    lr: float = Field(1e-3, gt=0)
+    weight_decay: float = Field(0.0, ge=0)
+    scheduler: _one_of(SCHEDULERS) = "none"  # cosine over max_epochs; plateau halves lr on val/loss
+    plateau_patience: int = Field(10, ge=1)  # validations without improvement before plateau acts
 
 
-def _devices(key, value):
-    if value == "auto" or (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
-        return
-    if isinstance(value, list) and value and all(isinstance(i, int) and i >= 0 for i in value):
-        return
-    raise ValueError(f"{key} must be 'auto', an integer >= 1 or a list of device indices, "
-                     f"got {value!r}")
+class TrainerConfig(Section):
+    """`trainer`: `lightning.pytorch.Trainer`'s own options, passed as they are
+    (`trainer_kwargs`), and ``patience`` of the EarlyStopping on val/loss."""
+
+    patience: int = Field(30, ge=1)  # EarlyStopping, counted in validations
+    max_epochs: int = Field(300, ge=1)
+    check_val_every_n_epoch: int = Field(1, ge=1)
+    max_time: str | None = None  # DD:HH:MM:SS; stops at the first batch past it, tests the best checkpoint
+    accelerator: str = "auto"
+    devices: Union[Literal["auto"], int, list[int]] = 1
+    strategy: str = "auto"  # ddp | ddp_spawn for several devices or CPU processes
+    precision: _one_of(PRECISIONS) = "32-true"
+    gradient_clip_val: float | None = Field(None, gt=0)
+    log_every_n_steps: int = Field(10, ge=1)
+
+    NOT_TRAINER_OPTIONS: ClassVar[tuple[str, ...]] = ("patience",)
+
+    def trainer_kwargs(self) -> dict:
+        """Keyword arguments of `lightning.pytorch.Trainer`: every field but `NOT_TRAINER_OPTIONS`."""
+        return self.model_dump(exclude=set(self.NOT_TRAINER_OPTIONS))
+
+    @field_validator("max_time")
+    @classmethod
+    def _duration(cls, value):
+        if value is not None and not _DURATION.fullmatch(value):
+            raise ValueError("must be null or a duration DD:HH:MM:SS (e.g. 00:01:30:00)")
+        return value
+
+    @field_validator("accelerator")
+    @classmethod
+    def _accelerator(cls, value):
+        from lightning.pytorch.accelerators import AcceleratorRegistry
+
+        return _registered(value, ("auto", "gpu", *sorted(AcceleratorRegistry.available_accelerators())))
+
+    @field_validator("strategy")
+    @classmethod
+    def _strategy(cls, value):
+        from lightning.pytorch.strategies import StrategyRegistry
+
+        return _registered(value, ("auto", *StrategyRegistry.available_strategies()))
+
+    @field_validator("devices")
+    @classmethod
+    def _devices(cls, value):
+        if isinstance(value, int) and value < 1 or isinstance(value, list) and (not value or min(value) < 0):
+            raise ValueError("must be 'auto', an integer >= 1 or a list of device indices")
+        return value
 
 
-SCHEMA: dict[str, Any] = {
-    "case": _choice(CASES),
-    "seed": _number(int, low=0),
-    "data": {
-        "preset": _choice(PRESETS),
-        "batch_size": _number(int, low=1),
-        "num_workers": _number(int, low=0),
-        "data_dir": _text(optional=True),
-        "ground_motion_set": _choice(GROUND_MOTION_SETS),
-        "fixed_structure": _text(optional=True),
-        "sign_flip": _flag,
-        "train_window": _number(int, low=1, optional=True),
-        "structure_scaling": _choice(STRUCTURE_SCALINGS),
-    },
-    "optim": {
-        "lr": _number(float, low=0, low_open=True),
-        "weight_decay": _number(float, low=0),
-        "scheduler": _choice(SCHEDULERS),
-        "gradient_clip_val": _number(float, low=0, low_open=True, optional=True),
-    },
-    "trainer": {
-        "max_epochs": _number(int, low=1),
-        "patience": _number(int, low=1),
-        "check_val_every_n_epoch": _number(int, low=1),
-        "max_time": _duration,
-        "accelerator": _choice(("auto", "gpu", *sorted(AcceleratorRegistry.available_accelerators()))),
-        "devices": _devices,
-        "strategy": _choice(("auto", *StrategyRegistry.available_strategies())),
-        "precision": _choice(PRECISIONS),
-        "log_every_n_steps": _number(int, low=1),
-    },
-    "tracking": {
-        "tracking_uri": _text(),
-        "artifact_location": _text(optional=True),
-        "checkpoint_dir": _text(optional=True),
-        "experiment": _text(),
-    },
-}
-"""Validator per key; `model` is checked against the model's own defaults file instead."""
+def _registered(value: str, choices) -> str:
+    if value not in choices:
+        raise ValueError(f"is not valid; valid: {', '.join(choices)}")
+    return value
+
+
+class TrackingConfig(Section):
+    """`tracking`: where runs, artifacts and resumable checkpoints go (`mcgru.tracking.Store`)."""
+
+    tracking_uri: str = "sqlite:///mlruns/mlflow.db"  # or http://server:5000
+    artifact_location: str | None = None  # None: <folder of the sqlite file>/artifacts
+    checkpoint_dir: str | None = None  # None: <folder of the sqlite file>/checkpoints
+    experiment: str = "mcgru"
+
+
+@functools.cache
+def model_schema(name: str) -> type[Section]:
+    """The `model` section of network ``name``: its ``name`` and the keyword arguments that
+    `configs/models/<name>.yaml` exposes, typed by the network's constructor, defaulted by the file."""
+    if name not in MODELS:
+        raise ValueError(f"unknown model {name!r}; valid: {', '.join(MODELS)}")
+    defaults = _read(resources.config_path("models", f"{name}.yaml"))
+    parameters = inspect.signature(MODELS[name].__init__).parameters
+    unknown = sorted(set(defaults) - set(parameters))
+    if unknown:
+        raise ValueError(f"configs/models/{name}.yaml: {', '.join(unknown)} are not arguments of {name}")
+    fields = {key: (parameters[key].annotation, value) for key, value in defaults.items()}
+    return create_model(f"ModelConfig_{name}", __base__=Section, name=(Literal[name], name), **fields)
+
+
+class Config(Section):
+    """A whole training config: the case, the seed and one typed section per concern."""
+
+    case: _one_of(CASES)
+    seed: int = Field(0, ge=0)
+    model: SerializeAsAny[Section]  # the network's own section, `model_schema`
+    data: DataConfig = DataConfig()
+    optim: OptimConfig = OptimConfig()
+    trainer: TrainerConfig = TrainerConfig()
+    tracking: TrackingConfig = TrackingConfig()
+
+    @property
+    def network_kwargs(self) -> dict:
+        """Keyword arguments of `build_model` (the `model` section without `name`)."""
+        return self.model.model_dump(exclude={"name"})
+
+    def to_dict(self) -> dict:
+        """Plain containers (what `config.yaml` of a run holds, what a checkpoint stores)."""
+        return self.model_dump()
+
+    def flat(self) -> dict[str, Any]:
+        """``{"optim.lr": 1e-3, ...}``: the MLflow params."""
+        return flatten(self.to_dict())
+
+
+def section(schema: type[Section], raw: dict) -> Section:
+    """``schema`` validated from ``raw``, a ValueError of one line (key, value, what is valid)."""
+    try:
+        return schema.model_validate(raw)
+    except ValidationError as err:
+        raise ValueError(_message(err, "")) from None
+
+
+def validate(raw: dict) -> Config:
+    """A `Config` from plain containers (a merged YAML, a run's `config.yaml`).
+
+    Raises:
+        ValueError: naming the first bad key, its value and what is valid.
+    """
+    if not isinstance(raw, dict):
+        raise ValueError(f"a config must be a mapping, got {raw!r}")
+    raw = copy.deepcopy(raw)
+    model = raw.get("model")
+    if not isinstance(model, dict) or "name" not in model:
+        raise ValueError(f"config misses model.name; valid: {', '.join(MODELS)}")
+    if model["name"] not in MODELS:
+        raise ValueError(f"model.name = {model['name']!r} is not valid; valid: {', '.join(MODELS)}")
+    schema = model_schema(model["name"])
+    try:
+        raw["model"] = schema.model_validate(model)
+        config = Config.model_validate(raw)
+    except ValidationError as err:
+        raise ValueError(_message(err, "model." if not isinstance(raw["model"], Section) else "")) from None
+    try:
+        build_model(config.model.name, **config.network_kwargs)
+    except ValueError as err:  # impossible sizes
+        raise ValueError(f"model: {err}") from None
+    fixed = config.data.fixed_structure
+    if fixed is not None and fixed not in fixed_structure_names(config.case):
+        choices = fixed_structure_names(config.case)
+        raise ValueError(f"data.fixed_structure = {fixed!r} is not valid for case {config.case!r}; "
+                         f"valid: {', '.join(choices) or 'none'}")
+    return config
+
+
+def _message(err: ValidationError, prefix: str) -> str:
+    """One line for the first error: key, value, what is valid."""
+    error = err.errors()[0]
+    key = prefix + ".".join(str(part) for part in error["loc"] if not isinstance(part, int)
+                            and part not in ("literal['auto']", "int", "list[int]"))
+    if error["type"] == "extra_forbidden":
+        where, _, _ = key.rpartition(".")
+        return f"unknown config key {key!r}; valid keys{' under ' + where if where else ''}: {_keys(where, err)}"
+    if error["type"] == "missing":
+        return f"config misses {key}"
+    message = error["msg"].removeprefix("Value error, ")
+    return f"{key} = {error.get('input')!r}: {message}"
+
+
+def _keys(where: str, err: ValidationError) -> str:
+    schema = {"": Config, "data": DataConfig, "optim": OptimConfig, "trainer": TrainerConfig,
+              "tracking": TrackingConfig}.get(where)
+    if schema is None and where == "model":
+        schema = model_schema(err.title.removeprefix("ModelConfig_"))
+    return ", ".join(sorted(schema.model_fields)) if schema else "?"
 
 
 def _read(path: Path) -> dict:
@@ -133,19 +253,12 @@ def _read(path: Path) -> dict:
     return content
 
 
-def _merge(base: dict, layer: dict, where: str = "") -> dict:
-    """`base` updated by `layer` recursively; keys unknown to `base` are refused."""
+def merge(base: dict, layer: dict) -> dict:
+    """``base`` updated by ``layer``, recursively into mappings (the schema checks the keys)."""
     merged = copy.deepcopy(base)
     for key, value in layer.items():
-        path = f"{where}.{key}" if where else key
-        if key not in merged:
-            raise ValueError(f"unknown config key {path!r}; valid keys"
-                             f"{' under ' + where if where else ''}: {', '.join(sorted(merged))}")
-        if isinstance(merged[key], dict):
-            if not isinstance(value, dict):
-                raise ValueError(f"{path} must be a mapping of {', '.join(sorted(merged[key]))}, "
-                                 f"got {value!r}")
-            merged[key] = _merge(merged[key], value, path)
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = merge(merged[key], value)
         else:
             merged[key] = copy.deepcopy(value)
     return merged
@@ -160,121 +273,65 @@ def parse_override(text: str) -> dict:
     key, sep, value = text.partition("=")
     if not sep or not key.strip():
         raise ValueError(f"override {text!r} must look like key=value, e.g. optim.lr=3e-4")
-    nested: Any = float(value) if _EXPONENT_FLOAT.match(value.strip()) else yaml.safe_load(value)
-    for part in reversed(key.strip().split(".")):
-        nested = {part: nested}
-    return nested
+    return nest(key.strip(), float(value) if _EXPONENT_FLOAT.match(value.strip()) else yaml.safe_load(value))
 
 
-def model_defaults(model: str) -> dict:
-    """The model's default keyword arguments, from `configs/models/<model>.yaml`."""
-    if model not in MODELS:
-        raise ValueError(f"unknown model {model!r}; valid: {', '.join(MODELS)}")
-    defaults = _read(resources.config_path("models", f"{model}.yaml"))
-    defaults.pop("name", None)
-    return defaults
+def nest(dotted: str, value: Any) -> dict:
+    """``nest("optim.lr", 3e-4)`` -> ``{"optim": {"lr": 3e-4}}``."""
+    for part in reversed(dotted.split(".")):
+        value = {part: value}
+    return value
+
+
+def apply_overrides(config: Config | dict, overrides: Iterable[str]) -> Config:
+    """``config`` with ``key=value`` strings applied, validated again."""
+    raw = config.to_dict() if isinstance(config, Config) else config
+    for text in overrides:
+        raw = merge(raw, parse_override(text))
+    return validate(raw)
 
 
 def load_config(case: str, model: str, preset: str = "paper", overrides: Iterable[str] = (),
-                tuned: bool = False) -> dict:
-    """The merged, validated training config of `case` x `model` at `preset`.
+                tuned: bool = False, config_files: Iterable[str | Path] = ()) -> Config:
+    """The merged, validated training config of ``case`` x ``model`` at ``preset``.
 
     Args:
-        case: one of `mcgru.data.CASES`.
-        model: one of `mcgru.models.MODELS`.
+        case: one of `mcgru.data.CASES`. model: one of `mcgru.models.MODELS`.
         preset: one of `mcgru.data.PRESETS` (data size and training length).
-        overrides: `key=value` strings applied last (`--set`).
-        tuned: apply `configs/tuned/<case>-<model>.yaml` (the tuner's best trial).
+        overrides: ``key=value`` strings applied last (``--set``).
+        tuned: apply `configs/tuned/<case>-<model>.yaml` of the working directory.
+        config_files: the user's own partial YAML configs, after the preset (``--config``).
 
     Raises:
         ValueError: unknown case/model/preset/key, wrong type, out-of-range value, missing
-            tuned file; the message names the key and what is valid.
+            file; the message names the key and what is valid.
     """
     if case not in CASES:
         raise ValueError(f"unknown case {case!r}; valid: {', '.join(CASES)}")
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
-    config = _read(resources.config_path("train.yaml"))
-    config["case"] = case
-    config["model"] = {"name": model, **model_defaults(model)}
-    config["data"]["preset"] = preset
-    layers = [(resources.config_path("train", f"{case}.yaml"), False),
-              (resources.config_path("train", "presets", f"{preset}.yaml"), False)]
-    if tuned:
-        layers.append((resources.TUNED_DIR / f"{case}-{model}.yaml", True))
-    for path, required in layers:
+    raw = {"case": case, "model": model_schema(model)().model_dump(), "data": {"preset": preset}}
+    layers = [resources.config_path("train", f"{case}.yaml"),
+              resources.config_path("train", "presets", f"{preset}.yaml"),
+              *(Path(path) for path in config_files)]
+    for path in layers:
         if path.exists():
-            config = _merge(config, _read(path))
-        elif required:
+            raw = merge(raw, _read(path))
+        elif path in layers[2:]:
+            raise ValueError(f"--config {path}: no such file")
+    if tuned:
+        path = resources.TUNED_DIR / f"{case}-{model}.yaml"
+        if not path.exists():
             raise ValueError(f"no tuned config {path}; run `mcgru tune {case} --model {model}` "
                              "first or leave out --tuned")
-    return validate(apply_overrides(config, overrides))
+        raw = merge(raw, _read(path))
+    return apply_overrides(raw, overrides)
 
 
-def apply_overrides(config: dict, overrides: Iterable[str]) -> dict:
-    """`config` with `key=value` strings applied (not validated: call `validate`)."""
-    for text in overrides:
-        config = _merge(config, parse_override(text))
-    return config
-
-
-def validate(config: dict) -> dict:
-    """Check every key of a full config (also one read back from a run); returns it.
-
-    Raises:
-        ValueError: naming the first bad key and the valid choices.
-    """
-    _check_section(config, SCHEMA | {"model": None}, "")
-    model = config["model"]
-    name = model.get("name")
-    if name not in MODELS:
-        raise ValueError(f"model.name = {name!r} is not valid; valid: {', '.join(MODELS)}")
-    defaults = model_defaults(name)
-    for key, value in model.items():
-        if key == "name":
-            continue
-        if key not in defaults:
-            raise ValueError(f"unknown config key 'model.{key}'; valid keys under model: "
-                             f"{', '.join(sorted(['name', *defaults]))}")
-        default = defaults[key]
-        if default is not None and type(value) is not type(default) and not (
-            isinstance(default, float) and type(value) is int
-        ):
-            raise ValueError(f"model.{key} must be of type {type(default).__name__}, got {value!r}")
-    try:
-        build_model(name, **network_kwargs(config))
-    except ValueError as err:  # impossible sizes
-        raise ValueError(f"model: {err}") from None
-    fixed = config["data"]["fixed_structure"]
-    if fixed is not None:
-        choices = fixed_structure_names(config["case"])
-        if fixed not in choices:
-            raise ValueError(f"data.fixed_structure = {fixed!r} is not valid for case "
-                             f"{config['case']!r}; valid: {', '.join(choices) or 'none'}")
-    return config
-
-
-def _check_section(section: dict, schema: dict, where: str) -> None:
-    if not isinstance(section, dict):
-        raise ValueError(f"{where or 'config'} must be a mapping, got {section!r}")
-    missing = sorted(set(schema) - set(section))
-    if missing:
-        raise ValueError(f"config misses {', '.join(f'{where}{m}' for m in missing)}")
-    for key, value in section.items():
-        if key not in schema:
-            raise ValueError(f"unknown config key {where + key!r}; valid keys"
-                             f"{' under ' + where[:-1] if where else ''}: "
-                             f"{', '.join(sorted(schema))}")
-        rule = schema[key]
-        if isinstance(rule, dict):
-            _check_section(value, rule, f"{where}{key}.")
-        elif rule is not None:
-            rule(where + key, value)
-
-
-def network_kwargs(config: dict) -> dict:
-    """Keyword arguments of `build_model` (the `model` section without `name`)."""
-    return {k: v for k, v in config["model"].items() if k != "name"}
+def cli_trainer_flags() -> tuple[str, ...]:
+    """The ``trainer`` keys that the training commands take as flags ``--<key>``
+    (= ``--set trainer.<key>=...``): every field of `TrainerConfig`."""
+    return tuple(TrainerConfig.model_fields)
 
 
 def flatten(config: dict, prefix: str = "") -> dict[str, Any]:
@@ -286,3 +343,8 @@ def flatten(config: dict, prefix: str = "") -> dict[str, Any]:
         else:
             flat[prefix + key] = value
     return flat
+
+
+def print_config(config: Config) -> str:
+    """The merged, validated config as YAML (``--print-config``)."""
+    return yaml.safe_dump(config.to_dict(), sort_keys=False)

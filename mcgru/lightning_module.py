@@ -1,150 +1,105 @@
-"""The one LightningModule of mcgru: loss, optimiser and metrics around an injected network.
+"""The one LightningModule of mcgru: the network, its data scalers, loss, optimiser and metrics.
 
-The network (any `mcgru.models` entry) maps ground motion [B, T, 1] and structure [B, 2] to the
-normalised displacement [B, T, 1]. The loss is the MSE on normalised data and the optimiser is
-Adam, as in the paper (section 2.3); metrics are computed on the de-normalised displacement in
-metres. Loss and metrics see the valid steps of each sample only (the batch's ``mask``: all
-steps for SDOF cases, the column's histories up to the truncation drift). Every metric key of
-the project is defined here, once.
+`SurrogateModule` builds its network (any `mcgru.models` entry) from the `model` section and
+saves its hyper-parameters (plain containers), and holds the data's `Scalers` and training ranges
+as buffers, so a Lightning checkpoint alone rebuilds a model that predicts in metres:
+``SurrogateModule.load_from_checkpoint(path)``. The network maps ground motion [B, T, 1] and
+structure [B, 2] to the normalised displacement [B, T, 1]. The loss is the MSE on normalised
+data and the optimiser Adam, as in the paper (section 2.3); metrics are in metres
+(`mcgru.metrics`). Loss and metrics see the valid steps of each sample only (the batch's
+``mask``). ``test_step`` collects an `mcgru.evaluation.Evaluation`; ``predict_step`` maps
+physical inputs to metres.
 """
 
 from __future__ import annotations
 
 import lightning.pytorch as pl
+import numpy as np
 import torch
 from lightning.pytorch.loggers import MLFlowLogger
 from torch import nn
-from torchmetrics import MeanAbsoluteError, MeanSquaredError, MetricCollection, R2Score
 
-from mcgru.data import Scalers
-
-TRAIN_LOSS = "train/loss"
-VAL_LOSS = "val/loss"
-VAL_MSE = "val/mse"
-VAL_MAE = "val/mae"
-VAL_R2 = "val/r2"
-TEST_MSE = "test/mse"
-TEST_MAE = "test/mae"
-TEST_R2 = "test/r2"
-TEST_CI_MEAN = "test/ci_mean"
-TEST_CI_MEDIAN = "test/ci_median"
-TEST_SAMPLES = "test/n_samples"
-"""Metric keys (MLflow names, `train()`'s return keys)."""
+from mcgru.config import OptimConfig, section
+from mcgru.data.scaling import Scalers
+from mcgru.evaluation import Evaluation
+from mcgru.metrics import TRAIN_LOSS, VAL_LOSS, displacement_metrics, masked_pearson, valid_steps
+from mcgru.models import build_model
 
 STOP_REASON_TAG = "mcgru.stop_reason"
 """MLflow tag that `StopOnNonFiniteLoss` sets on the run when it stops training."""
 
-SCHEDULERS = ("none", "cosine", "plateau")
-
-
-class PooledR2(R2Score):
-    """R² = 1 − RSS / TSS pooled over every value seen, at any scale (NaN for a constant target).
-
-    torchmetrics' `R2Score` scores RSS or TSS within an absolute 1e-4 of zero as exactly 0
-    (torchmetrics 1.x, "near constant targets"): displacements in metres have RSS of that size
-    for any small or accurate subset, which silently became R² = 1.0. Same states, update and
-    distributed reduction as `R2Score`; only the final formula differs.
-    """
-
-    def compute(self) -> torch.Tensor:
-        tss = self.sum_squared_error - self.sum_error ** 2 / self.total
-        return 1 - self.residual / tss
-
-
-def r2_score(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """`PooledR2` of one set of values (any shape)."""
-    metric = PooledR2()
-    metric.update(prediction.flatten(), target.flatten())
-    return metric.compute()
-
-
-def displacement_metrics(prefix: str, *, sync: bool = True) -> MetricCollection:
-    """MSE (m²), MAE (m) and R² pooled over every time step of every sample.
-
-    Update with flat tensors: predicted and true displacement in metres, shape [N].
-    `sync=False` for a one-process evaluation (no gather even if a process group is still up).
-    """
-    options = {"sync_on_compute": sync}
-    return MetricCollection({"mse": MeanSquaredError(**options),
-                             "mae": MeanAbsoluteError(**options), "r2": PooledR2(**options)},
-                            prefix=f"{prefix}/")
-
-
-def valid_steps(mask: torch.Tensor, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """The valid steps (``mask`` [B, T, 1] True) of each tensor [B, T, 1], flattened; the whole
-    tensors when every step is valid (SDOF cases: the same numbers, digit for digit, as
-    without a mask)."""
-    if bool(mask.all()):
-        return tensors
-    return tuple(tensor[mask] for tensor in tensors)
+TRAIN_RANGES = ("mass", "stiffness", "pga")
+"""Rows of the ``train_ranges`` buffer [3, 2]: [min, max] of mass (kg), stiffness (N/m), PGA (g)."""
 
 
 class SurrogateModule(pl.LightningModule):
     """Trains a response network with MSE on normalised displacement and Adam.
 
     Args:
-        network: nn.Module, forward(ground_motion [B,T,1], structure [B,2]) -> [B,T,1].
-        scalers: scaler state of the data (`dm.scalers`), to report metrics in metres; None
-            takes it from the trainer's datamodule at `setup`. It travels in every checkpoint.
-        lr: Adam learning rate.
-        weight_decay: Adam weight decay (L2).
-        scheduler: one of `SCHEDULERS`; "cosine" anneals over `max_epochs`, "plateau" halves the
-            rate when `val/loss` stops improving for `plateau_patience` validations.
-        max_epochs: length of the cosine schedule.
-        plateau_patience: validations without improvement before "plateau" lowers the rate.
+        model: the `model` section (``name`` and the network's keyword arguments), a mapping or
+            its `mcgru.config` object.
+        optim: the `optim` section (`mcgru.config.OptimConfig` or a mapping); "cosine" anneals
+            over ``max_epochs``, "plateau" halves the rate when `val/loss` stops improving for
+            ``plateau_patience`` validations.
         sign_flip: negate the ground motion and the response of a random half of each training
             batch. Every simulator here starts at rest with a restoring force odd in the
             displacement (linear, Bouc-Wen, the symmetric column section), so x(−ẍg) = −x(ẍg)
             exactly and the flipped pair is a real sample: twice the records for free.
         train_window: train on the first ``train_window`` steps of each sample only (None: all).
             Every response starts at rest and depends on the ground motion up to its time only,
-            so a prefix is an exact sample; the records start 1 s before 5 % Arias intensity, so
-            the strong motion and the residual drift it leaves lie early. Each step then costs
-            ``train_window / T`` of a full one; validation and test use the whole record.
+            so a prefix is an exact sample. Each step then costs ``train_window / T`` of a full
+            one; validation and test use the whole record.
+        max_epochs: length of the cosine schedule.
+        config: the whole training config (plain containers) it was made from, kept in its
+            hyper-parameters so that a checkpoint says what it was trained on.
+
+    The scalers and training ranges are taken from the trainer's datamodule at `setup` (and come
+    back from any checkpoint).
     """
 
-    def __init__(
-        self,
-        network: nn.Module,
-        scalers: dict[str, torch.Tensor] | None = None,
-        *,
-        lr: float = 1e-3,
-        weight_decay: float = 0.0,
-        scheduler: str = "none",
-        max_epochs: int = 1,
-        plateau_patience: int = 5,
-        sign_flip: bool = False,
-        train_window: int | None = None,
-    ):
+    def __init__(self, model, optim=None, *, sign_flip: bool = False, train_window: int | None = None,
+                 max_epochs: int = 1, config: dict | None = None):
         super().__init__()
-        if scheduler not in SCHEDULERS:
-            raise ValueError(f"scheduler {scheduler!r} unknown; valid: {', '.join(SCHEDULERS)}")
-        self.network = network
-        self.scaler_state = scalers
-        self.lr, self.weight_decay = lr, weight_decay
-        self.scheduler, self.max_epochs = scheduler, max_epochs
-        self.plateau_patience = plateau_patience
-        self.sign_flip = sign_flip
+        model = dict(model) if isinstance(model, dict) else model.model_dump()
+        optim = optim if isinstance(optim, OptimConfig) else section(OptimConfig, optim or {})
         if train_window is not None and (isinstance(train_window, bool) or not isinstance(train_window, int)
                                          or train_window < 1):
             raise ValueError(f"train_window must be an integer >= 1 or None, got {train_window!r}")
-        self.train_window = train_window
+        self.save_hyperparameters({"model": model, "optim": optim.model_dump(), "sign_flip": bool(sign_flip),
+                                   "train_window": train_window, "max_epochs": int(max_epochs), "config": config},
+                                  logger=False)  # the run's params are the flattened config, logged once
+        self.network = build_model(model["name"], **{k: v for k, v in model.items() if k != "name"})
+        self.optim, self.sign_flip, self.train_window, self.max_epochs = optim, sign_flip, train_window, max_epochs
+        self.scalers = Scalers(structure_size=model.get("structure_size", 2))
+        self.register_buffer("train_ranges", torch.full((len(TRAIN_RANGES), 2), float("nan"), dtype=torch.float64))
         self.val_metrics = displacement_metrics("val")
+        self.test_prefix = "test"
+        self.evaluation: Evaluation | None = None
+
+    @classmethod
+    def from_config(cls, config) -> SurrogateModule:
+        """The module of a `mcgru.config.Config`."""
+        return cls(config.model, config.optim, sign_flip=config.data.sign_flip,
+                   train_window=config.data.train_window, max_epochs=config.trainer.max_epochs,
+                   config=config.to_dict())
 
     def setup(self, stage: str) -> None:
-        if self.scaler_state is None:
-            self.scaler_state = dict(self.trainer.datamodule.scalers)
+        """Take the datamodule's scalers (and, when fitting, its training ranges)."""
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is None or getattr(dm, "fitted_scalers", None) is None:
+            return
+        self.scalers.load_state_dict(dm.fitted_scalers.state_dict())
+        if stage == "fit":
+            ranges = dm.train_ranges()
+            self.train_ranges.copy_(torch.tensor([ranges[key] for key in TRAIN_RANGES], dtype=torch.float64))
 
-    def on_save_checkpoint(self, checkpoint: dict) -> None:
-        checkpoint["scalers"] = {k: v.detach().cpu() for k, v in self.scaler_state.items()}
-
-    def on_load_checkpoint(self, checkpoint: dict) -> None:
-        self.scaler_state = checkpoint["scalers"]
+    def ranges(self) -> dict[str, list[float]]:
+        """{"mass": [min, max] kg, "stiffness": [min, max] N/m, "pga": [min, max] g} of the training data."""
+        return {key: [float(v) for v in row] for key, row in zip(TRAIN_RANGES, self.train_ranges.cpu())}
 
     def _metres(self, response: torch.Tensor) -> torch.Tensor:
         """Normalised displacement (any shape) -> metres, flattened on this device."""
-        scalers = Scalers.from_state(self.scaler_state)
-        return scalers.denormalize("response", response.float()).flatten()
+        return self.scalers.denormalize("response", response.float()).flatten()
 
     def forward(self, ground_motion: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
         """Normalised displacement [B, T, 1] from normalised inputs [B, T, 1] and [B, 2]."""
@@ -171,21 +126,46 @@ class SurrogateModule(pl.LightningModule):
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         loss, prediction = self._loss(batch)
         batch_size = len(batch["response"])
-        self.log(VAL_LOSS, loss, on_epoch=True, sync_dist=True, prog_bar=True,
-                 batch_size=batch_size)
+        self.log(VAL_LOSS, loss, on_epoch=True, sync_dist=True, prog_bar=True, batch_size=batch_size)
         prediction, target = valid_steps(batch["mask"], prediction, batch["response"])
         self.val_metrics.update(self._metres(prediction), self._metres(target))
         self.log_dict(self.val_metrics, on_epoch=True, batch_size=batch_size)
 
+    def on_test_epoch_start(self) -> None:
+        self._test_metrics = displacement_metrics(self.test_prefix, sync=False).to(self.device)
+        self._test_parts: list[dict[str, np.ndarray]] = []
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        """Predict a batch in metres and keep it for the `Evaluation` (on one device)."""
+        prediction = self.scalers.denormalize("response", self(batch["ground_motion"], batch["structure"]).float())[..., 0]
+        target = self.scalers.denormalize("response", batch["response"].float())[..., 0]  # [B, T] m
+        mask = batch["mask"][..., 0]
+        self._test_metrics.update(*(values.flatten() for values in valid_steps(mask, prediction, target)))
+        values = {"prediction": prediction, "target": target.masked_fill(~mask, float("nan")),
+                  "valid_steps": mask.sum(dim=1), "ci": masked_pearson(prediction, target, mask),
+                  **{key: batch[key] for key in ("truncation_displacement", "status", "structure_id",
+                                                 "record_id", "pga")}}
+        self._test_parts.append({key: value.detach().cpu().numpy() for key, value in values.items()})
+
+    def on_test_epoch_end(self) -> None:
+        scores = {key: float(value) for key, value in self._test_metrics.compute().items()}
+        self.evaluation = Evaluation.from_batches(self._test_parts, scores, self.test_prefix)
+
+    def predict_step(self, batch, batch_idx: int) -> torch.Tensor:
+        """(ground acceleration [B, T, 1] m/s², structure [B, 2] kg, N/m) -> displacement [B, T] m."""
+        ground_acceleration, structure = batch
+        normalised = self(self.scalers.normalize("ground_motion", ground_acceleration),
+                          self.scalers.normalize("structure", structure))
+        return self.scalers.denormalize("response", normalised.float())[..., 0].cpu()
+
     def configure_optimizers(self):
-        optimizer = torch.optim.Adam(self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
-        if self.scheduler == "cosine":
+        optimizer = torch.optim.Adam(self.parameters(), lr=self.optim.lr, weight_decay=self.optim.weight_decay)
+        if self.optim.scheduler == "cosine":
             cosine = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=self.max_epochs)
             return {"optimizer": optimizer, "lr_scheduler": cosine}
-        if self.scheduler == "plateau":
+        if self.optim.scheduler == "plateau":
             plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(
-                optimizer, factor=0.5, patience=self.plateau_patience
-            )
+                optimizer, factor=0.5, patience=self.optim.plateau_patience)
             # stepped after each validation, which may run every n-th epoch only
             every = self.trainer.check_val_every_n_epoch if self._trainer is not None else 1
             return {"optimizer": optimizer,
@@ -214,7 +194,7 @@ class StopOnNonFiniteLoss(pl.Callback):
             return
         message = (f"{TRAIN_LOSS} became non-finite ({float(loss):g}) at epoch "
                    f"{trainer.current_epoch}, batch {batch_idx}; training stopped, the best "
-                   f"checkpoint so far is kept (lower optim.lr or set optim.gradient_clip_val)")
+                   f"checkpoint so far is kept (lower optim.lr or set trainer.gradient_clip_val)")
         logger = trainer.logger
         if trainer.is_global_zero and isinstance(logger, MLFlowLogger):
             logger.experiment.set_tag(logger.run_id, STOP_REASON_TAG, message)

@@ -20,8 +20,8 @@ from torchmetrics.functional import mean_absolute_error, mean_squared_error  # n
 
 from mcgru.data.cache import STATUS  # noqa: E402
 from mcgru.groundmotions import DT  # noqa: E402
-from mcgru.evaluation import Evaluation, exceedance_scores  # noqa: E402
-from mcgru.lightning_module import r2_score  # noqa: E402
+from mcgru.evaluation import Evaluation  # noqa: E402
+from mcgru.metrics import exceedance_scores, r2_score  # noqa: E402
 
 
 

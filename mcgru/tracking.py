@@ -18,17 +18,19 @@ import tempfile
 from pathlib import Path
 
 import mlflow
+import numpy as np
 import yaml
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_GIT_COMMIT
 
 from mcgru import locking, reports
-from mcgru.config import flatten
+from mcgru.config import Config, TrackingConfig, validate
 from mcgru.evaluation import Evaluation
 
 _SQLITE = "sqlite:///"
 CHECKPOINT_ARTIFACT = "checkpoint/best.pt"
+PREDICTIONS_ARTIFACT = "test/predictions.npz"
 CONFIG_ARTIFACT = "config.yaml"
 TAG_CHECKPOINT_DIR = "mcgru.checkpoint_dir"
 _CREATED_STORES: set[str] = set()
@@ -57,18 +59,19 @@ class Store:
     checkpoint_dir: Path
 
     @classmethod
-    def from_config(cls, config: dict) -> "Store":
-        tracking = config["tracking"]
-        uri = tracking["tracking_uri"]
+    def from_config(cls, config: Config | TrackingConfig) -> "Store":
+        """The store of a config's (or of a) `tracking` section."""
+        tracking = config.tracking if isinstance(config, Config) else config
+        uri = tracking.tracking_uri
         local = Path(uri[len(_SQLITE):]).parent if uri.startswith(_SQLITE) else None
         if local is not None:
             local.mkdir(parents=True, exist_ok=True)
-        artifacts = tracking["artifact_location"]
+        artifacts = tracking.artifact_location
         if artifacts is None and local is not None:
             artifacts = str(local / "artifacts")
         if artifacts is not None and "://" not in artifacts:
             artifacts = Path(artifacts).resolve().as_uri()
-        checkpoints = tracking["checkpoint_dir"] or (local or Path("mlruns")) / "checkpoints"
+        checkpoints = tracking.checkpoint_dir or (local or Path("mlruns")) / "checkpoints"
         return cls(uri, artifacts, Path(checkpoints).resolve())
 
     def client(self) -> MlflowClient:
@@ -96,30 +99,30 @@ def git_commit() -> str:
         return "unknown"
 
 
-def run_name(config: dict) -> str:
+def run_name(config: Config) -> str:
     """`<case>-<model>-<UTC time>`, e.g. `column-mcgru-20250101-120000`."""
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d-%H%M%S")
-    return f"{config['case']}-{config['model']['name']}-{now}"
+    return f"{config.case}-{config.model.name}-{now}"
 
 
-def open_run(store: Store, config: dict, *, name: str | None = None,
+def open_run(store: Store, config: Config, *, name: str | None = None,
              parent_run_id: str | None = None, extra_tags: dict | None = None) -> str:
     """Create the run of one training (a child of `parent_run_id` if given), log the whole
     flattened config as params and the resolved config as `config.yaml`; returns the run id."""
     client = store.client()
-    tags = {MLFLOW_RUN_NAME: name or run_name(config), "case": config["case"],
-            "model": config["model"]["name"], "preset": config["data"]["preset"],
+    tags = {MLFLOW_RUN_NAME: name or run_name(config), "case": config.case,
+            "model": config.model.name, "preset": config.data.preset,
             "git_commit": git_commit(), **(extra_tags or {})}
     tags[MLFLOW_GIT_COMMIT] = tags["git_commit"]
     if parent_run_id is not None:
         tags[MLFLOW_PARENT_RUN_ID] = parent_run_id
-    run = client.create_run(store.experiment_id(config["tracking"]["experiment"]), tags=tags,
+    run = client.create_run(store.experiment_id(config.tracking.experiment), tags=tags,
                             run_name=tags[MLFLOW_RUN_NAME])
     run_id = run.info.run_id
-    params = [mlflow.entities.Param(k, str(v)) for k, v in flatten(config).items()]
+    params = [mlflow.entities.Param(k, str(v)) for k, v in config.flat().items()]
     for start in range(0, len(params), 100):
         client.log_batch(run_id, params=params[start:start + 100])
-    log_yaml(client, run_id, config, CONFIG_ARTIFACT)
+    log_yaml(client, run_id, config.to_dict(), CONFIG_ARTIFACT)
     return run_id
 
 
@@ -134,19 +137,31 @@ def log_metrics(client: MlflowClient, run_id: str, metrics: dict[str, float], st
 
 
 def log_evaluation(client: MlflowClient, run_id: str, evaluation: Evaluation,
-                   structures: list[dict], *, folder: str = "test") -> None:
+                   structures: list[dict], *, folder: str = "test", predictions: bool = False) -> None:
     """Metrics, per-subset table (CSV + MLflow table), MAE ranking, time histories of the best,
-    median and worst subsets and the CI histogram, under artifact folder `folder`."""
+    median and worst subsets and the CI histogram, under artifact folder `folder`; with
+    ``predictions`` also `PREDICTIONS_ARTIFACT` (`save_predictions`)."""
     log_metrics(client, run_id, evaluation.metrics)
     table = reports.subset_table(evaluation, structures)
     client.log_table(run_id, data=table, artifact_file=f"{folder}/subsets.json")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         table.to_csv(tmp / "subsets.csv", index=False)
+        if predictions:
+            save_predictions(evaluation, tmp / Path(PREDICTIONS_ARTIFACT).name)
         reports.plot_mae_ranking(table, tmp / "mae_ranking.png")
         reports.plot_time_histories(evaluation, table, tmp / "time_histories.png")
         reports.plot_ci_histogram({"CI": evaluation.ci}, tmp / "ci_histogram.png")
         client.log_artifacts(run_id, str(tmp), folder)
+
+
+def save_predictions(evaluation: Evaluation, path: Path) -> Path:
+    """The test predictions, compressed: ``prediction`` [N, T] float32 (m, every step) and per
+    sample ``structure_id``, ``record_id``, ``pga`` (g), ``valid_steps``."""
+    np.savez_compressed(path, prediction=evaluation.prediction.astype(np.float32),
+                        structure_id=evaluation.structure_id, record_id=evaluation.record_id,
+                        pga=evaluation.pga, valid_steps=evaluation.valid_steps)
+    return path
 
 
 def delete_artifacts(client: MlflowClient, run_id: str, folder: str) -> bool:
@@ -176,6 +191,6 @@ def download(store: Store, run_id: str, artifact_path: str) -> Path:
                          f"{store.tracking_uri}: {err}") from None
 
 
-def run_config(store: Store, run_id: str) -> dict:
-    """The resolved config a run was trained with."""
-    return yaml.safe_load(download(store, run_id, CONFIG_ARTIFACT).read_text())
+def run_config(store: Store, run_id: str) -> Config:
+    """The resolved config a run was trained with (validated)."""
+    return validate(yaml.safe_load(download(store, run_id, CONFIG_ARTIFACT).read_text()))

@@ -2,14 +2,14 @@
 
 One call = one MLflow run: fit with Lightning (any devices/strategy; EarlyStopping and
 ModelCheckpoint on `val/loss`), then, on this process only, the final test over every test
-sample exactly once, the per-subset table and figures, and the portable checkpoint.
+sample exactly once (a one-device Trainer over the best Lightning checkpoint), the per-subset
+table and figures, the predictions and the exported checkpoint.
 Under `strategy="ddp"` Lightning re-launches the calling script for ranks > 0: those processes
 find the run id in `MCGRU_RUN_ID` (so there is exactly one run) and return `{}` after fitting.
 """
 
 from __future__ import annotations
 
-import copy
 import math
 import os
 import signal
@@ -18,20 +18,18 @@ import warnings
 from pathlib import Path
 
 import lightning.pytorch as pl
-import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-from mcgru import tracking
-from mcgru.config import load_config, network_kwargs, validate
+from mcgru import checkpoints, tracking
+from mcgru.config import Config, load_config, validate
 from mcgru.data import CaseDataModule
-from mcgru.evaluation import evaluate, pick_device, save_checkpoint
-from mcgru.lightning_module import (STOP_REASON_TAG, VAL_LOSS, NonFiniteLossError,
-                                    StopOnNonFiniteLoss, SurrogateModule)
-from mcgru.models import build_model
+from mcgru.evaluation import evaluate
+from mcgru.lightning_module import STOP_REASON_TAG, NonFiniteLossError, StopOnNonFiniteLoss, SurrogateModule
+from mcgru.metrics import VAL_LOSS
 
-__all__ = ["train", "load_config", "datamodule", "train_ranges", "Interrupted"]
+__all__ = ["train", "load_config", "datamodule", "Interrupted"]
 
 RUN_ID_ENV = "MCGRU_RUN_ID"
 LAST_CHECKPOINT = "last.ckpt"
@@ -59,38 +57,24 @@ def _signal_of(err: BaseException) -> int | None:
     return None
 
 
-def datamodule(config: dict, *, scalers: dict | None = None, ground_motion_set: str | None = None,
-               fixed_structure: str | None = "config") -> CaseDataModule:
-    """The case's datamodule as `config` describes it (`scalers` from a checkpoint skip fitting;
-    `ground_motion_set` / `fixed_structure` replace the config's test set / structure)."""
-    data = config["data"]
-    return CaseDataModule(
-        config["case"], data["preset"], batch_size=data["batch_size"],
-        num_workers=data["num_workers"], data_dir=data["data_dir"],
-        ground_motion_set=ground_motion_set or data["ground_motion_set"],
-        fixed_structure=data["fixed_structure"] if fixed_structure == "config" else fixed_structure,
-        scalers=scalers, structure_scaling=data["structure_scaling"], seed=config["seed"])
+def datamodule(config: Config, *, scalers=None, **fields) -> CaseDataModule:
+    """The case's datamodule of ``config`` (``scalers`` of a trained module skip fitting; keyword
+    ``fields`` replace fields of its `data` section, e.g. ``ground_motion_set="nearfield"``)."""
+    return CaseDataModule(config.case, config.data, seed=config.seed, scalers=scalers, **fields)
 
 
-def train_ranges(dm: CaseDataModule) -> dict[str, list[float]]:
-    """[min, max] of mass (kg), stiffness (N/m) and PGA (g) of `dm`'s training split."""
-    structures = dm.structure_table("train")
-    pgas = [pga for record in dm.record_table("train") for pga in record["pga_g"]]
-    return {key: [min(s[key] for s in structures), max(s[key] for s in structures)]
-            for key in ("mass", "stiffness")} | {"pga": [min(pgas), max(pgas)]}
-
-
-def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
+def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | None = None,
           run_name: str | None = None, log_checkpoint: bool = True,
           resume_run_id: str | None = None, continue_finished: bool = False) -> dict:
     """Train the config's model on its case, test it and log everything to one MLflow run.
 
     Args:
-        config: from `load_config` (validated again here).
+        config: from `load_config` (a mapping is validated first).
         extra_callbacks: more Lightning callbacks (e.g. Optuna's pruning callback).
         parent_run_id: make the run a child of this MLflow run (tuner trials, compare).
         run_name: instead of `<case>-<model>-<time>`.
-        log_checkpoint: log the portable checkpoint `checkpoint/best.pt` as an artifact.
+        log_checkpoint: log the exported checkpoint `checkpoint/best.pt` and the test
+            predictions as artifacts.
         resume_run_id: continue that interrupted run from its `last.ckpt`, in the same run.
         continue_finished: resume `resume_run_id` even if it is FINISHED (to train it further,
             e.g. to a larger `trainer.max_epochs`); it is then tested and logged again.
@@ -105,10 +89,10 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
         FloatingPointError: the loss became NaN/inf before any checkpoint was written.
         Interrupted: SIGINT or SIGTERM stopped the fit (the run is marked KILLED).
     """
-    config = validate(copy.deepcopy(config))
+    config = config if isinstance(config, Config) else validate(config)
     store = tracking.Store.from_config(config)
     relaunched = int(os.environ.get("LOCAL_RANK", "0")) > 0 and RUN_ID_ENV in os.environ
-    pl.seed_everything(config["seed"], workers=True, verbose=False)
+    pl.seed_everything(config.seed, workers=True, verbose=False)
     dm = datamodule(config)
     client = store.client()
     if resume_run_id is not None and not relaunched and not continue_finished:
@@ -133,27 +117,17 @@ def train(config: dict, *, extra_callbacks=(), parent_run_id: str | None = None,
     if not relaunched:
         client.set_tag(run_id, tracking.TAG_CHECKPOINT_DIR, str(checkpoint_dir))
 
-    trainer_config = config["trainer"]
     checkpoint = ModelCheckpoint(dirpath=checkpoint_dir, filename="best-{epoch}", monitor=VAL_LOSS,
                                  mode="min", save_top_k=1)
     # every epoch, for --resume (save_last=True writes only when the best improves, Lightning 2.6)
     latest = ModelCheckpoint(dirpath=checkpoint_dir, filename=LAST_CHECKPOINT.removesuffix(".ckpt"),
                              monitor=None, save_top_k=1, enable_version_counter=False)
-    module = SurrogateModule(
-        build_model(config["model"]["name"], **network_kwargs(config)),
-        lr=config["optim"]["lr"], weight_decay=config["optim"]["weight_decay"],
-        scheduler=config["optim"]["scheduler"], max_epochs=trainer_config["max_epochs"],
-        plateau_patience=max(1, trainer_config["patience"] // 3),
-        sign_flip=config["data"]["sign_flip"], train_window=config["data"]["train_window"])
+    module = SurrogateModule.from_config(config)
     trainer = pl.Trainer(
-        max_epochs=trainer_config["max_epochs"], accelerator=trainer_config["accelerator"],
-        devices=trainer_config["devices"], strategy=trainer_config["strategy"],
-        precision=trainer_config["precision"], log_every_n_steps=trainer_config["log_every_n_steps"],
-        check_val_every_n_epoch=trainer_config["check_val_every_n_epoch"], max_time=trainer_config["max_time"],
-        gradient_clip_val=config["optim"]["gradient_clip_val"],
-        logger=MLFlowLogger(experiment_name=config["tracking"]["experiment"],
+        **config.trainer.trainer_kwargs(),
+        logger=MLFlowLogger(experiment_name=config.tracking.experiment,
                             tracking_uri=store.tracking_uri, run_id=run_id),
-        callbacks=[checkpoint, latest, EarlyStopping(VAL_LOSS, patience=trainer_config["patience"]),
+        callbacks=[checkpoint, latest, EarlyStopping(VAL_LOSS, patience=config.trainer.patience),
                    StopOnNonFiniteLoss(), *extra_callbacks],
         default_root_dir=checkpoint_dir, enable_model_summary=False,
         enable_progress_bar=sys.stderr.isatty())
@@ -190,7 +164,7 @@ def _best_checkpoint(checkpoint: ModelCheckpoint) -> Path | None:
     return found[-1] if found else None
 
 
-def _finish(config, store, run_id, checkpoint: ModelCheckpoint, log_checkpoint: bool) -> dict:
+def _finish(config: Config, store, run_id, checkpoint: ModelCheckpoint, log_checkpoint: bool) -> dict:
     """Test the best checkpoint on this one process and log the results to the run."""
     client = store.client()
     stop_reason = client.get_run(run_id).data.tags.get(STOP_REASON_TAG)
@@ -200,25 +174,18 @@ def _finish(config, store, run_id, checkpoint: ModelCheckpoint, log_checkpoint: 
         raise FloatingPointError(stop_reason or f"run {run_id} wrote no best checkpoint")
     if stop_reason:
         warnings.warn(stop_reason, RuntimeWarning, stacklevel=3)
-    state = torch.load(best, map_location="cpu", weights_only=True)
-    network = build_model(config["model"]["name"], **network_kwargs(config))
-    network.load_state_dict({k.removeprefix("network."): v for k, v in state["state_dict"].items()})
-    scalers = state["scalers"]
-    test_dm = datamodule(config, scalers=scalers)
-    test_dm.setup("test")
-    evaluation = evaluate(network, test_dm.test_dataloader(), scalers,
-                          device=pick_device(config["trainer"]["accelerator"]))
+    module = checkpoints.load(best)
+    test_dm = datamodule(config, scalers=module.scalers)
+    evaluation = evaluate(module, test_dm, accelerator=config.trainer.accelerator)
     tracking.delete_artifacts(client, run_id, "test")  # a continued run's results are replaced
-    tracking.log_evaluation(client, run_id, evaluation, test_dm.structure_table("test"))
+    tracking.log_evaluation(client, run_id, evaluation, test_dm.structure_table("test"),
+                            predictions=log_checkpoint)
     history = client.get_metric_history(run_id, VAL_LOSS)
     metrics = {VAL_LOSS: min((m.value for m in history if math.isfinite(m.value)), default=math.nan),
                **evaluation.metrics,
-               "best_epoch": float(state["epoch"])}
+               "best_epoch": float(checkpoints.read(best)["epoch"])}
     if log_checkpoint:
-        path = save_checkpoint(
-            Path(checkpoint.dirpath) / "best.pt", network, config=config, scalers=scalers,
-            train_ranges=train_ranges(test_dm), metrics=metrics,
-            model_name=config["model"]["name"], model_kwargs=network_kwargs(config))
+        path = checkpoints.export(best, Path(checkpoint.dirpath) / "best.pt", metrics)
         client.log_artifact(run_id, str(path), Path(tracking.CHECKPOINT_ARTIFACT).parent.as_posix())
     client.set_terminated(run_id, "FINISHED")
     os.environ.pop(RUN_ID_ENV, None)

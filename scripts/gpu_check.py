@@ -260,7 +260,6 @@ def phase_ddp_and_mixed_precision(device, sizes) -> None:
     import lightning.pytorch as pl
     from torch.utils.data import DataLoader, Dataset
 
-    from mcgru.data.scaling import Scalers
     from mcgru.lightning_module import SurrogateModule
 
     lit = sizes["lightning"]
@@ -273,12 +272,12 @@ def phase_ddp_and_mixed_precision(device, sizes) -> None:
             generator = torch.Generator().manual_seed(i)
             return {"ground_motion": torch.rand(lit["steps"], 1, generator=generator) * 2 - 1,
                     "structure": torch.rand(2, generator=generator) * 2 - 1,
-                    "response": torch.rand(lit["steps"], 1, generator=generator) * 2 - 1}
+                    "response": torch.rand(lit["steps"], 1, generator=generator) * 2 - 1,
+                    "mask": torch.ones(lit["steps"], 1, dtype=torch.bool)}
 
     torch.manual_seed(0)
-    module = SurrogateModule(MCGRU(hidden_size=lit["hidden"], num_layers=2),
-                             scalers=Scalers(1.0, 1.0, [0.0, 0.0], [1.0, 1.0]).state_dict(),
-                             sign_flip=True)
+    module = SurrogateModule({"name": "mcgru", "hidden_size": lit["hidden"], "num_layers": 2},
+                             sign_flip=True)  # unit scalers
     before = {n: p.detach().clone() for n, p in module.named_parameters()}
     batches = 4
     trainer = pl.Trainer(accelerator="gpu" if device.type == "cuda" else "cpu", devices=1,

@@ -22,7 +22,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from mcgru import locking
-from mcgru.data import cache, cases
+from mcgru.data import cache
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 

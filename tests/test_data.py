@@ -45,7 +45,7 @@ def smoke_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def smoke_dm(smoke_dir):
-    dm = CaseDataModule("linear", "smoke", data_dir=smoke_dir, batch_size=5)
+    dm = CaseDataModule("linear", preset="smoke", data_dir=smoke_dir, batch_size=5)
     dm.prepare_data()
     dm.setup("fit")
     return dm
@@ -97,7 +97,7 @@ def test_structure_tables_are_the_papers_in_si_units():
     "kwargs, named",
     [
         ({"case": "shear_frame"}, "linear, bouc_wen, column"),
-        ({"case": "linear", "preset": "huge"}, "paper, quick, smoke"),
+        ({"case": "linear", "preset": "huge"}, "paper.*quick.*smoke"),
         ({"case": "linear", "preset": "smoke", "fixed_structure": "table9"}, "baseline"),
         ({"case": "linear", "preset": "smoke", "ground_motion_set": "mars"}, "nearfield_pulse"),
     ],
@@ -329,7 +329,7 @@ def test_failed_analyses_are_recorded_and_excluded_not_zero_filled(tmp_path, mon
     summary = cache.load_summary(path)
     assert summary["splits"]["test"] == {"samples": 8, "kept": 4, "excluded": 4}
     assert [s["failed"] for s in summary["structures"] if s["split"] == "test"] == [4, 0]
-    dm = CaseDataModule("linear", "smoke", data_dir=tmp_path)
+    dm = CaseDataModule("linear", preset="smoke", data_dir=tmp_path)
     with caplog.at_level(logging.WARNING, logger="mcgru.data.datamodule"):
         dm.setup("test")
     assert len(dm.dataset("test")) == 4 and dm.excluded("test") == 4
@@ -449,7 +449,7 @@ def test_loaders_shuffle_train_only_and_work_in_worker_processes(smoke_dm):
 
 
 def test_fixed_structure_mode_uses_one_structure_in_every_split(smoke_dir):
-    dm = CaseDataModule("linear", "smoke", data_dir=smoke_dir, fixed_structure="baseline")
+    dm = CaseDataModule("linear", preset="smoke", data_dir=smoke_dir, fixed_structure="baseline")
     dm.prepare_data()
     dm.setup()
     assert "-baseline-" in dm.dataset_path.name
@@ -462,7 +462,7 @@ def test_fixed_structure_mode_uses_one_structure_in_every_split(smoke_dir):
 
 
 def test_nearfield_test_split_keeps_farfield_training(smoke_dir, smoke_dm):
-    dm = CaseDataModule("linear", "smoke", data_dir=smoke_dir, ground_motion_set="nearfield_pulse",
+    dm = CaseDataModule("linear", preset="smoke", data_dir=smoke_dir, ground_motion_set="nearfield_pulse",
                         scalers=smoke_dm.scalers)
     dm.prepare_data()
     dm.setup()
@@ -532,7 +532,7 @@ def test_mcgru_simulate_lists_valid_record_ids(tmp_path, capsys):
 def test_column_smoke_dataset_feeds_the_datamodule(tmp_path):
     from mcgru.simulate import column
 
-    dm = CaseDataModule("column", "smoke", data_dir=tmp_path, batch_size=2)
+    dm = CaseDataModule("column", preset="smoke", data_dir=tmp_path, batch_size=2)
     dm.prepare_data()
     dm.setup()
     table = dm.structure_table("train")

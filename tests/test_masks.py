@@ -12,12 +12,14 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from torch.utils.data import DataLoader
 from torchmetrics.functional import mean_absolute_error, mean_squared_error, pearson_corrcoef
 
 from mcgru import reports, resources
 from mcgru.data import CaseDataModule, build_dataset, cache, cases
-from mcgru.evaluation import evaluate, masked_pearson
+from mcgru.evaluation import evaluate
 from mcgru.lightning_module import SurrogateModule
+from mcgru.metrics import masked_pearson, r2_score
 from mcgru.simulate import column
 
 
@@ -73,7 +75,7 @@ def test_every_column_history_is_the_simulators_up_to_the_truncation_drift(colum
 
 def test_the_datamodule_serves_every_kept_history_with_its_mask(column_case):
     path, data_dir = column_case
-    dm = CaseDataModule("column", "smoke", data_dir=data_dir, batch_size=3)
+    dm = CaseDataModule("column", preset="smoke", data_dir=str(data_dir), batch_size=3)
     dm.setup("test")
     batch = next(iter(dm.test_dataloader()))
     with h5py.File(path) as f:
@@ -107,10 +109,9 @@ def test_masked_scores_equal_the_scores_of_the_valid_steps_by_hand():
         def forward(self, ground_motion, structure):
             return torch.tensor(prediction, dtype=torch.float32)[..., None]
 
-    unit = {"ground_motion_scale": torch.tensor(1.0, dtype=torch.float64),
-            "response_scale": torch.tensor(1.0, dtype=torch.float64),
-            "structure_min": torch.zeros(2, dtype=torch.float64), "structure_max": torch.ones(2, dtype=torch.float64)}
-    result = evaluate(Fixed(), [batch], unit)
+    module = SurrogateModule({"name": "gru", "hidden_size": 2, "num_layers": 1})  # unit scalers
+    module.network = Fixed()
+    result = evaluate(module, DataLoader([batch], batch_size=None), accelerator="cpu")
     p, t = prediction.astype(np.float32)[mask], target.astype(np.float32)[mask]
     assert result.metrics["test/mse"] == pytest.approx(np.mean((p - t) ** 2), rel=1e-5)
     assert result.metrics["test/mae"] == pytest.approx(np.mean(np.abs(p - t)), rel=1e-5)
@@ -141,22 +142,18 @@ def test_sdof_scores_are_those_of_every_step(tmp_path):
     """An SDOF case's mask is all True: the loss is nn.functional.mse_loss of the whole batch and
     the scores equal those of every step computed without a mask, digit for digit."""
     build_dataset("linear", "smoke", data_dir=tmp_path, progress=False)
-    dm = CaseDataModule("linear", "smoke", data_dir=tmp_path, batch_size=8)
+    dm = CaseDataModule("linear", preset="smoke", data_dir=str(tmp_path), batch_size=8)
     dm.setup("test")
     torch.manual_seed(0)
-    network = torch.nn.GRU(1, 4, batch_first=True)
-
-    class Net(torch.nn.Module):
-        def forward(self, ground_motion, structure):
-            return network(ground_motion)[0][..., :1]
+    module = SurrogateModule({"name": "gru", "hidden_size": 4, "num_layers": 1})
+    module.scalers.load_state_dict(dm.scalers)
 
     batch = next(iter(dm.test_dataloader()))
     assert batch["mask"].all()
-    module = SurrogateModule(Net())
     loss, prediction = module._loss(batch)
     assert torch.equal(loss, torch.nn.functional.mse_loss(prediction, batch["response"]))
 
-    result = evaluate(Net(), dm.test_dataloader(), dm.scalers)
+    result = evaluate(module, dm.test_dataloader(), accelerator="cpu")
     prediction = torch.from_numpy(result.prediction).flatten()
     target = torch.from_numpy(result.target).flatten()
     assert result.metrics["test/mse"] == float(mean_squared_error(prediction, target))
@@ -172,8 +169,6 @@ def test_sdof_scores_are_those_of_every_step(tmp_path):
 
 def test_r2_of_millimetre_displacements_is_not_rounded_to_one():
     """torchmetrics' R2Score scores a residual sum below 1e-4 as a perfect 1.0; ours does not."""
-    from mcgru.lightning_module import r2_score
-
     target = torch.linspace(-1e-3, 1e-3, 200) ** 3 * 1e6  # metres, |x| <= 1 mm
     prediction = target + 1e-4 * torch.sin(torch.arange(200.0))
     by_hand = 1 - torch.sum((prediction - target) ** 2) / torch.sum((target - target.mean()) ** 2)
@@ -196,7 +191,7 @@ def test_quick_and_paper_column_presets_keep_every_analysis_count():
 def test_quick_column_dataset_keeps_every_analysis(tmp_path):
     """`mcgru data column --preset quick` from an empty cache: every analysis is a sample."""
     path = build_dataset("column", "quick", data_dir=tmp_path, progress=False)
-    dm = CaseDataModule("column", "quick", data_dir=tmp_path)
+    dm = CaseDataModule("column", preset="quick", data_dir=tmp_path)
     dm.setup("fit")
     assert {s: len(dm.dataset(s)) for s in cases.SPLITS} == {"train": 300, "val": 60, "test": 150}
     assert all(dm.excluded(s) == 0 for s in cases.SPLITS)

@@ -1,13 +1,13 @@
 """Training, tracking and use: every model trains on the smoke preset and leaves one MLflow run
-with its metrics and artifacts; the checkpoint loads with weights_only=True and reproduces the
-logged test metrics; bad configs are refused before any work; a 2-process DDP run gives one run
-whose test covers every test sample once; resume, NaN stop, compare, evaluate and predict."""
+with its metrics and artifacts; its Lightning checkpoint alone rebuilds the model, which predicts
+the run's logged test predictions; bad configs are refused before any work; a 2-process DDP run
+gives one run whose test covers every test sample once; resume, NaN stop, compare, evaluate and
+predict."""
 
 from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import lightning.pytorch as pl
 import numpy as np
@@ -16,17 +16,19 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from mcgru import lightning_module as keys
-from mcgru import tracking
+from mcgru import checkpoints, tracking
+from mcgru import metrics as keys
 from mcgru.cli import main
 from mcgru.config import load_config
-from mcgru.evaluation import evaluate, load_checkpoint, predict_response
+from mcgru.evaluation import evaluate, predict
 from mcgru.groundmotions import load_set, prepare_record, write_at2
+from mcgru.lightning_module import STOP_REASON_TAG, SurrogateModule
 from mcgru.models import MODELS
 from mcgru.training import datamodule, train
 
 ARTIFACTS = {"config.yaml", "checkpoint/best.pt", "test/subsets.csv", "test/subsets.json",
-             "test/mae_ranking.png", "test/time_histories.png", "test/ci_histogram.png"}
+             "test/mae_ranking.png", "test/time_histories.png", "test/ci_histogram.png",
+             "test/predictions.npz"}
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -74,7 +76,7 @@ def test_every_model_trains_and_leaves_a_complete_run(model, store_root, data_di
     config, metrics = mcgru_run if model == "mcgru" else (
         smoke_config(store_root, data_dir, model), None)
     metrics = metrics or train(config)
-    client = MlflowClient(config["tracking"]["tracking_uri"])
+    client = MlflowClient(config.tracking.tracking_uri)
     run = client.get_run(metrics["run_id"])
     assert run.info.status == "FINISHED"
     assert run.info.run_name.startswith(f"linear-{model}-")
@@ -82,31 +84,37 @@ def test_every_model_trains_and_leaves_a_complete_run(model, store_root, data_di
         "case": "linear", "model": model, "preset": "smoke"}
     assert len(run.data.tags["git_commit"]) == 40
     assert run.data.params["model.name"] == model
-    assert run.data.params["optim.lr"] == str(config["optim"]["lr"])
+    assert run.data.params["optim.lr"] == str(config.optim.lr)
     for key in (keys.TEST_MSE, keys.TEST_MAE, keys.TEST_R2, keys.TEST_CI_MEAN):
         assert math.isclose(run.data.metrics[key], metrics[key], rel_tol=1e-6)
     assert metrics[keys.TEST_MAE] <= metrics[keys.TEST_MSE] ** 0.5 + 1e-12  # MAE <= RMSE
     epochs = [m.step for m in client.get_metric_history(run.info.run_id, keys.VAL_LOSS)]
-    assert len(epochs) == config["trainer"]["max_epochs"]  # one value per epoch
+    assert len(epochs) == config.trainer.max_epochs  # one value per epoch
     assert len(client.get_metric_history(run.info.run_id, keys.TRAIN_LOSS)) == len(epochs)
     assert ARTIFACTS <= artifact_files(client, run.info.run_id)
 
 
-def test_checkpoint_loads_weights_only_and_reproduces_logged_metrics(mcgru_run):
+def test_lightning_checkpoint_alone_rebuilds_the_model_and_its_logged_predictions(mcgru_run):
+    """`SurrogateModule.load_from_checkpoint(best.ckpt)` predicts the run's logged test
+    predictions (to 1e-6 m) and its metrics; `best.pt` is the same checkpoint, weights only."""
     config, metrics = mcgru_run
     store = tracking.Store.from_config(config)
-    path = tracking.download(store, metrics["run_id"], tracking.CHECKPOINT_ARTIFACT)
-    content = torch.load(path, weights_only=True)
-    assert content["model_name"] == "mcgru" and content["config"] == config
-    assert set(content["scalers"]) == {"ground_motion_scale", "response_scale",
-                                       "structure_min", "structure_max", "structure_log"}
-    network, loaded_config, scalers = load_checkpoint(path)
-    dm = datamodule(loaded_config, scalers=scalers)
-    dm.setup("test")
-    again = evaluate(network, dm.test_dataloader(), scalers)
-    logged = MlflowClient(config["tracking"]["tracking_uri"]).get_run(metrics["run_id"]).data.metrics
+    best = next((store.checkpoint_dir / metrics["run_id"]).glob("best-*.ckpt"))
+    module = SurrogateModule.load_from_checkpoint(best, map_location="cpu")
+    assert module.hparams.model == config.model.model_dump() and module.hparams.config == config.to_dict()
+    assert bool(torch.isfinite(module.train_ranges).all()) and module.scalers.response_scale > 0
+    dm = datamodule(config, scalers=module.scalers)
+    again = evaluate(module, dm, accelerator="cpu")
+    logged = np.load(tracking.download(store, metrics["run_id"], tracking.PREDICTIONS_ARTIFACT))
+    np.testing.assert_allclose(again.prediction, logged["prediction"], rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(again.structure_id, logged["structure_id"])
+    run = MlflowClient(config.tracking.tracking_uri).get_run(metrics["run_id"]).data.metrics
     for key in (keys.TEST_MSE, keys.TEST_MAE, keys.TEST_R2, keys.TEST_CI_MEAN):
-        assert again.metrics[key] == pytest.approx(logged[key], rel=1e-5, abs=1e-12)
+        assert again.metrics[key] == pytest.approx(run[key], rel=1e-5, abs=1e-12)
+    exported = torch.load(tracking.download(store, metrics["run_id"], tracking.CHECKPOINT_ARTIFACT),
+                          weights_only=True)
+    assert "optimizer_states" not in exported and exported["metrics"]["test/r2"] == metrics["test/r2"]
+    assert all(torch.equal(exported["state_dict"][k], v) for k, v in module.state_dict().items())
 
     # the per-subset table: each test structure once, metrics recomputed independently in numpy
     table = pd.read_csv(tracking.download(store, metrics["run_id"], "test/subsets.csv"))
@@ -128,17 +136,18 @@ def test_checkpoint_loads_weights_only_and_reproduces_logged_metrics(mcgru_run):
 
 
 @pytest.mark.parametrize("override, message", [
-    ("optim.lrr=1", "valid keys under optim: gradient_clip_val, lr, scheduler, weight_decay"),
-    ("optim.lr=-1", "optim.lr must be > 0"),
-    ("data.batch_size=two", "data.batch_size must be an integer"),
+    ("optim.lrr=1", "valid keys under optim: lr, plateau_patience, scheduler, weight_decay"),
+    ("optim.lr=-1", "optim.lr = -1: Input should be greater than 0"),
+    ("data.batch_size=two", "data.batch_size = 'two': Input should be a valid integer"),
     ("model.hidden_size=0", "hidden_size"),
     ("model.width=3", "valid keys under model: dropout, hidden_size, name, num_layers"),
     ("trainer.strategy=dpp", "valid: auto, ddp, ddp_spawn"),
     ("data.fixed_structure=nope", "valid: baseline"),
-    ("data.sign_flip=maybe", "data.sign_flip must be true or false"),
-    ("data.train_window=0", "data.train_window must be >= 1"),
-    ("trainer.check_val_every_n_epoch=0", "trainer.check_val_every_n_epoch must be >= 1"),
-    ("trainer.max_time=5min", "trainer.max_time must be null or a duration DD:HH:MM:SS"),
+    ("data.sign_flip=maybe", "data.sign_flip = 'maybe': Input should be a valid boolean"),
+    ("data.train_window=0", "data.train_window = 0: Input should be greater than or equal to 1"),
+    ("trainer.check_val_every_n_epoch=0", "trainer.check_val_every_n_epoch = 0: Input should be greater"),
+    ("trainer.max_time=5min", "trainer.max_time = '5min': must be null or a duration DD:HH:MM:SS"),
+    ("trainer.precision=17", "valid" if False else "Input should be '32-true', '16-mixed'"),
 ])
 def test_bad_configs_are_refused_before_any_work(override, message, tmp_path, capsys):
     root, data = tmp_path / "store", tmp_path / "data"
@@ -150,15 +159,33 @@ def test_bad_configs_are_refused_before_any_work(override, message, tmp_path, ca
 
 
 def test_overrides_merge_over_the_preset_with_yaml_values(tmp_path):
+    mine = tmp_path / "mine.yaml"
+    mine.write_text("optim:\n  weight_decay: 1.0e-5\ntrainer:\n  max_epochs: 5\n")
     config = load_config("bouc_wen", "lstm", "smoke", [
         "optim.lr=3e-4", "trainer.devices=[0, 1]", "data.fixed_structure=baseline",
-        "optim.gradient_clip_val=null"])
-    assert config["optim"]["lr"] == 3e-4  # YAML 1.1 alone would read "3e-4" as a string
-    assert config["trainer"]["devices"] == [0, 1]
-    assert config["data"]["fixed_structure"] == "baseline"
-    assert config["optim"]["gradient_clip_val"] is None  # configs/train/bouc_wen.yaml sets 1.0
-    assert config["optim"]["scheduler"] == "plateau"  # the case layer
-    assert config["model"]["hidden_size"] == 8 and config["trainer"]["max_epochs"] == 2  # smoke
+        "trainer.gradient_clip_val=null", "trainer.max_epochs=7"], config_files=[mine])
+    assert config.optim.lr == 3e-4  # YAML 1.1 alone would read "3e-4" as a string
+    assert config.trainer.devices == [0, 1]
+    assert config.data.fixed_structure == "baseline"
+    assert config.trainer.gradient_clip_val is None  # configs/train/bouc_wen.yaml sets 1.0
+    assert config.optim.scheduler == "plateau"  # the case layer
+    assert config.optim.weight_decay == 1e-5  # the user's file, over the preset
+    assert config.model.hidden_size == 8 and config.trainer.max_epochs == 7  # smoke, then --set
+    assert config.trainer.trainer_kwargs()["gradient_clip_val"] is None
+    assert "patience" not in config.trainer.trainer_kwargs()  # EarlyStopping's, not the Trainer's
+
+
+def test_print_config_shows_the_merged_config_and_runs_nothing(tmp_path, capsys):
+    import yaml
+
+    root, data = tmp_path / "store", tmp_path / "data"
+    assert main(["train", "column", "--preset", "quick", "--max-epochs", "9", "--print-config",
+                 *[a for o in store_overrides(root, data) for a in ("--set", o)]]) == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert printed["case"] == "column" and printed["trainer"]["max_epochs"] == 9
+    assert printed == load_config("column", "mcgru", "quick", [
+        *store_overrides(root, data), "trainer.max_epochs=9"]).to_dict()
+    assert not data.exists() and not root.exists()
 
 
 def test_unknown_case_and_model_list_the_valid_choices():
@@ -174,7 +201,7 @@ def test_ddp_spawn_on_two_cpu_processes_gives_one_run_testing_every_sample_once(
         *store_overrides(tmp_path, data_dir), "trainer.strategy=ddp_spawn", "trainer.devices=2",
         "trainer.accelerator=cpu"])
     metrics = train(config)
-    client = MlflowClient(config["tracking"]["tracking_uri"])
+    client = MlflowClient(config.tracking.tracking_uri)
     runs = client.search_runs([tracking.Store.from_config(config).experiment_id("mcgru")])
     assert [r.info.run_id for r in runs] == [metrics["run_id"]]
     assert runs[0].info.status == "FINISHED"
@@ -182,6 +209,9 @@ def test_ddp_spawn_on_two_cpu_processes_gives_one_run_testing_every_sample_once(
     dm = datamodule(config)
     dm.setup("test")
     assert metrics[keys.TEST_SAMPLES] == len(dm.dataset("test"))  # no DistributedSampler padding
+    logged = np.load(tracking.download(tracking.Store.from_config(config), metrics["run_id"],
+                                       tracking.PREDICTIONS_ARTIFACT))
+    assert len(logged["prediction"]) == len(dm.dataset("test"))
     table = pd.read_csv(tracking.download(tracking.Store.from_config(config), metrics["run_id"],
                                           "test/subsets.csv"))
     assert sorted(table["structure_id"]) == sorted(s["structure_id"]
@@ -222,7 +252,7 @@ def test_validating_every_other_epoch_steps_plateau_after_each_validation(tmp_pa
         *store_overrides(tmp_path, data_dir), "trainer.max_epochs=4", "trainer.patience=4",
         "trainer.check_val_every_n_epoch=2", "optim.scheduler=plateau", "data.train_window=20"])
     metrics = train(config)
-    client = MlflowClient(config["tracking"]["tracking_uri"])
+    client = MlflowClient(config.tracking.tracking_uri)
     val_steps = {m.step for m in client.get_metric_history(metrics["run_id"], keys.VAL_LOSS)}
     epoch_at = {m.step: m.value for m in client.get_metric_history(metrics["run_id"], "epoch")}
     assert sorted(epoch_at[step] for step in val_steps) == [1, 3]
@@ -249,8 +279,8 @@ def test_non_finite_loss_stops_with_a_message_and_keeps_the_best_checkpoint(tmp_
     with pytest.warns(RuntimeWarning, match="train/loss became non-finite"):
         metrics = train(config, extra_callbacks=[_BlowUpAtEpoch(1)])
     assert metrics["best_epoch"] == 0 and np.isfinite(metrics[keys.TEST_MSE])
-    run = MlflowClient(config["tracking"]["tracking_uri"]).get_run(metrics["run_id"])
-    assert "non-finite" in run.data.tags[keys.STOP_REASON_TAG]
+    run = MlflowClient(config.tracking.tracking_uri).get_run(metrics["run_id"])
+    assert "non-finite" in run.data.tags[STOP_REASON_TAG]
     with pytest.raises(FloatingPointError, match="train/loss became non-finite"):
         train(config, extra_callbacks=[_BlowUpAtEpoch(0)])
 
@@ -282,10 +312,10 @@ def test_evaluate_on_near_field_logs_into_the_run(mcgru_run, capsys):
     checkpoint or dataset replaces it (artifacts deleted first: MLflow appends to tables)."""
     config, metrics = mcgru_run
     command = ["evaluate", metrics["run_id"], "--ground-motions", "nearfield_pulse",
-               "--tracking-uri", config["tracking"]["tracking_uri"]]
+               "--tracking-uri", config.tracking.tracking_uri]
     assert main(command) == 0
     assert "nearfield_pulse/mae" in capsys.readouterr().out
-    client = MlflowClient(config["tracking"]["tracking_uri"])
+    client = MlflowClient(config.tracking.tracking_uri)
     assert "nearfield_pulse/r2" in client.get_run(metrics["run_id"]).data.metrics
     assert "nearfield_pulse/subsets.csv" in artifact_files(client, metrics["run_id"])
     store = tracking.Store.from_config(config)
@@ -310,8 +340,8 @@ def test_predict_round_trips_an_at2_record_and_refuses_extrapolation(mcgru_run, 
     config, metrics = mcgru_run
     path = tracking.download(tracking.Store.from_config(config), metrics["run_id"],
                              tracking.CHECKPOINT_ARTIFACT)
-    network, _, scalers = load_checkpoint(path)
-    dm = datamodule(config, scalers=scalers)
+    module = checkpoints.load(path)
+    dm = datamodule(config, scalers=module.scalers)
     dm.setup("test")
     structure = dm.structure_table("train")[0]
     rng = np.random.default_rng(0)
@@ -325,17 +355,16 @@ def test_predict_round_trips_an_at2_record_and_refuses_extrapolation(mcgru_run, 
     expected_ground = prepare_record(raw, 0.01) * 0.5
     np.testing.assert_allclose(out[:, 1], expected_ground, rtol=1e-5, atol=1e-6 * abs(raw).max())
     np.testing.assert_allclose(out[:, 0], np.arange(len(out)) * 0.02, atol=1e-9)
-    direct = predict_response(network, scalers, expected_ground[None],
-                              np.array([[structure["mass"], structure["stiffness"]]]))[0]
+    direct = predict(module, expected_ground[None], np.array([[structure["mass"], structure["stiffness"]]]),
+                     accelerator="cpu")[0]
     np.testing.assert_allclose(out[:, 2], direct, rtol=1e-4, atol=1e-7)
 
     # the same path reproduces the evaluation of a test sample (dataset normalisation)
     sample = dm.dataset("test")[0]
     ground = dm.fitted_scalers.denormalize("ground_motion", sample["ground_motion"][:, 0]).numpy()
     test_structure = dm.fitted_scalers.denormalize("structure", sample["structure"]).numpy()
-    evaluated = evaluate(network, [{k: v[None] for k, v in sample.items()}], scalers)
-    np.testing.assert_allclose(predict_response(network, scalers, ground[None],
-                                                test_structure[None])[0],
+    evaluated = evaluate(module, dm, accelerator="cpu")
+    np.testing.assert_allclose(predict(module, ground[None], test_structure[None], accelerator="cpu")[0],
                                evaluated.prediction[0], rtol=1e-4, atol=1e-7)
 
     capsys.readouterr()
@@ -352,16 +381,15 @@ def test_predict_takes_record_ids_like_simulate(mcgru_run, tmp_path):
     config, metrics = mcgru_run
     path = tracking.download(tracking.Store.from_config(config), metrics["run_id"],
                              tracking.CHECKPOINT_ARTIFACT)
-    network, _, scalers = load_checkpoint(path)
+    module = checkpoints.load(path)
     assert main(["predict", str(path), "--record", "farfield/12a", "--pga", "0.6", "--mass", "150",
                  "--stiffness", "40000", "--out", str(tmp_path / "out.csv")]) == 0
     out = np.loadtxt(tmp_path / "out.csv", delimiter=",", skiprows=1)
     farfield = load_set("farfield")
     ground = farfield.acceleration[farfield.ids.index("farfield/12a")] * 0.6
     np.testing.assert_allclose(out[:, 1], ground, rtol=1e-6)
-    np.testing.assert_allclose(out[:, 2], predict_response(network, scalers, ground[None],
-                                                           np.array([[150.0, 40000.0]]))[0],
-                               rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(out[:, 2], predict(module, ground[None], np.array([[150.0, 40000.0]]),
+                                                  accelerator="cpu")[0], rtol=1e-4, atol=1e-7)
 
 
 @pytest.mark.parametrize("kind, message", [
@@ -369,8 +397,7 @@ def test_predict_takes_record_ids_like_simulate(mcgru_run, tmp_path):
     ("text", "is a text file"),
     ("empty", "is an empty file"),
     ("tensor", "holds a Tensor, not an mcgru checkpoint"),
-    ("other_dict", "is a torch file but not an mcgru checkpoint (no state_dict, config"),
-    ("lightning", "is a Lightning training checkpoint (epoch 1)"),
+    ("other_dict", "is a torch file but not an mcgru checkpoint (no state_dict, hyper_parameters"),
     ("directory", "is a directory"),
     ("missing", "no such checkpoint file, and no run with that id in sqlite:///"),
 ])
@@ -388,30 +415,45 @@ def test_predict_answers_a_bad_checkpoint_in_one_line_naming_it(kind, message, m
         torch.save(torch.zeros(3), path)
     elif kind == "other_dict":
         torch.save({"weights": torch.zeros(3)}, path)
-    elif kind == "lightning":
-        path = Path(config["tracking"]["tracking_uri"].removeprefix("sqlite:///")).parent / \
-            "checkpoints" / metrics["run_id"] / "last.ckpt"
     elif kind == "directory":
         path.mkdir()
     code = main(["predict", str(path), "--record", "farfield/12a", "--pga", "0.5", "--mass", "150",
                  "--stiffness", "40000", "--out", str(tmp_path / "out.csv"),
-                 "--tracking-uri", config["tracking"]["tracking_uri"]])
+                 "--tracking-uri", config.tracking.tracking_uri])
     err = capsys.readouterr().err
     assert code == 2 and not (tmp_path / "out.csv").exists()
     assert len(err.strip().splitlines()) == 1 and str(path) in err and message in err, err
 
 
+TINY = {"name": "gru", "hidden_size": 2, "num_layers": 1}
+
+
+def module_with(network, **options) -> SurrogateModule:
+    """A SurrogateModule whose network is replaced by ``network`` (to see what it is fed)."""
+    module = SurrogateModule(TINY, **options)
+    module.network = network
+    module.log = lambda *args, **kwargs: None
+    return module
+
+
+def test_the_last_lightning_checkpoint_predicts_too(mcgru_run, tmp_path, capsys):
+    """Every checkpoint of a run rebuilds its model: `predict` takes `last.ckpt` as well."""
+    config, metrics = mcgru_run
+    last = tracking.Store.from_config(config).checkpoint_dir / metrics["run_id"] / "last.ckpt"
+    assert main(["predict", str(last), "--record", "farfield/12a", "--pga", "0.5", "--mass", "150",
+                 "--stiffness", "40000", "--out", str(tmp_path / "out.csv")]) == 0
+    assert np.isfinite(np.loadtxt(tmp_path / "out.csv", delimiter=",", skiprows=1)).all()
+
+
 def test_schedulers_are_the_configured_torch_ones():
-    network = torch.nn.Linear(1, 1)
-    cosine = keys.SurrogateModule(network, scheduler="cosine", max_epochs=7).configure_optimizers()
+    cosine = SurrogateModule(TINY, {"scheduler": "cosine"}, max_epochs=7).configure_optimizers()
     assert isinstance(cosine["optimizer"], torch.optim.Adam)
     assert cosine["lr_scheduler"].T_max == 7
-    plateau = keys.SurrogateModule(network, scheduler="plateau",
-                                   plateau_patience=3).configure_optimizers()
+    plateau = SurrogateModule(TINY, {"scheduler": "plateau", "plateau_patience": 3}).configure_optimizers()
     assert plateau["lr_scheduler"]["monitor"] == keys.VAL_LOSS
     assert plateau["lr_scheduler"]["scheduler"].patience == 3
-    with pytest.raises(ValueError, match="valid: none, cosine, plateau"):
-        keys.SurrogateModule(network, scheduler="step")
+    with pytest.raises(ValueError, match="'none', 'cosine' or 'plateau'"):
+        SurrogateModule(TINY, {"scheduler": "step"})
 
 
 def test_sign_flip_trains_on_negated_pairs_for_half_the_batch():
@@ -423,8 +465,7 @@ def test_sign_flip_trains_on_negated_pairs_for_half_the_batch():
             seen.append(ground_motion.detach().clone())
             return ground_motion * 0
 
-    module = keys.SurrogateModule(Recorder(), sign_flip=True)
-    module.log = lambda *args, **kwargs: None
+    module = module_with(Recorder(), sign_flip=True)
     torch.manual_seed(0)
     ground_motion = torch.rand(256, 5, 1) + 0.5  # positive, so a flip shows as a sign
     batch = {"ground_motion": ground_motion, "structure": torch.zeros(256, 2),
@@ -453,8 +494,7 @@ def test_loss_counts_the_valid_steps_only_also_with_windows_and_flips():
     batch = {"ground_motion": torch.randn(6, 8, 1), "structure": torch.zeros(6, 2),
              "response": response.masked_fill(~mask, 0.0), "mask": mask}
     for options, window in (({}, 8), ({"train_window": 4}, 4), ({"sign_flip": True}, 8)):
-        module = keys.SurrogateModule(Zero(), **options)
-        module.log = lambda *args, **kwargs: None
+        module = module_with(Zero(), **options)
         by_hand = np.mean([response[i, t, 0].item() ** 2 for i in range(6)
                            for t in range(min(window, int(valid[i])))])
         assert module.training_step(batch, 0).item() == pytest.approx(by_hand, rel=1e-6)
@@ -469,8 +509,7 @@ def test_train_window_trains_on_the_first_steps_only():
             seen.append(ground_motion.shape)
             return ground_motion * 0
 
-    module = keys.SurrogateModule(Recorder(), train_window=3)
-    module.log = lambda *args, **kwargs: None
+    module = module_with(Recorder(), train_window=3)
     response = torch.zeros(4, 10, 1)
     response[:, 3:] = 5.0  # only beyond the window: a zero prediction costs nothing inside it
     batch = {"ground_motion": torch.ones(4, 10, 1), "structure": torch.zeros(4, 2), "response": response,
@@ -480,4 +519,4 @@ def test_train_window_trains_on_the_first_steps_only():
     assert batch["response"].shape == (4, 10, 1)  # the loader's batch is untouched
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match="train_window must be an integer >= 1"):
-            keys.SurrogateModule(Recorder(), train_window=bad)
+            SurrogateModule(TINY, train_window=bad)

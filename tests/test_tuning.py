@@ -139,7 +139,7 @@ def test_tuned_yaml_holds_the_best_trial_and_train_accepts_it(smoke_study):
     assert flatten(tuned) == study.best_trial.params
     overrides = [*smoke_study["overrides"], *(f"{k}={v}" for k, v in flatten(tuned).items())]
     config = training.load_config("linear", "mcgru", "smoke", overrides)
-    assert config["model"]["hidden_size"] == study.best_trial.params["model.hidden_size"]
+    assert config.model.hidden_size == study.best_trial.params["model.hidden_size"]
     metrics = training.train(config, log_checkpoint=False)
     assert metrics["val/loss"] > 0
 

@@ -1,4 +1,4 @@
-# Case 1 (linear SDOF): overrides of configs/train.yaml. The recipe measured to reach test
+# Case 1 (linear SDOF): overrides of the schema's defaults (mcgru.config). The recipe measured to reach test
 # R² 0.967 on the paper preset (issue 4's note): exact augmentations (sign flip, 10 s prefixes
 # of the records, a third of the cost per step), a cosine schedule, validation every 3 epochs.
 data:

@@ -20,9 +20,9 @@ COMMANDS = {
     "simulate": "data",
     "column": "column",
     "train": "train",
-    "evaluate": "train",
-    "predict": "train",
-    "compare": "train",
+    "evaluate": "evaluate",
+    "predict": "predict",
+    "compare": "compare",
     "tune": "tune",
     "bench": "bench",
 }

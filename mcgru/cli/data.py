@@ -93,7 +93,7 @@ def _structure_arguments(args, simulator) -> dict:
     return {name: getattr(args, name) for name in wanted}
 
 
-def _load_record(record: str):
+def load_record(record: str):
     """A unit-PGA record [T] (m/s² at 1 g) and its dt (s): a groundmotions id or an .AT2 path."""
     from mcgru import groundmotions
 
@@ -121,7 +121,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     structure = _structure_arguments(args, simulator)
     if not args.out.parent.is_dir():
         raise ValueError(f"--out {args.out}: directory {args.out.parent} does not exist")
-    unit_record, dt = _load_record(args.record)
+    unit_record, dt = load_record(args.record)
     ground = unit_record * args.pga  # records are at 1 g
     [(_, displacement, status, reason)] = simulator.simulate_iter(
         ground[None], dt, **{k: np.array([v]) for k, v in structure.items()}, **cases.simulator_options(args.case))

@@ -33,7 +33,8 @@ from torch.utils.data import DataLoader, Dataset
 from mcgru.data import cases
 from mcgru.data.cache import KEPT_STATUS, STATUS, build_dataset, frequency_hz
 from mcgru.data.cases import SPLITS
-from mcgru.data.scaling import STRUCTURE_SCALINGS, Scalers
+from mcgru.config import DataConfig, section
+from mcgru.data.scaling import Scalers
 
 logger = logging.getLogger(__name__)
 
@@ -116,44 +117,22 @@ class CaseDataModule(pl.LightningDataModule):
     """Train / val / test loaders of a case's cached dataset (built in `prepare_data`).
 
     Args:
-        case, preset: see `mcgru.data.CASES`, `mcgru.data.PRESETS`.
-        batch_size, num_workers: of every loader.
-        data_dir: dataset directory (`mcgru.data.cache.resolve_data_dir`).
-        ground_motion_set: "farfield" or an out-of-distribution test set: the test split is then
-            the case's test structures x all records of that set (train/val stay far-field).
-        fixed_structure: name of a case's fixed structure ("baseline"): one structure in
-            every split (the paper's GRU/LSTM baselines).
-        scalers: a `Scalers` or its state dict (from a checkpoint) instead of fitting.
-        structure_scaling: "linear" or "log": the map of mass and stiffness to [-1, 1]
-            (`mcgru.data.scaling`) when the scalers are fitted here.
+        case: one of `mcgru.data.CASES`.
+        data: the `data` section (`mcgru.config.DataConfig`: preset, batch_size, num_workers,
+            data_dir, ground_motion_set, fixed_structure, structure_scaling, ...); keyword
+            ``fields`` replace its fields (``CaseDataModule("linear", preset="smoke")``).
+            ``ground_motion_set`` other than "farfield" makes the test split the case's test
+            structures x all records of that set (train/val stay far-field); ``fixed_structure``
+            puts one structure in every split (the paper's GRU/LSTM baselines).
         seed: seed of the training loader's shuffling.
+        scalers: a `Scalers` or its state dict (from a trained module) instead of fitting.
     """
 
-    def __init__(
-        self,
-        case: str,
-        preset: str = "paper",
-        *,
-        batch_size: int = 64,
-        num_workers: int = 0,
-        data_dir=None,
-        ground_motion_set: str = "farfield",
-        fixed_structure: str | None = None,
-        scalers=None,
-        structure_scaling: str = "linear",
-        seed: int = 0,
-    ):
+    def __init__(self, case: str, data: DataConfig | None = None, *, seed: int = 0, scalers=None, **fields):
         super().__init__()
-        cases.check_request(case, preset, ground_motion_set, fixed_structure)
-        cases.check_choice("structure scaling", structure_scaling, STRUCTURE_SCALINGS)
-        self.structure_scaling = structure_scaling
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
-        if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 0:
-            raise ValueError(f"num_workers must be an integer >= 0, got {num_workers!r}")
-        self.case, self.preset = case, preset
-        self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
-        self.data_dir, self.ground_motion_set, self.fixed_structure = data_dir, ground_motion_set, fixed_structure
+        data = section(DataConfig, {**(data or DataConfig()).model_dump(), **fields})
+        cases.check_request(case, data.preset, data.ground_motion_set, data.fixed_structure)
+        self.case, self.data, self.seed = case, data, seed
         self._given_scalers = None if scalers is None else (
             scalers if isinstance(scalers, Scalers) else Scalers.from_state(scalers))
         self._splits: dict[str, dict] = {}
@@ -161,23 +140,27 @@ class CaseDataModule(pl.LightningDataModule):
         self.dataset_path = self.test_dataset_path = None
         self.fitted_scalers: Scalers | None = None
 
+    @property
+    def preset(self) -> str:
+        return self.data.preset
+
     def _build(self, ground_motion_set: str):
-        return build_dataset(self.case, self.preset, data_dir=self.data_dir, ground_motion_set=ground_motion_set,
-                             fixed_structure=self.fixed_structure)
+        return build_dataset(self.case, self.preset, data_dir=self.data.data_dir, ground_motion_set=ground_motion_set,
+                             fixed_structure=self.data.fixed_structure)
 
     def prepare_data(self) -> None:
         """Build (or find) the dataset files; Lightning calls this on one process."""
         self._build("farfield")
-        if self.ground_motion_set != "farfield":
-            self._build(self.ground_motion_set)
+        if self.data.ground_motion_set != "farfield":
+            self._build(self.data.ground_motion_set)
 
     def setup(self, stage: str | None = None) -> None:
         """Open the dataset(s), load every split and fit the scalers on the training split."""
         if self._datasets:
             return
         self.dataset_path = self._build("farfield")  # found at once after prepare_data
-        self.test_dataset_path = (self.dataset_path if self.ground_motion_set == "farfield"
-                                  else self._build(self.ground_motion_set))
+        self.test_dataset_path = (self.dataset_path if self.data.ground_motion_set == "farfield"
+                                  else self._build(self.data.ground_motion_set))
         for split in SPLITS:
             self._splits[split] = _read_split(self.test_dataset_path if split == "test" else self.dataset_path, split)
             if self._splits[split]["excluded"]:
@@ -192,7 +175,7 @@ class CaseDataModule(pl.LightningDataModule):
         else:
             peaks = np.max(np.abs(train["records"]), axis=1)[train["cells"][:, 1]] * train["pga_g"][train["cells"][:, 2]]
             self.fitted_scalers = Scalers.fit(peaks, train["structures"][np.unique(train["cells"][:, 0])],
-                                              train["responses"], structure_log=self.structure_scaling == "log")
+                                              train["responses"], structure_log=self.data.structure_scaling == "log")
         sc = self.fitted_scalers
         for split, data in self._splits.items():
             self._datasets[split] = CaseDataset(
@@ -205,6 +188,13 @@ class CaseDataModule(pl.LightningDataModule):
                 status=data["status"],
                 truncation_displacement=_truncation_displacement(data),
             )  # the physical responses are dropped: one copy per sample in memory
+
+    def train_ranges(self) -> dict[str, list[float]]:
+        """[min, max] of mass (kg), stiffness (N/m) and PGA (g) of the training split."""
+        structures = self.structure_table("train")
+        pgas = [pga for record in self.record_table("train") for pga in record["pga_g"]]
+        return {key: [min(s[key] for s in structures), max(s[key] for s in structures)]
+                for key in ("mass", "stiffness")} | {"pga": [min(pgas), max(pgas)]}
 
     @property
     def scalers(self) -> dict[str, torch.Tensor]:
@@ -248,8 +238,8 @@ class CaseDataModule(pl.LightningDataModule):
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
         generator = torch.Generator().manual_seed(self.seed) if shuffle else None
-        return DataLoader(self.dataset(split), batch_size=self.batch_size, shuffle=shuffle, generator=generator,
-                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+        return DataLoader(self.dataset(split), batch_size=self.data.batch_size, shuffle=shuffle, generator=generator,
+                          num_workers=self.data.num_workers, persistent_workers=self.data.num_workers > 0)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", shuffle=True)

@@ -10,38 +10,49 @@
   and the natural frequency log ω = (log k − log m) / 2 is a linear function of the inputs.
 
 Validation and test values may fall outside [-1, 1] (Table 2 spans more than Table 1): they
-are scaled with the training statistics, never refitted. `Scalers.state_dict` gives plain
-float64 tensors that a checkpoint stores (torch >= 2.6 loads them with ``weights_only=True``).
+are scaled with the training statistics, never refitted. `Scalers` is an `nn.Module` whose
+buffers are the statistics: they live in the LightningModule's state dict and so in every
+checkpoint (plain tensors: torch >= 2.6 loads them with ``weights_only=True``).
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
+from torch import nn
 
 NAMES = ("ground_motion", "structure", "response")
 STRUCTURE_SCALINGS = ("linear", "log")
 
 
-class Scalers:
-    """Invertible [-1, 1] scalings of `NAMES`; works on torch tensors and numpy arrays alike."""
+class Scalers(nn.Module):
+    """Invertible [-1, 1] scalings of `NAMES`, on torch tensors and numpy arrays alike.
 
-    _STATE_KEYS = ("ground_motion_scale", "response_scale", "structure_min", "structure_max")
+    An `nn.Module` whose state is five float64 / bool buffers (``ground_motion_scale``,
+    ``response_scale``, ``structure_min`` [S], ``structure_max`` [S], ``structure_log``), so it
+    travels in the state dict of the module that holds it (`mcgru.lightning_module.SurrogateModule`)
+    and in any checkpoint of it. ``Scalers(structure_size=2)`` is the identity, to be filled by
+    `load_state_dict` or `copy_`.
+    """
 
-    def __init__(self, ground_motion_scale: float, response_scale: float, structure_min, structure_max,
-                 structure_log: bool = False):
-        self.ground_motion_scale = float(ground_motion_scale)
-        self.response_scale = float(response_scale)
-        self.structure_min = np.asarray(structure_min, dtype=np.float64).reshape(-1)
-        self.structure_max = np.asarray(structure_max, dtype=np.float64).reshape(-1)
-        self.structure_log = bool(structure_log)
-        if self.structure_log and np.any(self.structure_min <= 0):
-            raise ValueError("structure_log needs structures > 0")
-        for name, value in (("ground_motion_scale", self.ground_motion_scale), ("response_scale", self.response_scale)):
+    def __init__(self, ground_motion_scale: float = 1.0, response_scale: float = 1.0, structure_min=None,
+                 structure_max=None, structure_log: bool = False, *, structure_size: int = 2):
+        super().__init__()
+        for name, value in (("ground_motion_scale", ground_motion_scale), ("response_scale", response_scale)):
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {value!r}")
-        if self.structure_min.shape != self.structure_max.shape or np.any(self.structure_max < self.structure_min):
+        low = np.full(structure_size, -1.0) if structure_min is None else np.asarray(structure_min, np.float64)
+        high = np.ones(structure_size) if structure_max is None else np.asarray(structure_max, np.float64)
+        low, high = low.reshape(-1), high.reshape(-1)
+        if low.shape != high.shape or np.any(high < low):
             raise ValueError("structure_min and structure_max must have one shape and min <= max")
+        if structure_log and np.any(low <= 0):
+            raise ValueError("structure_log needs structures > 0")
+        self.register_buffer("ground_motion_scale", torch.tensor(float(ground_motion_scale), dtype=torch.float64))
+        self.register_buffer("response_scale", torch.tensor(float(response_scale), dtype=torch.float64))
+        self.register_buffer("structure_min", torch.tensor(low, dtype=torch.float64))
+        self.register_buffer("structure_max", torch.tensor(high, dtype=torch.float64))
+        self.register_buffer("structure_log", torch.tensor(bool(structure_log)))
 
     @classmethod
     def fit(cls, ground_motion_peaks, structures, responses, structure_log: bool = False) -> Scalers:
@@ -53,43 +64,32 @@ class Scalers:
             responses: [N, T] training displacements (m), NaN on invalid steps.
             structure_log: map log(mass), log(stiffness) instead of mass, stiffness.
         """
-        return cls(
-            np.max(np.abs(ground_motion_peaks)),
-            np.nanmax(np.abs(responses)),
-            np.min(structures, axis=0),
-            np.max(structures, axis=0),
-            structure_log,
-        )
-
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        return {
-            "ground_motion_scale": torch.tensor(self.ground_motion_scale, dtype=torch.float64),
-            "response_scale": torch.tensor(self.response_scale, dtype=torch.float64),
-            "structure_min": torch.tensor(self.structure_min, dtype=torch.float64),
-            "structure_max": torch.tensor(self.structure_max, dtype=torch.float64),
-            "structure_log": torch.tensor(self.structure_log),
-        }
+        return cls(np.max(np.abs(ground_motion_peaks)), np.nanmax(np.abs(responses)),
+                   np.min(structures, axis=0), np.max(structures, axis=0), structure_log)
 
     @classmethod
     def from_state(cls, state: dict) -> Scalers:
-        """Rebuild from `state_dict` output (tensors, arrays or floats)."""
+        """Rebuild from a `state_dict` (tensors, arrays or floats); ``structure_log`` may be absent."""
         def plain(key):
             if key not in state:
-                raise ValueError(f"scaler state lacks {key!r}; it needs {', '.join(cls._STATE_KEYS)}")
+                raise ValueError(f"scaler state lacks {key!r}; it needs ground_motion_scale, response_scale, "
+                                 "structure_min, structure_max")
             value = state[key]
             return value.detach().cpu().double().numpy() if isinstance(value, torch.Tensor) else np.asarray(value, float)
 
-        return cls(*(plain(key) for key in cls._STATE_KEYS), structure_log=bool(state.get("structure_log", False)))
+        return cls(float(plain("ground_motion_scale")), float(plain("response_scale")), plain("structure_min"),
+                   plain("structure_max"), bool(state.get("structure_log", False)))
 
     def _affine(self, name: str):
-        """(offset, scale) with normalized = (x - offset) / scale; a degenerate column has scale inf."""
+        """(offset, scale) float64 arrays with normalized = (x - offset) / scale; a degenerate
+        structure column has scale inf."""
         if name == "ground_motion":
-            return np.zeros(1), np.array([self.ground_motion_scale])
+            return np.zeros(1), np.array([float(self.ground_motion_scale)])
         if name == "response":
-            return np.zeros(1), np.array([self.response_scale])
+            return np.zeros(1), np.array([float(self.response_scale)])
         if name == "structure":
-            low, high = self.structure_min, self.structure_max
-            if self.structure_log:
+            low, high = self.structure_min.cpu().numpy(), self.structure_max.cpu().numpy()
+            if self._logged(name):
                 low, high = np.log(low), np.log(high)
             half_range = (high - low) / 2
             return (high + low) / 2, np.where(half_range > 0, half_range, np.inf)
@@ -102,7 +102,7 @@ class Scalers:
         return values.astype(x.dtype if np.issubdtype(np.asarray(x).dtype, np.floating) else np.float64)
 
     def _logged(self, name: str) -> bool:
-        return name == "structure" and self.structure_log
+        return name == "structure" and bool(self.structure_log)
 
     def normalize(self, name: str, x):
         """Physical units -> [-1, 1] (on the training split); same type, dtype and device as ``x``."""

@@ -41,7 +41,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from mcgru.simulate import STATUSES, Simulator, StructureInput
+from mcgru.simulate import Simulator, StructureInput
 from mcgru.simulate import _column_model as model
 from mcgru.simulate._inputs import check_batch
 
@@ -298,7 +298,7 @@ def simulate(
     Returns:
         ColumnResult(displacement [n, T] float64 m relative to the base with x[:, 0] = 0; a
         collapsed row holds its history up to the step past the collapse drift, NaN after;
-        failed / timeout rows are NaN; status [n] in `STATUSES`; reason [n]: why not ok, or for
+        failed / timeout rows are NaN; status [n] in `mcgru.simulate.STATUSES`; reason [n]: why not ok, or for
         an ok analysis how many steps the retry ladder rescued, "" when none).
     """
     ag = np.asarray(ground_acceleration, dtype=np.float64)

@@ -1,0 +1,94 @@
+"""Checkpoints of a trained surrogate: one format, Lightning's.
+
+A run's Lightning checkpoint (``best-<epoch>.ckpt``, ``last.ckpt``) holds the module's
+hyper-parameters (plain containers) and its state, scalers and training ranges included, so
+`load` rebuilds a `SurrogateModule` that predicts in metres from it alone. `export` derives the
+run's small artifact ``checkpoint/best.pt`` from it: the same checkpoint without the optimiser and
+loop states (loadable with ``torch.load(path, weights_only=True)`` and by `load`), plus the
+run's test metrics.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from mcgru.lightning_module import SurrogateModule
+
+EXPORTED_KEYS = ("state_dict", "hyper_parameters", "pytorch-lightning_version", "epoch", "global_step")
+"""What `export` keeps of a Lightning checkpoint."""
+REQUIRED_KEYS = ("state_dict", "hyper_parameters")
+"""What `load` needs."""
+
+
+def _file_kind(path: Path) -> str:
+    """What a file that `torch.load` cannot read looks like, for an error message."""
+    with open(path, "rb") as raw:
+        head = raw.read(4096)
+    if not head:
+        return "an empty file"
+    if head.startswith(b"PK\x03\x04"):
+        return "a zip archive (torch's format) that is damaged or holds more than tensors and plain containers"
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError:
+        return "binary data, not a torch file"
+    return "a text file" if b"\0" not in head else "binary data, not a torch file"
+
+
+def read(path: str | Path) -> dict:
+    """A checkpoint's content, loaded with ``weights_only=True``.
+
+    Raises:
+        ValueError: one line naming the file and what it is, when it is not a checkpoint of a
+            `SurrogateModule` (missing, a directory, not a torch file, a torch file without the
+            keys of `REQUIRED_KEYS`).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint {path}: {'is a directory' if path.is_dir() else 'no such file'}")
+    try:
+        content = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types, with messages of many lines
+        raise ValueError(f"checkpoint {path} is {_file_kind(path)}: torch.load(weights_only=True) "
+                         f"cannot read it ({type(err).__name__})") from None
+    if not isinstance(content, dict):
+        raise ValueError(f"checkpoint {path} holds a {type(content).__name__}, not an mcgru checkpoint")
+    missing = [key for key in REQUIRED_KEYS if key not in content]
+    if missing or "model" not in content.get("hyper_parameters", {}):
+        raise ValueError(f"checkpoint {path} is a torch file but not an mcgru checkpoint "
+                         f"(no {', '.join(missing) or 'hyper_parameters.model'})")
+    return content
+
+
+def load(path: str | Path) -> SurrogateModule:
+    """The `SurrogateModule` of a checkpoint, in eval mode on the CPU (`ValueError` as `read`, or
+    when its weights do not fit its model)."""
+    content = read(path)
+    try:
+        module = SurrogateModule.load_from_checkpoint(path, map_location="cpu", weights_only=True)
+    except RuntimeError as err:
+        raise ValueError(f"checkpoint {path}: its weights do not fit model "
+                         f"{content['hyper_parameters']['model'].get('name')} ({str(err).splitlines()[0]})") from None
+    return module.eval()
+
+
+def export(checkpoint: str | Path, out: str | Path, metrics: dict[str, float]) -> Path:
+    """Write ``out``: ``checkpoint`` without optimiser and loop states, with ``metrics``."""
+    content = read(checkpoint)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({**{key: content[key] for key in EXPORTED_KEYS if key in content},
+                "metrics": {k: float(v) for k, v in metrics.items()}}, out)
+    return out
+
+
+def outside_training(train_ranges: dict[str, list[float]], **values: float) -> list[str]:
+    """Which of ``values`` (mass kg, stiffness N/m, pga g) lie outside the training ranges."""
+    problems = []
+    for name, value in values.items():
+        low, high = train_ranges[name]
+        if not low <= value <= high:
+            problems.append(f"{name} = {value:g} outside the training range [{low:g}, {high:g}]")
+    return problems

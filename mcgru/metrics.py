@@ -1,0 +1,91 @@
+"""Every metric of the project, and its key, defined once.
+
+Displacement metrics are in physical units (metres) over the valid steps of each sample (all
+steps for SDOF cases; the column's histories up to the truncation drift): MSE (m²), MAE (m) and
+R² pooled over every valid step of every sample; CI (the paper's correlation index, section
+3.2) is the Pearson correlation of each sample over its valid steps. Exceedance flagging scores
+whether a surrogate sees a structure pass the truncation drift (collapses included).
+"""
+
+from __future__ import annotations
+
+import torch
+from torchmetrics import MeanAbsoluteError, MeanSquaredError, MetricCollection, R2Score
+from torchmetrics.functional.classification import binary_stat_scores
+
+TRAIN_LOSS = "train/loss"
+VAL_LOSS = "val/loss"
+VAL_MSE = "val/mse"
+VAL_MAE = "val/mae"
+VAL_R2 = "val/r2"
+TEST_MSE = "test/mse"
+TEST_MAE = "test/mae"
+TEST_R2 = "test/r2"
+TEST_CI_MEAN = "test/ci_mean"
+TEST_CI_MEDIAN = "test/ci_median"
+TEST_SAMPLES = "test/n_samples"
+"""Metric keys (MLflow names, `train()`'s return keys); a test set other than the far-field one
+uses its own prefix (e.g. ``nearfield/r2``)."""
+
+class PooledR2(R2Score):
+    """R² = 1 − RSS / TSS pooled over every value seen, at any scale (NaN for a constant target).
+
+    torchmetrics' `R2Score` scores RSS or TSS within an absolute 1e-4 of zero as exactly 0
+    (torchmetrics 1.x, "near constant targets"): displacements in metres have RSS of that size
+    for any small or accurate subset, which silently became R² = 1.0. Same states, update and
+    distributed reduction as `R2Score`; only the final formula differs.
+    """
+
+    def compute(self) -> torch.Tensor:
+        tss = self.sum_squared_error - self.sum_error ** 2 / self.total
+        return 1 - self.residual / tss
+
+
+def r2_score(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """`PooledR2` of one set of values (any shape)."""
+    metric = PooledR2()
+    metric.update(prediction.flatten(), target.flatten())
+    return metric.compute()
+
+
+def displacement_metrics(prefix: str, *, sync: bool = True) -> MetricCollection:
+    """MSE (m²), MAE (m) and R² pooled over every value it is updated with.
+
+    Update with flat tensors: predicted and true displacement in metres, shape [N].
+    ``sync=False`` for a one-process evaluation (no gather even if a process group is still up).
+    """
+    options = {"sync_on_compute": sync}
+    return MetricCollection({"mse": MeanSquaredError(**options),
+                             "mae": MeanAbsoluteError(**options), "r2": PooledR2(**options)},
+                            prefix=f"{prefix}/")
+
+
+def valid_steps(mask: torch.Tensor, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The valid steps (``mask`` [B, T, 1] True) of each tensor [B, T, 1], flattened; the whole
+    tensors when every step is valid (SDOF cases: the same numbers, digit for digit, as
+    without a mask)."""
+    if bool(mask.all()):
+        return tensors
+    return tuple(tensor[mask] for tensor in tensors)
+
+
+def masked_pearson(prediction: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Pearson correlation of each row [B, T] over its steps where ``mask`` [B, T] is True -> [B]
+    (NaN for a row that is constant on its valid steps)."""
+    prediction, target, weight = prediction.double(), target.double(), mask.double()
+    count = weight.sum(dim=1, keepdim=True)
+    dp = (prediction - (prediction * weight).sum(1, keepdim=True) / count) * weight
+    dt = (target - (target * weight).sum(1, keepdim=True) / count) * weight
+    return (dp * dt).sum(1) / ((dp * dp).sum(1) * (dt * dt).sum(1)).sqrt()
+
+
+def exceedance_scores(exceeded, predicted, prefix: str) -> dict[str, float]:
+    """How well a surrogate flags exceedance of the truncation drift (true [N], predicted [N]
+    bool): `<prefix>/exceed_tp`, `_fp`, `_fn`, `_tn` counts, precision tp / (tp + fp) and
+    recall tp / (tp + fn) (NaN when their denominator is 0)."""
+    tp, fp, tn, fn, _ = (int(v) for v in binary_stat_scores(torch.as_tensor(predicted).long(),
+                                                           torch.as_tensor(exceeded).long()))
+    return {f"{prefix}/exceed_tp": float(tp), f"{prefix}/exceed_fp": float(fp),
+            f"{prefix}/exceed_fn": float(fn), f"{prefix}/exceed_tn": float(tn),
+            f"{prefix}/exceed_precision": tp / (tp + fp) if tp + fp else float("nan"),
+            f"{prefix}/exceed_recall": tp / (tp + fn) if tp + fn else float("nan")}

@@ -1,0 +1,78 @@
+"""One trial: the config of its parameters, trained by `mcgru.training.train`, its run tagged."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import optuna
+import yaml
+from optuna_integration import PyTorchLightningPruningCallback
+
+from mcgru import training
+from mcgru.config import apply_overrides
+from mcgru.tuning.runs import tag_child_run, trial_run_name
+from mcgru.tuning.space import SearchSpace, suggest
+
+
+@dataclass(frozen=True)
+class Job:
+    """What a worker process needs (plain, picklable values)."""
+
+    case: str
+    model: str
+    preset: str
+    overrides: tuple[str, ...]
+    search_space: str
+    study_name: str
+    storage: str
+    config: dict[str, Any]  # the trials' base config (`Config.to_dict` of load_config with `overrides`)
+    parent_run_id: str
+    threads: int  # torch threads per worker
+
+
+def config_value(value: Any) -> str:
+    """`value` as the text of a `key=value` override (YAML, so floats stay floats)."""
+    return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
+
+
+class Objective:
+    """Train one trial's config and return the study's metric; tag its MLflow child run."""
+
+    def __init__(self, job: Job, space: SearchSpace):
+        self.job = job
+        self.space = space
+
+    def __call__(self, trial: optuna.Trial) -> float:
+        job, space = self.job, self.space
+        run_name = trial_run_name(job.study_name, trial.number)
+        params = {key: suggest(trial, key, dist) for key, dist in space.parameters.items()}
+        state, error, value = "FAIL", None, None
+        try:
+            config = apply_overrides(job.config, [f"{k}={config_value(v)}" for k, v in params.items()])
+            metrics = training.train(
+                config,
+                extra_callbacks=[PyTorchLightningPruningCallback(trial, monitor=space.metric)],
+                parent_run_id=job.parent_run_id,
+                run_name=run_name,
+            )
+            if space.metric not in metrics:
+                raise ValueError(
+                    f"train() returned no metric {space.metric!r}; it returned {sorted(metrics)}"
+                )
+            value = float(metrics[space.metric])
+            if not np.isfinite(value):
+                raise ValueError(f"{space.metric} is {value}")
+            state = "COMPLETE"
+            return value
+        except optuna.TrialPruned:
+            state = "PRUNED"
+            raise
+        except Exception as err:
+            error = f"{type(err).__name__}: {err}"
+            trial.set_user_attr("error", error)
+            raise
+        finally:
+            run_id = tag_child_run(job, trial.number, params, state, error, value)
+            trial.set_user_attr("mlflow_run_id", run_id)

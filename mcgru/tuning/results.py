@@ -1,0 +1,73 @@
+"""What a study leaves: the best trial's parameters as a tuned config, a summary table."""
+
+from __future__ import annotations
+
+import collections
+import datetime
+import functools
+from pathlib import Path
+
+import optuna
+import pandas as pd
+import yaml
+
+from mcgru.config import merge, nest
+from mcgru.tuning.storage import DEFAULT_STORAGE, load_study, public_url
+
+
+def write_tuned_config(study: optuna.Study, path: str | Path, storage: str) -> Path:
+    """Write the best trial's parameters as a partial training config (nested YAML), the file
+    `load_config(..., tuned=True)` merges over the preset."""
+    best = study.best_trial
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    header = (
+        f"# Tuned by `mcgru tune`: study {study.study_name!r} ({public_url(storage)}),\n"
+        f"# best of {len(study.trials)} trials: trial {best.number}, "
+        f"{study.user_attrs.get('metric', 'value')} = {best.value:.6g}; written {when}.\n"
+        "# `mcgru train CASE --model MODEL --tuned` (make train TUNED=1) applies it.\n"
+    )
+    path.write_text(header + yaml.safe_dump(functools.reduce(merge, (nest(k, v) for k, v in best.params.items()), {}), sort_keys=True))
+    return path
+
+
+def state_counts(trials: list[optuna.trial.FrozenTrial]) -> dict[str, int]:
+    return dict(collections.Counter(trial.state.name for trial in trials))
+
+
+STATE_ORDER = {"COMPLETE": 0, "PRUNED": 1, "RUNNING": 2, "WAITING": 3, "FAIL": 4}
+
+
+def summary_table(study_name: str, storage: str = DEFAULT_STORAGE, top: int = 10) -> str:
+    """The study's best `top` trials as text: completed ones by value, then pruned, running
+    and failed ones; columns trial, state, value, each parameter, duration (s), error."""
+    study = load_study(study_name, storage)
+    trials = study.get_trials(deepcopy=False)
+    sign = 1.0 if study.direction == optuna.study.StudyDirection.MINIMIZE else -1.0
+    trials = sorted(
+        trials,
+        key=lambda t: (STATE_ORDER[t.state.name],
+                       sign * t.value if t.value is not None else 0.0, t.number),
+    )
+    names = sorted({name for t in trials for name in t.params})
+    rows = []
+    for trial in trials[:top]:
+        duration = trial.duration.total_seconds() if trial.duration is not None else None
+        value = trial.value if trial.value is not None else float("nan")
+        row = {"trial": trial.number, "state": trial.state.name, "value": value}
+        row.update({name.rsplit(".", 1)[-1]: trial.params.get(name) for name in names})
+        row["duration_s"] = None if duration is None else round(duration, 1)
+        row["error"] = trial.user_attrs.get("error", "")[:80]
+        rows.append(row)
+    counts = state_counts(trials)
+    metric = study.user_attrs.get("metric", "value")
+    head = (
+        f"study {study_name!r} ({public_url(storage)}), {metric} "
+        f"({study.direction.name.lower()}): {len(trials)} trials "
+        + ", ".join(f"{n} {s}" for s, n in sorted(counts.items()))
+    )
+    if not rows:
+        return head
+    table = pd.DataFrame(rows).to_string(index=False, na_rep="-", float_format="{:.4g}".format)
+    return f"{head}\n{table}"

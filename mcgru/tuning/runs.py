@@ -1,0 +1,120 @@
+"""The study's MLflow runs: a parent per study and tracking store, a child per trial with its
+Optuna state, the best trial's checkpoint kept."""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from pathlib import Path
+from typing import Any
+
+import optuna
+from mlflow.exceptions import MlflowException
+from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
+from optuna.trial import TrialState
+
+from mcgru import tracking
+from mcgru.config import Config, TrackingConfig
+from mcgru.tuning.storage import public_url
+
+PARENT_RUNS_ATTR = "mlflow_parent_runs"
+_log = logging.getLogger("mcgru.tuning")
+
+
+def trial_run_name(study_name: str, number: int) -> str:
+    return f"{study_name}-trial-{number}"
+
+
+RUN_STATUS = {"COMPLETE": "FINISHED", "PRUNED": "KILLED", "FAIL": "FAILED"}
+
+
+def tag_child_run(
+    job, number: int, params: dict[str, Any], state: str, error: str | None,
+    value: float | None,
+) -> str:
+    """Give trial `number`'s child run its Optuna state (the run that `train` started, or a new
+    one when the trial failed before that) and remove its local Lightning checkpoint folder;
+    returns the run's id."""
+    tracking_section = TrackingConfig(**job.config["tracking"])
+    store = tracking.Store.from_config(tracking_section)
+    client = store.client()
+    experiment_id = store.experiment_id(tracking_section.experiment)
+    run_name = trial_run_name(job.study_name, number)
+    runs = client.search_runs(
+        [experiment_id],
+        filter_string=(
+            f"tags.mlflow.parentRunId = '{job.parent_run_id}' "
+            f"and tags.mlflow.runName = '{run_name}'"
+        ),
+    )
+    if runs:
+        run_id = runs[0].info.run_id
+        folder = runs[0].data.tags.get(tracking.TAG_CHECKPOINT_DIR)
+        if folder:
+            shutil.rmtree(folder, ignore_errors=True)
+    else:
+        run_id = client.create_run(
+            experiment_id, run_name=run_name, tags={"mlflow.parentRunId": job.parent_run_id}
+        ).info.run_id
+        for key, param in params.items():
+            client.log_param(run_id, key, param)
+    client.set_tag(run_id, "optuna.study", job.study_name)
+    client.set_tag(run_id, "optuna.trial", str(number))
+    client.set_tag(run_id, "optuna.state", state)
+    if error is not None:
+        client.set_tag(run_id, "optuna.error", error[:5000])
+    if value is not None:
+        client.log_metric(run_id, "optuna.value", value)
+    client.set_terminated(run_id, status=RUN_STATUS[state])
+    return run_id
+
+
+def parent_run(study: optuna.Study, config: Config, tags: dict[str, str]) -> str:
+    """The study's MLflow parent run in this config's tracking store: the one recorded on the
+    study (user attribute `PARENT_RUNS_ATTR`: tracking URI -> run id), else a new one."""
+    store = tracking.Store.from_config(config)
+    client = store.client()
+    parents = dict(study.user_attrs.get(PARENT_RUNS_ATTR, {}))
+    run_id = parents.get(store.tracking_uri)
+    if run_id is not None:
+        try:
+            if client.get_run(run_id).info.lifecycle_stage == "active":
+                client.update_run(run_id, status="RUNNING")
+                return run_id
+        except MlflowException as err:  # the store was replaced: start a new parent
+            _log.warning("parent run %s not found (%s): starting a new one", run_id, err)
+    run_id = client.create_run(
+        store.experiment_id(config.tracking.experiment),
+        run_name=f"study-{study.study_name}", tags=tags,
+    ).info.run_id
+    study.set_user_attr(PARENT_RUNS_ATTR, {**parents, store.tracking_uri: run_id})
+    return run_id
+
+
+def keep_best_checkpoint(study: optuna.Study, client) -> None:
+    """Delete the `checkpoint/` artifacts of every completed trial's run but the best one's."""
+    best = best_trial(study)
+    folder = Path(tracking.CHECKPOINT_ARTIFACT).parent.as_posix()
+    for trial in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+        run_id = trial.user_attrs.get("mlflow_run_id")
+        if trial.number == best.number or run_id is None or not client.list_artifacts(
+            run_id, folder
+        ):
+            continue
+        artifact_uri = client.get_run(run_id).info.artifact_uri
+        get_artifact_repository(artifact_uri).delete_artifacts(folder)
+
+
+def best_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
+    if not study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+        return None
+    return study.best_trial
+
+
+def study_tags(study: optuna.Study, storage: str) -> dict[str, str]:
+    attrs = study.user_attrs
+    return {
+        "case": attrs["case"], "model": attrs["model"], "preset": attrs["preset"],
+        "optuna.study": study.study_name, "optuna.storage": public_url(storage),
+        "optuna.metric": attrs["metric"], "optuna.direction": study.direction.name.lower(),
+    }
