@@ -88,6 +88,7 @@ class TrainerConfig(Section):
     max_time: str | None = None  # DD:HH:MM:SS; stops at the first batch past it, tests the best checkpoint
     accelerator: str = "auto"
     devices: Union[Literal["auto"], int, list[int]] = 1
+    num_nodes: int = Field(1, ge=1)  # machines of a multi-node run (torchrun, SLURM)
     strategy: str = "auto"  # ddp | ddp_spawn for several devices or CPU processes
     precision: _one_of(PRECISIONS) = "32-true"
     gradient_clip_val: float | None = Field(None, gt=0)
