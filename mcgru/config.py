@@ -61,6 +61,7 @@ class DataConfig(Section):
     fixed_structure: str | None = None  # a case's fixed structure (baseline) for the GRU/LSTM baselines
     sign_flip: bool = False  # train on (-ground motion, -response) too: exact from rest
     train_window: int | None = Field(None, ge=1)  # train on the first N steps (exact from rest)
+    train_window_epochs: int | None = Field(None, ge=0)  # epochs on train_window, then whole records (None: all)
     structure_scaling: _one_of(STRUCTURE_SCALINGS) = "linear"  # mass, stiffness (or their logs) to [-1, 1]
 
     @field_validator("data_dir", mode="before")

@@ -49,6 +49,9 @@ class SurrogateModule(pl.LightningModule):
             Every response starts at rest and depends on the ground motion up to its time only,
             so a prefix is an exact sample. Each step then costs ``train_window / T`` of a full
             one; validation and test use the whole record.
+        train_window_epochs: train on the window for this many epochs, then on whole records
+            (None: every epoch): the cheap prefixes learn the strong motion, the last epochs the
+            free vibration and residual drift that follow it.
         max_epochs: length of the cosine schedule.
         config: the whole training config (plain containers) it was made from, kept in its
             hyper-parameters so that a checkpoint says what it was trained on.
@@ -58,7 +61,7 @@ class SurrogateModule(pl.LightningModule):
     """
 
     def __init__(self, model, optim=None, *, sign_flip: bool = False, train_window: int | None = None,
-                 max_epochs: int = 1, config: dict | None = None):
+                 train_window_epochs: int | None = None, max_epochs: int = 1, config: dict | None = None):
         super().__init__()
         model = dict(model) if isinstance(model, dict) else model.model_dump()
         optim = optim if isinstance(optim, OptimConfig) else section(OptimConfig, optim or {})
@@ -66,10 +69,12 @@ class SurrogateModule(pl.LightningModule):
                                          or train_window < 1):
             raise ValueError(f"train_window must be an integer >= 1 or None, got {train_window!r}")
         self.save_hyperparameters({"model": model, "optim": optim.model_dump(), "sign_flip": bool(sign_flip),
-                                   "train_window": train_window, "max_epochs": int(max_epochs), "config": config},
+                                   "train_window": train_window, "train_window_epochs": train_window_epochs,
+                                   "max_epochs": int(max_epochs), "config": config},
                                   logger=False)  # the run's params are the flattened config, logged once
         self.network = build_model(model["name"], **{k: v for k, v in model.items() if k != "name"})
-        self.optim, self.sign_flip, self.train_window, self.max_epochs = optim, sign_flip, train_window, max_epochs
+        self.optim, self.sign_flip, self.max_epochs = optim, sign_flip, max_epochs
+        self.train_window, self.train_window_epochs = train_window, train_window_epochs
         self.scalers = Scalers(structure_size=model.get("structure_size", 2))
         self.register_buffer("train_ranges", torch.full((len(TRAIN_RANGES), 2), float("nan"), dtype=torch.float64))
         self.val_metrics = displacement_metrics("val")
@@ -80,7 +85,8 @@ class SurrogateModule(pl.LightningModule):
     def from_config(cls, config) -> SurrogateModule:
         """The module of a `mcgru.config.Config`."""
         return cls(config.model, config.optim, sign_flip=config.data.sign_flip,
-                   train_window=config.data.train_window, max_epochs=config.trainer.max_epochs,
+                   train_window=config.data.train_window, train_window_epochs=config.data.train_window_epochs,
+                   max_epochs=config.trainer.max_epochs,
                    config=config.to_dict())
 
     def setup(self, stage: str) -> None:
@@ -111,7 +117,9 @@ class SurrogateModule(pl.LightningModule):
         return nn.functional.mse_loss(*valid_steps(batch["mask"], prediction, batch["response"])), prediction
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        if self.train_window is not None:  # [B, T, 1] -> [B, train_window, 1]
+        windowed = self.train_window is not None and (
+            self.train_window_epochs is None or self.current_epoch < self.train_window_epochs)
+        if windowed:  # [B, T, 1] -> [B, train_window, 1]
             batch = {**batch, **{key: batch[key][:, :self.train_window]
                                  for key in ("ground_motion", "response", "mask")}}
         if self.sign_flip:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+from unittest import mock
 
 import lightning.pytorch as pl
 import numpy as np
@@ -517,6 +518,14 @@ def test_train_window_trains_on_the_first_steps_only():
     assert module.training_step(batch, 0).item() == 0.0
     assert seen == [torch.Size([4, 3, 1])]
     assert batch["response"].shape == (4, 10, 1)  # the loader's batch is untouched
+    # with train_window_epochs the window ends after that many epochs: whole records follow
+    module = module_with(Recorder(), train_window=3, train_window_epochs=2)
+    for epoch, steps in ((0, 3), (1, 3), (2, 10), (5, 10)):
+        seen.clear()
+        with mock.patch.object(SurrogateModule, "current_epoch", new_callable=mock.PropertyMock,
+                               return_value=epoch):
+            module.training_step(batch, 0)
+        assert seen == [torch.Size([4, steps, 1])], epoch
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match="train_window must be an integer >= 1"):
             SurrogateModule(TINY, train_window=bad)
