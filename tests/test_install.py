@@ -1,6 +1,7 @@
 """mcgru as an installed package: a wheel, installed outside the checkout, runs from an empty folder.
 
-The wheel is built from this checkout and installed with its dependencies taken from the test
+The wheel is built from a copy of this checkout's sources (a ``build/`` folder left in the checkout
+would otherwise leak stale files into it) and installed with its dependencies taken from the test
 environment (a ``.pth`` file; packages are not downloaded again), into a fresh virtual
 environment whose ``mcgru`` is the wheel's alone: the checkout is not on its path.
 """
@@ -8,6 +9,7 @@ environment whose ``mcgru`` is the wheel's alone: the checkout is not on its pat
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -23,13 +25,23 @@ def _run(command, **kwargs) -> subprocess.CompletedProcess:
     return done
 
 
+def _not_sources(folder: str, names: list[str]) -> set[str]:
+    """What a wheel is not built from: git, environments, builds, and at the top the run outputs."""
+    skipped = {".git", ".venv", "build", "__pycache__"} | {n for n in names if n.endswith(".egg-info")}
+    if Path(folder) == REPOSITORY:
+        skipped |= {"data", "mlruns", "runs", "outputs", "dist"}
+    return skipped & set(names)
+
+
 def test_a_wheel_installed_outside_the_checkout_trains_from_an_empty_directory(tmp_path):
+    source = tmp_path / "source"
+    shutil.copytree(REPOSITORY, source, ignore=_not_sources)
     dist = tmp_path / "dist"
     _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-          "-w", str(dist), str(REPOSITORY)])
+          "-w", str(dist), str(source)])
     wheel = next(dist.glob("mcgru-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
-    for shipped in ("mcgru/configs/train.yaml", "mcgru/configs/cases/column.yaml",
+    for shipped in ("mcgru/configs/train/column.yaml", "mcgru/configs/cases/column.yaml",
                     "mcgru/configs/records.yaml", "mcgru/configs/search_space.yaml"):
         assert shipped in names
 
