@@ -10,7 +10,8 @@ model section is made from the network's own keyword arguments (`model_schema`).
 
 Layers, later ones win, each a partial YAML mapping: the schema's defaults <-
 `configs/models/<model>.yaml` (the `model` section) <- `configs/train/<case>.yaml` <-
-`configs/train/presets/<preset>.yaml` <- the user's own files (``--config FILE``) <-
+`configs/train/presets/<preset>.yaml` <- the case's own settings for that preset (the
+``presets: {<preset>: ...}`` section of `configs/train/<case>.yaml`) <- the user's own files (``--config FILE``) <-
 `configs/tuned/<case>-<model>.yaml` in the working directory (``--tuned``, written by the tuner)
 <- ``key=value`` overrides (the value parsed as YAML). Unknown keys, wrong types and values out
 of range raise `ValueError` naming the key, the bad value and what is valid, before any work.
@@ -313,14 +314,18 @@ def load_config(case: str, model: str, preset: str = "paper", overrides: Iterabl
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
     raw = {"case": case, "model": model_schema(model)().model_dump(), "data": {"preset": preset}}
-    layers = [resources.config_path("train", f"{case}.yaml"),
-              resources.config_path("train", "presets", f"{preset}.yaml"),
-              *(Path(path) for path in config_files)]
-    for path in layers:
-        if path.exists():
-            raw = merge(raw, _read(path))
-        elif path in layers[2:]:
+    case_layer = _read(resources.config_path("train", f"{case}.yaml"))
+    case_presets = case_layer.pop("presets", None) or {}
+    if not isinstance(case_presets, dict) or set(case_presets) - set(PRESETS):
+        raise ValueError(f"configs/train/{case}.yaml: `presets` must map preset names "
+                         f"({', '.join(PRESETS)}) to partial configs, got {case_presets!r}")
+    raw = merge(raw, case_layer)
+    raw = merge(raw, _read(resources.config_path("train", "presets", f"{preset}.yaml")))
+    raw = merge(raw, case_presets.get(preset) or {})
+    for path in map(Path, config_files):
+        if not path.exists():
             raise ValueError(f"--config {path}: no such file")
+        raw = merge(raw, _read(path))
     if tuned:
         path = resources.TUNED_DIR / f"{case}-{model}.yaml"
         if not path.exists():

@@ -176,6 +176,17 @@ def test_overrides_merge_over_the_preset_with_yaml_values(tmp_path):
     assert "patience" not in config.trainer.trainer_kwargs()  # EarlyStopping's, not the Trainer's
 
 
+def test_a_case_can_set_its_own_preset_values_over_the_generic_preset(tmp_path):
+    mine = tmp_path / "mine.yaml"
+    mine.write_text("trainer:\n  max_epochs: 5\n")
+    quick = load_config("column", "mcgru", "quick")
+    assert quick.trainer.max_epochs == 160 and quick.data.train_window_epochs == 100  # column's quick
+    assert quick.trainer.check_val_every_n_epoch == 1  # the generic quick preset
+    assert load_config("column", "mcgru", "paper").trainer.max_epochs == 400  # the case layer
+    assert load_config("linear", "mcgru", "quick").trainer.max_epochs == 40  # no section: generic
+    assert load_config("column", "mcgru", "quick", config_files=[mine]).trainer.max_epochs == 5
+
+
 def test_print_config_shows_the_merged_config_and_runs_nothing(tmp_path, capsys):
     import yaml
 
