@@ -27,6 +27,32 @@ TEST_SAMPLES = "test/n_samples"
 """Metric keys (MLflow names, `train()`'s return keys); a test set other than the far-field one
 uses its own prefix (e.g. ``nearfield/r2``)."""
 
+UNITS: dict[str, tuple[str, str]] = {
+    "loss": ("1", "MSE of the normalised displacement (targets scaled to [-1, 1]), over the valid steps"),
+    "mse": ("m²", "mean squared error of the displacement, pooled over every valid step of every sample"),
+    "mae": ("m", "mean absolute error of the displacement, pooled over every valid step of every sample"),
+    "r2": ("1", "coefficient of determination R², pooled over every valid step of every sample"),
+    "ci_mean": ("1", "mean over the samples of the correlation index CI (Pearson per sample, paper section 3.2)"),
+    "ci_median": ("1", "median over the samples of the correlation index CI"),
+    "n_samples": ("count", "test samples scored (structure x record x PGA)"),
+    "exceed_tp": ("count", "samples past the truncation drift, flagged by the surrogate"),
+    "exceed_fp": ("count", "samples within the truncation drift, flagged by the surrogate"),
+    "exceed_fn": ("count", "samples past the truncation drift, not flagged"),
+    "exceed_tn": ("count", "samples within the truncation drift, not flagged"),
+    "exceed_precision": ("1", "exceedance flagging precision tp / (tp + fp)"),
+    "exceed_recall": ("1", "exceedance flagging recall tp / (tp + fn)"),
+    "best_epoch": ("epoch", "epoch of the best checkpoint (lowest val/loss)"),
+    "epoch": ("epoch", "Lightning's epoch counter"),
+}
+"""Unit and meaning of every metric by its name after the prefix (``test/mae`` -> ``mae``):
+``1`` is dimensionless. The keys of `mcgru.comparison` runs (``<model>/mae``) use the same names."""
+
+
+def unit(key: str) -> str:
+    """Unit of metric ``key`` (``"test/mae"`` -> ``"m"``); ``"?"`` for a key not in `UNITS`."""
+    return UNITS.get(key.rsplit("/", 1)[-1], ("?", ""))[0]
+
+
 class PooledR2(R2Score):
     """R² = 1 − RSS / TSS pooled over every value seen, at any scale (NaN for a constant target).
 

@@ -59,13 +59,45 @@ def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame
     return table.sort_values("rank_mae").reset_index(drop=True)
 
 
-def plot_mae_ranking(table: pd.DataFrame, path: str | Path) -> Path:
-    """Bar chart of the subsets' MAE in ascending order (the paper's "MAE distribution")."""
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.15 * len(table)), 3.5))
-    ax.bar(np.arange(1, len(table) + 1), table["mae"] * 1e3, color="tab:blue")
-    ax.set_xlabel("subset (rank by MAE)")
+MM = 1e3
+"""Metres -> millimetres: the unit of every displacement axis."""
+
+
+def structure_label(structure) -> str:
+    """``"220 kg, 90 kN/m"``: a structure's mass and stiffness (kg or t, kN/m or MN/m)."""
+    mass, stiffness = float(structure["mass"]), float(structure["stiffness"])
+    mass_text = f"{mass:.4g} kg" if mass < 1e4 else f"{mass / 1e3:.4g} t"
+    stiffness_text = (f"{stiffness / 1e3:.4g} kN/m" if stiffness < 1e6
+                      else f"{stiffness / 1e6:.4g} MN/m")
+    return f"{mass_text}, {stiffness_text}"
+
+
+def record_names(records: list[dict] | None) -> dict[int, str]:
+    """record_id -> name ("farfield/12a") of `dm.record_table(split)` rows."""
+    return {int(r["record_id"]): str(r["name"]) for r in records or ()}
+
+
+def _record_name(names: dict[int, str], record_id) -> str:
+    return names.get(int(record_id), f"record {int(record_id)}")
+
+
+def plot_mae_ranking(table: pd.DataFrame, path: str | Path, *, title: str | None = None) -> Path:
+    """Bar chart of the subsets' MAE (mm) in ascending order (the paper's "MAE distribution"),
+    one integer tick per rank labelled with its structure's mass and stiffness."""
+    n = len(table)
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.26 * n + 2.0), 4.8))
+    ranks = table["rank_mae"].to_numpy()
+    ax.bar(ranks, table["mae"] * MM, color="tab:blue")
+    ax.set_xticks(ranks)
+    upright = n <= 6
+    ax.set_xticklabels([f"{rank}{chr(10) if upright else ': '}{structure_label(row)}"
+                        for rank, (_, row) in zip(ranks, table.iterrows())],
+                       rotation=0 if upright else 90, fontsize=8 if n <= 24 else 6)
+    ax.set_xlim(0.4, n + 0.6)
+    ax.set_xlabel("test subset: rank by MAE (1 = smallest): structure mass, stiffness")
     ax.set_ylabel("MAE (mm)")
-    ax.set_title("MAE distribution across test subsets")
+    ax.set_title(title or f"MAE distribution across the {n} test subsets (structures)")
+    ax.grid(axis="y", lw=0.3)
     return _save(fig, path)
 
 
@@ -75,13 +107,23 @@ def representative_subsets(table: pd.DataFrame) -> dict[str, int]:
     return {"best": ordered[0], "median": ordered[len(ordered) // 2], "worst": ordered[-1]}
 
 
+def _mark_end(ax, evaluation: Evaluation, index: int) -> None:
+    if evaluation.exceeded[index]:  # the simulated history ends at the truncation drift
+        ax.axvline(evaluation.valid_steps[index] * DT, color="0.5", lw=0.8, ls=":",
+                   label="history ends (drift limit)")
+
+
 def plot_time_histories(evaluation: Evaluation, table: pd.DataFrame, path: str | Path,
-                        n_records: int = 2) -> Path:
+                        n_records: int = 2, *, records: list[dict] | None = None) -> Path:
     """Prediction vs ground truth of the best, median and worst subsets under the same records.
 
     The records are the `n_records` (record, PGA) pairs shared by the three subsets with the
     largest PGA, so each column of the figure shows one excitation on three structures.
+
+    Args:
+        records: `dm.record_table("test")` rows, for the records' names in the titles.
     """
+    names = record_names(records)
     chosen = representative_subsets(table)
     keys = [set(zip(evaluation.record_id[evaluation.structure_id == s].tolist(),
                     evaluation.pga[evaluation.structure_id == s].tolist()))
@@ -89,21 +131,18 @@ def plot_time_histories(evaluation: Evaluation, table: pd.DataFrame, path: str |
     shared = sorted(set.intersection(*keys), key=lambda k: (-k[1], k[0]))[:n_records]
     fig, axes = plt.subplots(len(chosen), len(shared), figsize=(5 * len(shared), 2.4 * len(chosen)),
                              squeeze=False, sharex=True)
+    time = np.arange(evaluation.target.shape[1]) * DT
     for row, (label, structure) in enumerate(chosen.items()):
+        subset = table.set_index("structure_id").loc[structure]
         for col, (record, pga) in enumerate(shared):
             index = np.flatnonzero((evaluation.structure_id == structure)
                                    & (evaluation.record_id == record) & (evaluation.pga == pga))[0]
-            time = np.arange(evaluation.target.shape[1]) * DT
             ax = axes[row, col]
-            ax.plot(time, evaluation.target[index] * 1e3, "k-", lw=1.0, label="ground truth")
-            ax.plot(time, evaluation.prediction[index] * 1e3, "r--", lw=1.0, label="prediction")
-            if evaluation.exceeded[index]:  # the simulated history ends at the truncation drift
-                end = evaluation.valid_steps[index] * DT
-                ax.axvline(end, color="0.5", lw=0.8, ls=":", label="history ends (drift limit)")
-            subset = table.set_index("structure_id").loc[structure]
-            ax.set_title(f"{label} subset: m = {subset['mass']:g} kg, "
-                         f"k = {subset['stiffness'] / 1e3:g} "
-                         f"kN/m; record {record} at {pga:g} g", fontsize=8)
+            ax.plot(time, evaluation.target[index] * MM, "k-", lw=1.0, label="ground truth")
+            ax.plot(time, evaluation.prediction[index] * MM, "r--", lw=1.0, label="prediction")
+            _mark_end(ax, evaluation, index)
+            ax.set_title(f"{label} subset (rank {int(subset['rank_mae'])}): {structure_label(subset)}; "
+                         f"{_record_name(names, record)} at {pga:g} g", fontsize=8)
             ax.set_ylabel("displacement (mm)")
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
@@ -111,17 +150,143 @@ def plot_time_histories(evaluation: Evaluation, table: pd.DataFrame, path: str |
     return _save(fig, path)
 
 
-def plot_ci_histogram(ci_by_label: dict[str, np.ndarray], path: str | Path) -> Path:
-    """Distribution of the per-sample correlation index CI, one histogram per label."""
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+def plot_ci_histogram(ci_by_label: dict[str, np.ndarray], path: str | Path, *,
+                      colors: dict[str, str] | None = None, title: str | None = None) -> Path:
+    """Distribution of the per-sample correlation index CI, one histogram per label, overlaid on
+    shared bins."""
+    fig, ax = plt.subplots(figsize=(7, 4))
     finite = [ci[np.isfinite(ci)] for ci in ci_by_label.values()]
     low = min([0.0, *(c.min() for c in finite if len(c))])
     bins = np.linspace(low, 1.0, 41)
     for (label, _), ci in zip(ci_by_label.items(), finite):
-        ax.hist(ci, bins=bins, alpha=0.5, density=True, label=f"{label} (mean {ci.mean():.3f})")
-    ax.set_xlabel("CI (Pearson correlation per sample)")
-    ax.set_ylabel("density")
-    ax.legend(fontsize=8)
+        color = (colors or {}).get(label)
+        text = (f"{label} (mean {ci.mean():.3f}, median {np.median(ci):.3f}, n = {len(ci)})" if len(ci)
+                else f"{label} (no finite CI)")
+        ax.hist(ci, bins=bins, density=True, histtype="stepfilled", alpha=0.25, color=color)
+        ax.hist(ci, bins=bins, density=True, histtype="step", lw=1.4, color=color, label=text)
+    ax.set_xlabel("CI: Pearson correlation of prediction and ground truth per sample (1)")
+    ax.set_ylabel("probability density (1)")
+    ax.set_title(title or "Distribution of the correlation index CI over the test samples", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left")
+    return _save(fig, path)
+
+
+MODEL_COLORS = {"mcgru": "tab:red", "gru": "tab:blue", "lstm": "tab:green",
+                "gru_static": "tab:purple", "lstm_static": "tab:olive"}
+"""One colour per model in every comparison figure."""
+
+
+def comparison_colors(models: dict[str, str]) -> dict[str, str]:
+    """label -> colour, for labels -> model names: the model's colour, another for a repeat."""
+    spare = iter(["tab:orange", "tab:brown", "tab:pink", "tab:gray", "tab:cyan"] * 4)
+    colors, used = {}, set()
+    for label, model in models.items():
+        color = MODEL_COLORS.get(model)
+        colors[label] = color if color and color not in used else next(spare)
+        used.add(colors[label])
+    return colors
+
+
+def _same_samples(evaluations: dict[str, Evaluation]) -> Evaluation:
+    """The first evaluation, after checking that all score the same samples in the same order."""
+    first = next(iter(evaluations.values()))
+    for label, evaluation in evaluations.items():
+        if not (np.array_equal(evaluation.structure_id, first.structure_id)
+                and np.array_equal(evaluation.record_id, first.record_id)
+                and np.array_equal(evaluation.pga, first.pga)):
+            raise ValueError(f"{label} was scored on other samples than {next(iter(evaluations))}: "
+                             "a comparison needs every model on the same test set")
+    return first
+
+
+def comparison_subsets(evaluations: dict[str, Evaluation], records: list[dict] | None = None) -> pd.DataFrame:
+    """MAE of every model (label) on every subset of a comparison's test set, and its rank.
+
+    A comparison scores every model on one structure's test records, so a subset is one test
+    record at all its PGAs. Columns: label, record_id, record (name), n_samples, mae (m),
+    rank_mae (1 = the label's smallest MAE).
+    """
+    names = record_names(records)
+    first = _same_samples(evaluations)
+    rows = []
+    for label, evaluation in evaluations.items():
+        for record in dict.fromkeys(first.record_id.tolist()):
+            mask = evaluation.record_id == record
+            error = np.abs(evaluation.prediction[mask] - evaluation.target[mask])
+            rows.append({"label": label, "record_id": int(record), "record": _record_name(names, record),
+                         "n_samples": int(mask.sum()), "mae": float(np.nanmean(error))})
+    table = pd.DataFrame(rows)
+    table["rank_mae"] = table.groupby("label")["mae"].rank(method="first").astype(int)
+    return table
+
+
+def plot_comparison_mae_ranking(subsets: pd.DataFrame, path: str | Path, *, colors: dict[str, str],
+                                legend: dict[str, str] | None = None, title: str = "") -> Path:
+    """The paper's MAE distribution for every model on shared axes: (a) each model's subsets in
+    ascending MAE against their integer rank; (b) each subset's MAE per model, subsets ordered by
+    their mean rank over the models and labelled with the record, each bar with its rank."""
+    labels = list(dict.fromkeys(subsets["label"]))
+    legend = legend or {label: label for label in labels}
+    order = (subsets.groupby("record", sort=False)["rank_mae"].mean().sort_values(kind="stable").index.tolist())
+    n = len(order)
+    fig, (ranked, grouped) = plt.subplots(2, 1, figsize=(max(7.0, 0.22 * n * len(labels) + 3), 8.0),
+                                          sharey=True)
+    for label in labels:
+        mae = np.sort(subsets.loc[subsets["label"] == label, "mae"].to_numpy()) * MM
+        ranked.plot(np.arange(1, n + 1), mae, "o-", ms=4, lw=1.2, color=colors[label], label=legend[label])
+    ranked.set_xticks(np.arange(1, n + 1))
+    ranked.set_xlim(0.5, n + 0.5)
+    ranked.set_xlabel("rank of the subset by MAE, per model (1 = smallest)")
+    ranked.set_ylabel("MAE (mm)")
+    ranked.set_title("(a) MAE distribution: each model's test subsets in ascending order", fontsize=9)
+    ranked.legend(fontsize=7)
+    width = 0.8 / len(labels)
+    x = np.arange(n)
+    for i, label in enumerate(labels):
+        rows = subsets[subsets["label"] == label].set_index("record").loc[order]
+        bars = grouped.bar(x + (i - (len(labels) - 1) / 2) * width, rows["mae"] * MM, width,
+                           color=colors[label], label=legend[label])
+        if n * len(labels) <= 60:
+            grouped.bar_label(bars, labels=[str(r) for r in rows["rank_mae"]], fontsize=6, padding=1)
+    grouped.set_xticks(x)
+    grouped.set_xticklabels(order, rotation=30 if n > 6 else 0, ha="right" if n > 6 else "center", fontsize=8)
+    grouped.set_xlabel("test subset: record at all its PGAs (bar labels: the subset's rank for that model)")
+    grouped.set_ylabel("MAE (mm)")
+    grouped.set_title("(b) MAE per test subset and model", fontsize=9)
+    for ax in (ranked, grouped):
+        ax.grid(axis="y", lw=0.3)
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def plot_comparison_time_histories(evaluations: dict[str, Evaluation], path: str | Path, *,
+                                   colors: dict[str, str], legend: dict[str, str] | None = None,
+                                   records: list[dict] | None = None, n_records: int = 4,
+                                   title: str = "") -> Path:
+    """Ground truth and every model's prediction under the same records: up to `n_records`
+    distinct records, each at its largest PGA, one panel each."""
+    names = record_names(records)
+    legend = legend or {label: label for label in evaluations}
+    first = _same_samples(evaluations)
+    samples = []
+    for record in sorted(dict.fromkeys(first.record_id.tolist()), key=lambda r: _record_name(names, r)):
+        candidates = np.flatnonzero(first.record_id == record)
+        samples.append(int(candidates[np.argmax(first.pga[candidates])]))
+    samples = samples[:n_records]
+    fig, axes = plt.subplots(len(samples), 1, figsize=(10, 2.5 * len(samples) + 0.6), squeeze=False,
+                             sharex=True)
+    time = np.arange(first.target.shape[1]) * DT
+    for ax, index in zip(axes[:, 0], samples):
+        ax.plot(time, first.target[index] * MM, "k-", lw=1.6, label="ground truth")
+        for label, evaluation in evaluations.items():
+            ax.plot(time, evaluation.prediction[index] * MM, "-", lw=0.9, color=colors[label],
+                    label=legend[label])
+        _mark_end(ax, first, index)
+        ax.set_title(f"{_record_name(names, first.record_id[index])} at {first.pga[index]:g} g", fontsize=8)
+        ax.set_ylabel("displacement (mm)")
+    axes[-1, 0].set_xlabel("time (s)")
+    axes[0, 0].legend(fontsize=7, ncol=min(3, len(evaluations) + 1), loc="upper right")
+    fig.suptitle(title, fontsize=10)
     return _save(fig, path)
 
 

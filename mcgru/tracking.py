@@ -24,7 +24,7 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_GIT_COMMIT
 
-from mcgru import locking, reports
+from mcgru import descriptions, locking, reports
 from mcgru.config import Config, TrackingConfig, validate
 from mcgru.evaluation import Evaluation
 
@@ -79,15 +79,37 @@ class Store:
         return MlflowClient(self.tracking_uri)
 
     def experiment_id(self, name: str) -> str:
-        """Id of experiment `name`, created with artifacts under `<artifact_root>/<name>`."""
+        """Id of experiment `name`, created with artifacts under `<artifact_root>/<name>`; given
+        the tags of `experiment_tags` that it lacks (experiments of an older mcgru too)."""
         client = self.client()
         experiment = client.get_experiment_by_name(name)
-        if experiment is not None:
+        if experiment is None:
+            location = f"{self.artifact_root}/{name}" if self.artifact_root else None
+            experiment_id = client.create_experiment(name, artifact_location=location)
+            tags = {}
+        else:
+            experiment_id, tags = experiment.experiment_id, experiment.tags
             if experiment.lifecycle_stage == "deleted":
-                client.restore_experiment(experiment.experiment_id)
-            return experiment.experiment_id
-        location = f"{self.artifact_root}/{name}" if self.artifact_root else None
-        return client.create_experiment(name, artifact_location=location)
+                client.restore_experiment(experiment_id)
+        for key, value in experiment_tags(name, experiment_id).items():
+            if key not in tags:  # a user's own description is kept
+                client.set_experiment_tag(experiment_id, key, value)
+        return experiment_id
+
+
+def experiment_tags(name: str, experiment_id: str) -> dict[str, str]:
+    """The UI's model-training kind, the description of experiment `name` and the shared view
+    of its run list with metric columns (`mcgru.descriptions`)."""
+    return {descriptions.EXPERIMENT_KIND_TAG: descriptions.MODEL_TRAINING,
+            descriptions.NOTE_TAG: descriptions.experiment(name, experiment_id),
+            descriptions.SHARED_VIEW_PREFIX + descriptions.RUNS_VIEW_KEY: descriptions.runs_view()}
+
+
+def ui_url(tracking_uri: str, experiment_id: str, run_id: str | None = None, tab: str = "") -> str:
+    """Address of an experiment's run list (or a run) in the MLflow UI, in model-training mode:
+    the tracking server's, or `make ui`'s (127.0.0.1:5000) for a local store."""
+    base = tracking_uri if tracking_uri.startswith(("http://", "https://")) else "http://127.0.0.1:5000"
+    return f"{base.rstrip('/')}/#{descriptions.ui_path(experiment_id, run_id, tab)}"
 
 
 def git_commit() -> str:
@@ -112,7 +134,9 @@ def open_run(store: Store, config: Config, *, name: str | None = None,
     client = store.client()
     tags = {MLFLOW_RUN_NAME: name or run_name(config), "case": config.case,
             "model": config.model.name, "preset": config.data.preset,
-            "git_commit": git_commit(), **(extra_tags or {})}
+            "git_commit": git_commit(), descriptions.RUN_TYPE_TAG: "train",
+            descriptions.NOTE_TAG: descriptions.training_run(config, parent_run_id=parent_run_id),
+            **(extra_tags or {})}
     tags[MLFLOW_GIT_COMMIT] = tags["git_commit"]
     if parent_run_id is not None:
         tags[MLFLOW_PARENT_RUN_ID] = parent_run_id
@@ -137,10 +161,12 @@ def log_metrics(client: MlflowClient, run_id: str, metrics: dict[str, float], st
 
 
 def log_evaluation(client: MlflowClient, run_id: str, evaluation: Evaluation,
-                   structures: list[dict], *, folder: str = "test", predictions: bool = False) -> None:
+                   structures: list[dict], *, folder: str = "test", predictions: bool = False,
+                   records: list[dict] | None = None) -> None:
     """Metrics, per-subset table (CSV + MLflow table), MAE ranking, time histories of the best,
     median and worst subsets and the CI histogram, under artifact folder `folder`; with
-    ``predictions`` also `PREDICTIONS_ARTIFACT` (`save_predictions`)."""
+    ``predictions`` also `PREDICTIONS_ARTIFACT` (`save_predictions`). ``records``
+    (`dm.record_table`) name the records in the figures."""
     log_metrics(client, run_id, evaluation.metrics)
     table = reports.subset_table(evaluation, structures)
     client.log_table(run_id, data=table, artifact_file=f"{folder}/subsets.json")
@@ -150,7 +176,7 @@ def log_evaluation(client: MlflowClient, run_id: str, evaluation: Evaluation,
         if predictions:
             save_predictions(evaluation, tmp / Path(PREDICTIONS_ARTIFACT).name)
         reports.plot_mae_ranking(table, tmp / "mae_ranking.png")
-        reports.plot_time_histories(evaluation, table, tmp / "time_histories.png")
+        reports.plot_time_histories(evaluation, table, tmp / "time_histories.png", records=records)
         reports.plot_ci_histogram({"CI": evaluation.ci}, tmp / "ci_histogram.png")
         client.log_artifacts(run_id, str(tmp), folder)
 

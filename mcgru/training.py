@@ -179,7 +179,7 @@ def _finish(config: Config, store, run_id, checkpoint: ModelCheckpoint, log_chec
     evaluation = evaluate(module, test_dm, accelerator=config.trainer.accelerator)
     tracking.delete_artifacts(client, run_id, "test")  # a continued run's results are replaced
     tracking.log_evaluation(client, run_id, evaluation, test_dm.structure_table("test"),
-                            predictions=log_checkpoint)
+                            predictions=log_checkpoint, records=test_dm.record_table("test"))
     history = client.get_metric_history(run_id, VAL_LOSS)
     metrics = {VAL_LOSS: min((m.value for m in history if math.isfinite(m.value)), default=math.nan),
                **evaluation.metrics,

@@ -60,5 +60,6 @@ def _log_evaluation_once(client, run_id: str, evaluation, dm, checkpoint: Path, 
         return
     if tracking.delete_artifacts(client, run_id, folder):
         print(f"replacing the earlier evaluation under {folder}/ of run {run_id}", file=sys.stderr)
-    tracking.log_evaluation(client, run_id, evaluation, dm.structure_table("test"), folder=folder)
+    tracking.log_evaluation(client, run_id, evaluation, dm.structure_table("test"), folder=folder,
+                            records=dm.record_table("test"))
     client.set_tag(run_id, tag, fingerprint)
