@@ -3,29 +3,54 @@ GRU/LSTM trained on one fixed structure, all scored on that structure's test rec
 
 GRU and LSTM see only the fixed structure (Bouc-Wen: k = 90 kN/m, m = 220 kg; column: test
 column 2); MC-GRU and the `_static` models are trained on the training structures, for which the
-fixed structure is unseen. One parent MLflow run holds the table and the CI distributions; each
-model's training is a child run.
+fixed structure is unseen. `compare` trains each model in a child run; `compare_runs` takes runs
+that exist (tuned runs, runs of other days) and trains nothing: each run's checkpoint is loaded
+and scored on the same test records. Either way one parent MLflow run holds, for all the models
+at once, the table (models x metrics, with units), the per-subset MAE ranking, the CI
+distributions and the same records' time histories (`log_comparison`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import tempfile
 from pathlib import Path
 
+import mlflow
 import numpy as np
 import pandas as pd
+from mlflow.exceptions import MlflowException
 from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME
 
-from mcgru import checkpoints, reports, tracking
-from mcgru.config import load_config, print_config
+from mcgru import checkpoints, descriptions, reports, tracking
+from mcgru.config import TrackingConfig, apply_overrides, load_config, merge, parse_override, print_config, section
 from mcgru.data.cases import fixed_structure_names
-from mcgru.evaluation import evaluate
+from mcgru.evaluation import Evaluation, evaluate
 from mcgru.training import datamodule, train
 
 FIXED_STRUCTURE_MODELS = ("gru", "lstm")
 GENERALISING_MODELS = ("mcgru", "gru_static", "lstm_static")
 PREFIX = "compare"
+FOLDER = "compare"
+TRAINING_STRUCTURES = "training structures"
+COMPARED_RUNS_TAG = "mcgru.compared_runs"
+TABLE_COLUMNS = {"mse": ("MSE (mm²)", 1e6), "mae": ("MAE (mm)", 1e3), "r2": ("R² (-)", 1.0),
+                 "ci_mean": ("CI mean (-)", 1.0), "ci_median": ("CI median (-)", 1.0)}
+"""Metric name -> (column of the comparison table, factor from SI units)."""
+
+
+@dataclasses.dataclass
+class Compared:
+    """One model of a comparison: its label (the model's name, made unique), the run that trained
+    it and its evaluation on the fixed structure's test records."""
+
+    label: str
+    model: str
+    trained_on: str
+    run_id: str
+    run_name: str
+    evaluation: Evaluation
 
 
 def compare(case: str, preset: str = "paper", *, overrides=(),
@@ -38,19 +63,13 @@ def compare(case: str, preset: str = "paper", *, overrides=(),
         print_only: print each model's merged config and return None, training nothing.
 
     Returns:
-        One row per model: model, trained_on, mse (m²), mae (m), r2, ci_mean, ci_median,
-        n_samples, run_id (the child run).
+        `comparison_table`: one row per model (MSE mm², MAE mm, R², CI, samples, run id).
 
     Raises:
         ValueError: the case has no fixed structure, or a bad model / preset / override; all
             configs are validated before anything trains.
     """
-    names = fixed_structure_names(case)
-    if not names:
-        raise ValueError(f"case {case!r} has no fixed structure to compare on")
-    fixed = fixed_structure or names[0]
-    if fixed not in names:
-        raise ValueError(f"unknown fixed structure {fixed!r}; valid: {', '.join(names)}")
+    fixed = _fixed_structure(case, fixed_structure)
     configs = {model: load_config(case, model, preset, [
         *overrides, *([f"data.fixed_structure={fixed}"] if model in FIXED_STRUCTURE_MODELS else [])],
         config_files=config_files) for model in models}
@@ -58,15 +77,11 @@ def compare(case: str, preset: str = "paper", *, overrides=(),
         for model, config in configs.items():
             print(f"# {model}\n{print_config(config)}")
         return None
-    store = tracking.Store.from_config(next(iter(configs.values())))
+    first = next(iter(configs.values()))
+    store = tracking.Store.from_config(first)
     client = store.client()
-    time = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d-%H%M%S")
-    parent = client.create_run(
-        store.experiment_id(next(iter(configs.values())).tracking.experiment),
-        tags={MLFLOW_RUN_NAME: f"{case}-compare-{time}", "case": case, "preset": preset,
-              "model": "compare", "fixed_structure": fixed, "git_commit": tracking.git_commit()},
-    ).info.run_id
-    rows, ci = [], {}
+    parent = _open_parent(store, first.tracking.experiment, case, preset, fixed)
+    compared, dm = [], None
     try:
         for model, config in configs.items():
             result = train(config, parent_run_id=parent)
@@ -74,21 +89,176 @@ def compare(case: str, preset: str = "paper", *, overrides=(),
             dm = datamodule(config, scalers=module.scalers, fixed_structure=fixed)
             evaluation = evaluate(module, dm, prefix=PREFIX, accelerator=config.trainer.accelerator)
             tracking.log_metrics(client, result["run_id"], evaluation.metrics)
-            tracking.log_metrics(client, parent, {f"{model}/{k.split('/', 1)[1]}": v
-                                                  for k, v in evaluation.metrics.items()})
-            scores = {k.split("/", 1)[1]: v for k, v in evaluation.metrics.items()}
-            rows.append({"model": model, "trained_on": fixed if model in FIXED_STRUCTURE_MODELS
-                         else "training structures", **scores, "run_id": result["run_id"]})
-            ci[model] = evaluation.ci
+            compared.append(Compared(model, model, fixed if model in FIXED_STRUCTURE_MODELS else TRAINING_STRUCTURES,
+                                     result["run_id"], client.get_run(result["run_id"]).info.run_name, evaluation))
+        return log_comparison(client, parent, case, preset, fixed, compared, dm, existing=False)
     except BaseException:
         client.set_terminated(parent, "FAILED")
         raise
-    table = pd.DataFrame(rows)
-    client.log_table(parent, data=table, artifact_file="compare/table.json")
+
+
+def compare_runs(run_ids, *, overrides=(), fixed_structure: str | None = None,
+                 case: str | None = None) -> pd.DataFrame:
+    """The comparison of existing runs, training nothing: each run's checkpoint
+    (`checkpoint/best.pt`) is scored on the fixed structure's test records and one new parent run
+    logs the comparison (the runs themselves are left as they are).
+
+    Args:
+        run_ids: runs of `mcgru train` (or `compare` children, tuning trials) of one case.
+        overrides: ``key=value`` applied to every run's config (e.g. ``data.data_dir=...``);
+            the ``tracking.*`` ones also name the store the runs are in.
+        fixed_structure: default: the one the fixed-structure runs were trained on, else the
+            case's first.
+        case: if given, every run must be of this case.
+
+    Raises:
+        ValueError: an unknown run or one without a checkpoint; runs of different cases,
+            presets or test sets; a run trained on another fixed structure than the one scored.
+    """
+    run_ids = list(dict.fromkeys(run_ids))
+    if len(run_ids) < 2:
+        raise ValueError("--runs needs at least two run ids to compare")
+    store = tracking.Store.from_config(tracking_section(overrides))
+    client = store.client()
+    runs, configs = {}, {}
+    for run_id in run_ids:
+        try:
+            runs[run_id] = client.get_run(run_id)
+        except MlflowException:
+            raise ValueError(f"no run {run_id!r} in {store.tracking_uri}") from None
+        configs[run_id] = apply_overrides(tracking.run_config(store, run_id), overrides)
+    _check_same_test_set(configs, case)
+    first = next(iter(configs.values()))
+    trained_on_fixed = {c.data.fixed_structure for c in configs.values()} - {None}
+    if len(trained_on_fixed) > 1:
+        raise ValueError(f"the runs were trained on different fixed structures ({', '.join(sorted(trained_on_fixed))})")
+    fixed = _fixed_structure(first.case, fixed_structure or next(iter(trained_on_fixed), None))
+    for run_id, config in configs.items():
+        if config.data.fixed_structure not in (None, fixed):
+            raise ValueError(f"run {run_id} was trained on the fixed structure "
+                             f"{config.data.fixed_structure!r} only, not on {fixed!r}")
+    labels = _labels({run_id: config.model.name for run_id, config in configs.items()})
+    compared, dm = [], None
+    for run_id, config in configs.items():
+        module = checkpoints.load(tracking.download(store, run_id, tracking.CHECKPOINT_ARTIFACT))
+        dm = datamodule(config, scalers=module.scalers, fixed_structure=fixed)
+        evaluation = evaluate(module, dm, prefix=PREFIX, accelerator=config.trainer.accelerator)
+        compared.append(Compared(labels[run_id], config.model.name, config.data.fixed_structure or TRAINING_STRUCTURES,
+                                 run_id, runs[run_id].info.run_name, evaluation))
+    parent = _open_parent(store, first.tracking.experiment, first.case, first.data.preset, fixed)
+    try:
+        return log_comparison(client, parent, first.case, first.data.preset, fixed, compared, dm, existing=True)
+    except BaseException:
+        client.set_terminated(parent, "FAILED")
+        raise
+
+
+def tracking_section(overrides) -> TrackingConfig:
+    """The `tracking` section that ``key=value`` overrides give (defaults for the rest)."""
+    raw = {}
+    for text in overrides:
+        raw = merge(raw, parse_override(text))
+    return section(TrackingConfig, raw.get("tracking", {}))
+
+
+def _fixed_structure(case: str, fixed_structure: str | None) -> str:
+    names = fixed_structure_names(case)
+    if not names:
+        raise ValueError(f"case {case!r} has no fixed structure to compare on")
+    fixed = fixed_structure or names[0]
+    if fixed not in names:
+        raise ValueError(f"unknown fixed structure {fixed!r}; valid: {', '.join(names)}")
+    return fixed
+
+
+def _check_same_test_set(configs: dict, case: str | None) -> None:
+    """Every run of one case, preset and ground-motion set (so all are scored on one test set)."""
+    for what, value in (("case", lambda c: c.case), ("preset", lambda c: c.data.preset),
+                        ("ground-motion set", lambda c: c.data.ground_motion_set)):
+        values = {run_id: value(config) for run_id, config in configs.items()}
+        if what == "case" and case is not None and set(values.values()) != {case}:
+            raise ValueError(f"not every run is of case {case}: "
+                             + ", ".join(f"{r} {v}" for r, v in values.items()))
+        if len(set(values.values())) > 1:
+            hint = " (pass --set data.preset=NAME to score all on one preset's test set)" if what == "preset" else ""
+            raise ValueError(f"the runs differ in {what}: "
+                             + ", ".join(f"{r} {v}" for r, v in values.items()) + hint)
+
+
+def _labels(models: dict[str, str]) -> dict[str, str]:
+    """run id -> label: the model's name, with the run id's first 8 characters when repeated."""
+    counts = pd.Series(list(models.values())).value_counts()
+    return {run_id: model if counts[model] == 1 else f"{model}-{run_id[:8]}"
+            for run_id, model in models.items()}
+
+
+def _open_parent(store, experiment: str, case: str, preset: str, fixed: str) -> str:
+    time = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    return store.client().create_run(
+        store.experiment_id(experiment),
+        tags={MLFLOW_RUN_NAME: f"{case}-compare-{time}", "case": case, "preset": preset,
+              "model": "compare", "fixed_structure": fixed, "git_commit": tracking.git_commit(),
+              descriptions.RUN_TYPE_TAG: "compare"},
+    ).info.run_id
+
+
+def comparison_table(compared: list[Compared]) -> pd.DataFrame:
+    """One row per model: model, trained on, MSE (mm²), MAE (mm), R² (-), CI mean and median (-)
+    to 4 significant digits, samples, run id."""
+    rows = []
+    for entry in compared:
+        scores = {k.split("/", 1)[1]: v for k, v in entry.evaluation.metrics.items()}
+        rows.append({"model": entry.label, "trained on": entry.trained_on,
+                     **{column: float(f"{scores[name] * factor:.4g}")
+                        for name, (column, factor) in TABLE_COLUMNS.items()},
+                     "samples": int(scores["n_samples"]), "run id": entry.run_id})
+    return pd.DataFrame(rows)
+
+
+def log_comparison(client, parent: str, case: str, preset: str, fixed: str, compared: list[Compared],
+                   dm, *, existing: bool) -> pd.DataFrame:
+    """Log a comparison into run `parent` and finish it: its description, params, the metrics
+    `<label>/<name>` (SI units), and under `compare/` the table (CSV and MLflow table), the
+    per-subset MAE, the figures and the per-sample CI; returns `comparison_table`."""
+    structure = dm.structure_table("test")[0]
+    records = dm.record_table("test")
+    models = [{"label": c.label, "model": c.model, "trained_on": c.trained_on, "run_id": c.run_id,
+               "run_name": c.run_name} for c in compared]
+    client.set_tag(parent, descriptions.NOTE_TAG,
+                   descriptions.comparison_run(case, fixed, structure, models, existing=existing))
+    client.set_tag(parent, COMPARED_RUNS_TAG, ",".join(c.run_id for c in compared))
+    params = {"case": case, "preset": preset, "fixed_structure": fixed,
+              "fixed_structure.mass_kg": f"{structure['mass']:.6g}",
+              "fixed_structure.stiffness_N_per_m": f"{structure['stiffness']:.6g}",
+              "models": ",".join(c.label for c in compared),
+              "source": "existing runs" if existing else "trained", "test_records": len(records),
+              **{f"{c.label}.run_id": c.run_id for c in compared},
+              **{f"{c.label}.trained_on": c.trained_on for c in compared}}
+    client.log_batch(parent, params=[mlflow.entities.Param(k, str(v)) for k, v in params.items()])
+    tracking.log_metrics(client, parent, {f"{c.label}/{k.split('/', 1)[1]}": v
+                                          for c in compared for k, v in c.evaluation.metrics.items()})
+    table = comparison_table(compared)
+    evaluations = {c.label: c.evaluation for c in compared}
+    colors = reports.comparison_colors({c.label: c.model for c in compared})
+    legend = {c.label: f"{c.label} ({c.trained_on})" for c in compared}
+    title = (f"{case}: every model on the test records of the fixed structure {fixed} "
+             f"({reports.structure_label(structure)})")
+    subsets = reports.comparison_subsets(evaluations, records)
+    client.log_table(parent, data=table, artifact_file=f"{FOLDER}/table.json")
     with tempfile.TemporaryDirectory() as tmp:
-        table.to_csv(Path(tmp) / "table.csv", index=False)
-        reports.plot_ci_histogram(ci, Path(tmp) / "ci_histogram.png")
-        np.savez(Path(tmp) / "ci.npz", **ci)
-        client.log_artifacts(parent, tmp, "compare")
+        tmp = Path(tmp)
+        table.to_csv(tmp / "table.csv", index=False)
+        subsets.to_csv(tmp / "subsets.csv", index=False)
+        reports.plot_comparison_mae_ranking(subsets, tmp / "mae_ranking.png", colors=colors, legend=legend,
+                                            title=title)
+        reports.plot_ci_histogram({c.label: c.evaluation.ci for c in compared},
+                                  tmp / "ci_histogram.png", colors=colors,
+                                  title=f"CI distribution of every model\n{title}")
+        reports.plot_comparison_time_histories(evaluations, tmp / "time_histories.png", colors=colors,
+                                               legend=legend, records=records, title=title)
+        np.savez(tmp / "ci.npz", **{c.label: c.evaluation.ci for c in compared})
+        client.log_artifacts(parent, str(tmp), FOLDER)
     client.set_terminated(parent, "FINISHED")
+    table.attrs.update(run_id=parent, experiment_id=client.get_run(parent).info.experiment_id,
+                       tracking_uri=client.tracking_uri)
     return table

@@ -7,3 +7,40 @@ import os
 # decorated at that import, and other packages (lightning, through torch) import triton while
 # the test modules are collected. Nothing else in the suite runs Triton code.
 os.environ["TRITON_INTERPRET"] = "1"
+
+
+import contextlib  # noqa: E402
+import io  # noqa: E402
+import types  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def comparison(tmp_path_factory):
+    """`mcgru compare bouc_wen --preset smoke --models gru lstm mcgru` into a store of its own
+    (for tests/test_comparison.py and the UI test): root, overrides, exit code, printed table,
+    the client, the parent run and the children by model."""
+    import torch
+    from mlflow.tracking import MlflowClient
+
+    from mcgru.cli import main
+
+    root = tmp_path_factory.mktemp("comparison")
+    overrides = [f"tracking.tracking_uri=sqlite:///{root}/mlflow.db", f"data.data_dir={root / 'data'}"]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny smoke networks run fastest on one thread
+    printed = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(printed):
+            code = main(["compare", "bouc_wen", "--preset", "smoke", "--models", "gru", "lstm", "mcgru",
+                         *[a for o in overrides for a in ("--set", o)]])
+    finally:
+        torch.set_num_threads(threads)
+    client = MlflowClient(f"sqlite:///{root}/mlflow.db")
+    experiment = client.get_experiment_by_name("mcgru")
+    runs = client.search_runs([experiment.experiment_id]) if experiment else []
+    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    children = {r.data.tags["model"]: r for r in runs if "mlflow.parentRunId" in r.data.tags}
+    return types.SimpleNamespace(root=root, overrides=overrides, code=code, printed=printed.getvalue(),
+                                 client=client, experiment=experiment, parents=parents, children=children)

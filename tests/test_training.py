@@ -1,8 +1,8 @@
 """Training, tracking and use: every model trains on the smoke preset and leaves one MLflow run
 with its metrics and artifacts; its Lightning checkpoint alone rebuilds the model, which predicts
 the run's logged test predictions; bad configs are refused before any work; a 2-process DDP run
-gives one run whose test covers every test sample once; resume, NaN stop, compare, evaluate and
-predict."""
+gives one run whose test covers every test sample once; resume, NaN stop, evaluate and predict
+(compare: tests/test_comparison.py)."""
 
 from __future__ import annotations
 
@@ -84,6 +84,8 @@ def test_every_model_trains_and_leaves_a_complete_run(model, store_root, data_di
     assert {k: run.data.tags[k] for k in ("case", "model", "preset")} == {
         "case": "linear", "model": model, "preset": "smoke"}
     assert len(run.data.tags["git_commit"]) == 40
+    assert run.data.tags["mcgru.run_type"] == "train"
+    assert f"**{model}** trained on case **linear**" in run.data.tags["mlflow.note.content"]
     assert run.data.params["model.name"] == model
     assert run.data.params["optim.lr"] == str(config.optim.lr)
     for key in (keys.TEST_MSE, keys.TEST_MAE, keys.TEST_R2, keys.TEST_CI_MEAN):
@@ -295,28 +297,6 @@ def test_non_finite_loss_stops_with_a_message_and_keeps_the_best_checkpoint(tmp_
     assert "non-finite" in run.data.tags[STOP_REASON_TAG]
     with pytest.raises(FloatingPointError, match="train/loss became non-finite"):
         train(config, extra_callbacks=[_BlowUpAtEpoch(0)])
-
-
-def test_compare_logs_one_parent_with_a_child_per_model(tmp_path, data_dir, capsys):
-    overrides = store_overrides(tmp_path, data_dir)
-    code = main(["compare", "bouc_wen", "--preset", "smoke", "--models", "gru", "mcgru",
-                 *[a for o in overrides for a in ("--set", o)]])
-    assert code == 0
-    printed = capsys.readouterr().out
-    assert "gru" in printed and "mcgru" in printed and "training structures" in printed
-    client = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
-    runs = client.search_runs([client.get_experiment_by_name("mcgru").experiment_id])
-    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
-    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
-    assert len(parents) == 1 and len(children) == 2
-    assert {c.data.tags["mlflow.parentRunId"] for c in children} == {parents[0].info.run_id}
-    assert {c.data.params["data.fixed_structure"] for c in children} == {"baseline", "None"}
-    table = pd.read_csv(tracking.download(tracking.Store.from_config(load_config(
-        "bouc_wen", "gru", "smoke", overrides)), parents[0].info.run_id, "compare/table.csv"))
-    assert list(table["model"]) == ["gru", "mcgru"]
-    # both are scored on the fixed structure's test records: the same number of samples
-    assert table["n_samples"].nunique() == 1
-    assert "compare/ci_histogram.png" in artifact_files(client, parents[0].info.run_id)
 
 
 def test_evaluate_on_near_field_logs_into_the_run(mcgru_run, capsys):
