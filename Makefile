@@ -10,6 +10,7 @@ DEVICES ?=
 STRATEGY ?=
 TUNED   ?=
 SET     ?=
+RUNS    ?=
 VENV    ?= .venv
 PYTHON  ?= python3
 # torch is installed first and on its own: the CPU wheel on these machines' disk by default;
@@ -52,15 +53,22 @@ data: $(STAMP) ## build (or find) the cached dataset: make data CASE=bouc_wen PR
 train: $(STAMP) ## train and log an MLflow run: make train CASE=column MODEL=mcgru PRESET=paper
 	$(MCGRU) train $(CASE) $(TRAIN_FLAGS)
 
-compare: $(STAMP) ## the paper's GRU/LSTM vs MC-GRU comparison: make compare CASE=bouc_wen
-	$(MCGRU) compare $(CASE) --preset $(PRESET)
+compare: $(STAMP) ## the paper's GRU/LSTM vs MC-GRU comparison: make compare CASE=bouc_wen (or RUNS="ID ID ..." of existing runs)
+	$(MCGRU) compare $(CASE) $(if $(RUNS),--runs $(RUNS),--preset $(PRESET))
 
 tune: $(STAMP) ## Optuna study: make tune CASE=column MODEL=mcgru TRIALS=20 WORKERS=2
 	$(MCGRU) tune $(CASE) --model $(MODEL) --preset $(PRESET) --trials $(TRIALS) --workers $(WORKERS)
 
 ui: $(STAMP) ## open the MLflow UI on 127.0.0.1 over ./mlruns
+	@$(PY) -c 'from mcgru import tracking; from mcgru.config import TrackingConfig; \
+		store = tracking.Store.from_config(TrackingConfig()); \
+		print("open", tracking.ui_url(store.tracking_uri, store.experiment_id("mcgru")), "(model-training mode)")'
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db \
 		--default-artifact-root ./mlruns/artifacts --host 127.0.0.1 --port 5000
+
+.PHONY: ui-check
+ui-check: $(STAMP) ## the MLflow UI in headless Chromium (a smoke comparison) -> screenshots in ui-check/
+	MCGRU_UI_SCREENSHOTS=ui-check $(PY) -m pytest -q -s tests/test_ui.py
 
 bench: $(STAMP) ## speed benchmarks: MC-GRU vs GRU training step, surrogate vs simulator per response -> bench.json
 	$(MCGRU) bench --out bench.json

@@ -101,7 +101,7 @@ def test_the_experiment_is_tagged_for_model_training_and_describes_units_and_run
     note = tags[descriptions.NOTE_TAG]
     for unit_row in ("| `mse` | m² |", "| `mae` | m |", "| `r2` | 1 |", "| `ci_mean` | 1 |"):
         assert unit_row in note
-    assert all(f"| `{kind}` |" in note for kind in ("train", "compare", "study"))
+    assert all(f"- `{kind}`, named " in note for kind in ("train", "compare", "study"))
     view = json.loads(tags[descriptions.SHARED_VIEW_PREFIX + descriptions.RUNS_VIEW_KEY])
     assert "metrics.`test/mae`" in view["selectedColumns"]
     assert descriptions.ui_path(comparison.experiment.experiment_id) in note

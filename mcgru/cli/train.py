@@ -49,4 +49,8 @@ def _train(args) -> int:
         return 1
     if metrics:  # {} on DDP ranks > 0
         _common.print_metrics(metrics)
+        store = tracking.Store.from_config(config)
+        experiment_id = store.client().get_run(metrics["run_id"]).info.experiment_id
+        print(f"in the MLflow UI (make ui): {tracking.ui_url(store.tracking_uri, experiment_id, metrics['run_id'])}",
+              file=sys.stderr)
     return 0
