@@ -11,7 +11,7 @@ import yaml
 from mlflow import MlflowClient
 from optuna.trial import TrialState
 
-from mcgru import training, tuning
+from mcgru import descriptions, training, tuning
 from mcgru.cli import main
 from mcgru.config import flatten
 from mcgru.models import MODELS
@@ -103,6 +103,10 @@ def test_mlflow_parent_has_one_child_per_trial_with_its_state(smoke_study):
     assert parent.data.tags["case"] == "linear" and parent.data.tags["model"] == "mcgru"
     assert parent.data.tags["optuna.study"] == "smoke"
     assert parent.data.tags["optuna.storage"] == smoke_study["storage"]
+    # the UI's descriptions: the study's parent run and every trial's run
+    assert parent.data.tags[descriptions.RUN_TYPE_TAG] == "study"
+    assert parent.data.tags[descriptions.NOTE_TAG].startswith("**Optuna study `smoke`**: tunes mcgru on case linear")
+    assert "minimize `val/loss`" in parent.data.tags[descriptions.NOTE_TAG]
     children = client.search_runs(
         [parent.info.experiment_id],
         filter_string=f"tags.mlflow.parentRunId = '{parent.info.run_id}'",
@@ -114,6 +118,14 @@ def test_mlflow_parent_has_one_child_per_trial_with_its_state(smoke_study):
         run = by_trial[trial.number]
         assert run.data.tags["optuna.state"] == trial.state.name
         assert run.info.status == status[trial.state.name]
+        assert run.data.tags[descriptions.RUN_TYPE_TAG] == "train"
+        note = run.data.tags[descriptions.NOTE_TAG]
+        if trial.number == 0:  # failed in its config, before `train` opened a run
+            assert note == ("Trial 0 of study `smoke`: it ended (FAIL) before its training opened a "
+                            "run (the reason: tag `optuna.error`).")
+        else:
+            assert "**mcgru** trained on case **linear**" in note
+            assert f"Child of run `{parent.info.run_id}`" in note
         if trial.state == TrialState.COMPLETE:
             assert run.data.metrics["optuna.value"] == pytest.approx(trial.value)
             assert len(client.get_metric_history(run.info.run_id, "val/loss")) == 2

@@ -13,7 +13,7 @@ from mlflow.exceptions import MlflowException
 from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
 from optuna.trial import TrialState
 
-from mcgru import tracking
+from mcgru import descriptions, tracking
 from mcgru.config import Config, TrackingConfig
 from mcgru.tuning.storage import public_url
 
@@ -53,9 +53,12 @@ def tag_child_run(
         if folder:
             shutil.rmtree(folder, ignore_errors=True)
     else:
-        run_id = client.create_run(
-            experiment_id, run_name=run_name, tags={"mlflow.parentRunId": job.parent_run_id}
-        ).info.run_id
+        note = (f"Trial {number} of study `{job.study_name}`: it ended ({state}) before its "
+                "training opened a run" + (" (the reason: tag `optuna.error`)." if error else "."))
+        run_id = client.create_run(experiment_id, run_name=run_name, tags={
+            "mlflow.parentRunId": job.parent_run_id, descriptions.RUN_TYPE_TAG: "train",
+            descriptions.NOTE_TAG: note,
+        }).info.run_id
         for key, param in params.items():
             client.log_param(run_id, key, param)
     client.set_tag(run_id, "optuna.study", job.study_name)
@@ -117,4 +120,8 @@ def study_tags(study: optuna.Study, storage: str) -> dict[str, str]:
         "case": attrs["case"], "model": attrs["model"], "preset": attrs["preset"],
         "optuna.study": study.study_name, "optuna.storage": public_url(storage),
         "optuna.metric": attrs["metric"], "optuna.direction": study.direction.name.lower(),
+        descriptions.RUN_TYPE_TAG: "study",
+        descriptions.NOTE_TAG: descriptions.study_run(
+            attrs["case"], attrs["model"], attrs["preset"], study.study_name, attrs["metric"],
+            study.direction.name.lower()),
     }
