@@ -117,17 +117,16 @@ class Browser:
         self.send("Page.navigate", url=url)
         self.wait_for("document.readyState === 'complete'", what=f"{url} to load")
 
-    def click_text(self, text: str) -> None:
+    def click_text(self, text: str, timeout: float = 30.0) -> None:
         """A real mouse click (pressed, released) on the middle of the innermost visible element
-        whose text is ``text``; BrowserError when there is none."""
-        point = self.evaluate(
+        whose text is ``text``, waited for up to ``timeout`` seconds (the page renders
+        asynchronously); BrowserError when none appears."""
+        point = self.wait_for(
             "(() => { const hits = [...document.querySelectorAll('body *')].filter(e =>"
             f" e.innerText && e.innerText.trim() === {json.dumps(text)} && e.getClientRects().length);"
             " const inner = hits.filter(e => !hits.some(o => o !== e && e.contains(o)));"
             " if (!inner.length) return null; const r = inner[0].getBoundingClientRect();"
-            " return [r.x + r.width / 2, r.y + r.height / 2]; })()")
-        if point is None:
-            raise BrowserError(f"no element shows {text!r}")
+            " return [r.x + r.width / 2, r.y + r.height / 2]; })()", timeout, f"an element showing {text!r}")
         for kind in ("mousePressed", "mouseReleased"):
             self.send("Input.dispatchMouseEvent", type=kind, x=point[0], y=point[1], button="left",
                       clickCount=1)

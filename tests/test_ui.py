@@ -106,6 +106,17 @@ def close_assistant(browser: Browser) -> None:
                      ".forEach(b => b.click())")
 
 
+def show_whole_description(browser: Browser) -> None:
+    """Expand the run's description ("Show more") unless it is expanded already: the UI is one
+    page (its routes are the address's #...), so a description expanded on the previous run's page
+    may stay expanded on this one."""
+    shown = browser.wait_for(f"{visible_text('Show less')} ? 'less' : {visible_text('Show more')} ? 'more' : ''",
+                             PAGE_S, "the description's Show more / Show less")
+    if shown == "more":
+        browser.click_text("Show more")
+        browser.wait_for(visible_text("Show less"), PAGE_S, "the whole description")
+
+
 def png_width(path: Path) -> int:
     """Pixel width of a PNG file (its IHDR chunk)."""
     head = path.read_bytes()[:24]
@@ -155,7 +166,7 @@ def test_the_ui_shows_the_experiment_a_run_and_the_comparison_in_model_training_
         browser.wait_for(visible_text("trained on case bouc_wen"), PAGE_S, "the run's description")
         assert "Evaluations" not in browser.text()
         close_assistant(browser)
-        browser.click_text("Show more")  # the whole description
+        show_whole_description(browser)
         time.sleep(1)
         browser.screenshot(screenshots / "run.png")
 
@@ -164,7 +175,7 @@ def test_the_ui_shows_the_experiment_a_run_and_the_comparison_in_model_training_
         browser.wait_for(visible_text("Comparison on case bouc_wen"), PAGE_S, "the comparison's description")
         browser.wait_for(MODEL_TRAINING_MODE, PAGE_S, "the sidebar of model-training mode")
         close_assistant(browser)
-        browser.click_text("Show more")
+        show_whole_description(browser)
         browser.wait_for(visible_text("compare/time_histories.png"), PAGE_S, "the list of the comparison's figures")
         time.sleep(1)
         browser.screenshot(screenshots / "comparison-overview.png")
