@@ -167,7 +167,7 @@ def plot_ci_histogram(ci_by_label: dict[str, np.ndarray], path: str | Path, *,
     ax.set_xlabel("CI: Pearson correlation of prediction and ground truth per sample (1)")
     ax.set_ylabel("probability density (1)")
     ax.set_title(title or "Distribution of the correlation index CI over the test samples", fontsize=9)
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(fontsize=7, loc="best")  # poorly trained models have CI near 0 or below
     return _save(fig, path)
 
 
