@@ -1,9 +1,10 @@
 """What the MLflow UI shows about the project: the experiment's description and each run's.
 
-MLflow keeps a description as the tag `NOTE_TAG` (Markdown) of an experiment or a run, and
-chooses the UI's mode from the experiment tag `EXPERIMENT_KIND_TAG`: without it MLflow 3 opens an
-experiment in its GenAI mode (traces, judges, prompts); `MODEL_TRAINING` selects model training
-(runs, metrics, artifacts). The units come from `mcgru.metrics.UNITS`; figures are in mm and s.
+MLflow keeps a description as the tag `NOTE_TAG` (Markdown) of an experiment or a run. The UI's
+mode (GenAI: traces, judges, prompts; model training: runs, metrics, artifacts) comes in MLflow
+3.18 from the address (`WORKFLOW_QUERY`) or the UI's own toggle, and from the experiment tag
+`EXPERIMENT_KIND_TAG` (`MODEL_TRAINING`) only where the toggle is off: the project sets the tag
+and prints addresses with the query. The units come from `mcgru.metrics.UNITS`; figures are in mm and s.
 """
 
 from __future__ import annotations
