@@ -1,5 +1,6 @@
-"""Optuna studies: a real 4-trial smoke study with 2 worker processes, resumed once; a failing
-trial recorded with its reason; the MLflow parent/child runs; the tuned YAML that train accepts."""
+"""Optuna studies: a real 4-trial smoke study with 2 worker processes, its budget raised to 6
+once; a failing trial recorded with its reason; the MLflow parent/child runs; the tuned YAML
+that train accepts. (Several processes on one PostgreSQL study: tests/test_cluster_optuna.py.)"""
 
 from __future__ import annotations
 
@@ -31,8 +32,8 @@ models:
 
 @pytest.fixture(scope="module")
 def smoke_study(tmp_path_factory):
-    """4 trials by 2 workers, the first one enqueued with an impossible size; then the same
-    command again with 2 more trials. Returns what the test functions inspect."""
+    """A study of 4 trials by 2 workers, the first one enqueued with an impossible size (it
+    counts in the 4); then the same command with --trials 6. Returns what the tests inspect."""
     tmp = tmp_path_factory.mktemp("tune")
     space = tmp / "space.yaml"
     space.write_text(TEST_SPACE)
@@ -57,7 +58,7 @@ def smoke_study(tmp_path_factory):
             filter_string=f"tags.mlflow.parentRunId = '{first_parent}'",
         )
     }
-    second_rc = main([*command, "--trials", "2"])
+    second_rc = main([*command, "--trials", "6"])
     return {
         "tmp": tmp, "storage": storage, "command": command, "tracking_uri": tracking_uri,
         "overrides": overrides, "rc": (first_rc, second_rc), "first_trials": first_trials,
@@ -84,10 +85,13 @@ def test_first_call_runs_exactly_four_trials_and_records_the_failure(smoke_study
             assert trial.value == pytest.approx(min(trial.intermediate_values.values()))
 
 
-def test_same_command_again_adds_trials_to_the_same_study(smoke_study):
+def test_a_larger_budget_adds_trials_to_the_same_study_and_a_spent_one_none(smoke_study):
+    """--trials is the study's total: 6 after 4 adds 2; the same command again adds none."""
     assert smoke_study["rc"][1] == 0
     study = smoke_study["study"]
     assert sorted(t.number for t in study.trials) == [0, 1, 2, 3, 4, 5]
+    assert main([*smoke_study["command"], "--trials", "6"]) == 0
+    assert len(optuna.load_study(study_name="smoke", storage=smoke_study["storage"]).trials) == 6
     assert study.user_attrs[tuning.PARENT_RUNS_ATTR] == {
         smoke_study["tracking_uri"]: smoke_study["first_parent"]
     }
@@ -126,7 +130,8 @@ def test_mlflow_parent_has_one_child_per_trial_with_its_state(smoke_study):
     assert with_checkpoint == [study.best_trial.number]
     plots = {a.path for a in client.list_artifacts(parent.info.run_id, "plots")}
     assert "plots/optimization_history.png" in plots
-    if len(study.get_trials(states=(TrialState.COMPLETE,))) >= 2:
+    complete = study.get_trials(states=(TrialState.COMPLETE,))
+    if len({tuple(sorted(t.params.items())) for t in complete}) >= 2:  # two that differ
         assert {"plots/param_importances.png", "plots/parallel_coordinate.png"} <= plots
 
 
@@ -163,10 +168,11 @@ def test_default_search_space_covers_every_model():
         assert space.metric == "val/loss" and space.direction == "minimize"
 
 
-def test_worker_seeds_are_reproducible_and_distinct_per_worker_and_call():
+def test_worker_seeds_are_reproducible_and_distinct_per_worker_call_and_process():
     first, resumed = tuning.worker_seeds(42, 0, 3), tuning.worker_seeds(42, 4, 3)
+    other_machine = tuning.worker_seeds(42, 0, 3, process=12345)
     assert first == tuning.worker_seeds(42, 0, 3)
-    assert len(set(first) | set(resumed)) == 6
+    assert len(set(first) | set(resumed) | set(other_machine)) == 9
 
 
 def test_bad_input_is_refused_before_any_work(tmp_path):

@@ -9,16 +9,20 @@ def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "tune",
         help="Optuna study of network size and training settings (MLflow parent + child runs)",
-        description="Add --trials trials to an Optuna study (created, or resumed when the "
-        "--study name exists in --storage), run by --workers processes on this machine; "
-        "writes the best parameters to <tuned-dir>/<case>-<model>.yaml for `mcgru train "
-        "--tuned`. Workers on other machines join by using the same --storage (PostgreSQL) "
-        "and --study.",
+        description="Run trials of an Optuna study (created, or resumed when the --study name "
+        "exists in --storage) by --workers processes on this machine until the study holds "
+        "--trials trials; writes the best parameters to <tuned-dir>/<case>-<model>.yaml for "
+        "`mcgru train --tuned`. Processes on other machines join with the same --storage "
+        "(postgresql://...) and --study; --trials counts the whole study, all of them together.",
     )
     parser.add_argument("case", help="linear | bouc_wen | column")
     parser.add_argument("--model", required=True, help="mcgru | gru | lstm | gru_static | lstm_static")
     parser.add_argument("--preset", default="paper", help="data size and epochs: paper | quick | smoke")
-    parser.add_argument("--trials", type=int, help="trials this call adds (all workers together)")
+    parser.add_argument(
+        "--trials", type=int,
+        help="the study's total number of trials, all states, over every process and machine "
+        "(a study holding that many runs none; raise it to add trials)",
+    )
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     parser.add_argument(
         "--storage", default="sqlite:///mlruns/optuna.db",
@@ -42,6 +46,11 @@ def register(subparsers) -> None:
         help="print the study's best trials and exit, running nothing",
     )
     parser.add_argument("--top", type=int, default=10, help="rows of --summary (default 10)")
+    parser.add_argument(
+        "--heartbeat", type=int, default=60, metavar="SECONDS",
+        help="running trials' heartbeat (default 60); a trial silent for 3 x this (its process "
+        "killed, its machine lost) is marked FAIL",
+    )
     parser.set_defaults(handler=run)
 
 
@@ -57,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     result = tuning.tune(
         args.case, args.model, n_trials=args.trials, workers=args.workers, preset=args.preset,
         storage=args.storage, study_name=study_name, overrides=args.overrides,
-        search_space=args.search_space, tuned_dir=args.tuned_dir,
+        search_space=args.search_space, tuned_dir=args.tuned_dir, heartbeat_s=args.heartbeat,
     )
     print(tuning.summary_table(result.study_name, args.storage, top=args.top))
     print(f"MLflow parent run: {result.parent_run_id}")

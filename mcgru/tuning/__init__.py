@@ -5,11 +5,13 @@ parameters applied as config overrides; it returns the validation metric (`val/l
 epoch's value, by default). TPE samples; a median or Hyperband pruner stops poor trials, fed once
 per epoch by optuna-integration's Lightning pruning callback.
 
-Studies live in an Optuna RDB storage: an SQLite file under `mlruns/` by default, or any
-SQLAlchemy URL (PostgreSQL) that workers on several machines share (Optuna's distributed mode).
-`workers` processes on this machine draw from one pool of `n_trials` tickets, so one call adds
-exactly `n_trials` trials; calling again with the same study name adds more. A trial that raises
-is recorded FAIL, its error in the trial's user attribute `error`, and the study goes on.
+Studies live in an Optuna RDB storage: an SQLite file under `mlruns/` by default, or a
+PostgreSQL database that processes on several machines share (Optuna's distributed mode).
+`n_trials` is the study's total, over every process on every machine and all states: the
+storage creates a trial only under a lock shared by all of them, after counting the study's
+trials (`mcgru.tuning.storage`); raising `n_trials` adds trials to an existing study. A trial
+that raises is recorded FAIL, its error in the trial's user attribute `error`, and the study
+goes on; a trial whose process was killed stops sending heartbeats and is marked FAIL.
 
 MLflow: one parent run per study (tags case, model, study, storage) and one child run per trial
 (its config params and per-epoch metrics from `train`, tags `optuna.state` COMPLETE | PRUNED |
@@ -20,12 +22,22 @@ each trial's local Lightning checkpoint folder is removed when the trial ends (t
 resumed; the study is).
 """
 
-from mcgru.tuning.results import summary_table, write_tuned_config
-from mcgru.tuning.runs import PARENT_RUNS_ATTR
-from mcgru.tuning.space import SearchSpace, load_search_space
-from mcgru.tuning.storage import DEFAULT_STORAGE, default_study_name, load_study, open_storage
-from mcgru.tuning.study import StudyResult, tune, worker_seeds
+import importlib
 
-__all__ = ["tune", "StudyResult", "worker_seeds", "load_search_space", "SearchSpace", "summary_table",
-           "write_tuned_config", "load_study", "open_storage", "default_study_name", "DEFAULT_STORAGE",
-           "PARENT_RUNS_ATTR"]
+# name -> submodule; imported on first use (PEP 562), so that `mcgru.tuning.storage` alone, as a
+# worker creating trials needs it, does not import torch, Lightning and MLflow
+_EXPORTS = {
+    "tune": "study", "StudyResult": "study", "worker_seeds": "study",
+    "load_search_space": "space", "SearchSpace": "space",
+    "summary_table": "results", "write_tuned_config": "results",
+    "PARENT_RUNS_ATTR": "runs",
+    "load_study": "storage", "open_storage": "storage", "default_study_name": "storage",
+    "DEFAULT_STORAGE": "storage", "StudyStorage": "storage", "TrialBudgetSpent": "storage",
+}
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'mcgru.tuning' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"mcgru.tuning.{_EXPORTS[name]}"), name)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import socket
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,6 +32,13 @@ class Job:
     config: dict[str, Any]  # the trials' base config (`Config.to_dict` of load_config with `overrides`)
     parent_run_id: str
     threads: int  # torch threads per worker
+    n_trials: int  # the study's total (every process, every machine, all states)
+    heartbeat_s: int  # heartbeat interval of running trials (s)
+
+
+def worker_name() -> str:
+    """`host:pid`, the trial user attribute `worker` (who ran a trial, who stopped beating)."""
+    return f"{socket.gethostname()}:{os.getpid()}"
 
 
 def config_value(value: Any) -> str:
@@ -47,6 +56,7 @@ class Objective:
     def __call__(self, trial: optuna.Trial) -> float:
         job, space = self.job, self.space
         run_name = trial_run_name(job.study_name, trial.number)
+        trial.set_user_attr("worker", worker_name())
         params = {key: suggest(trial, key, dist) for key, dist in space.parameters.items()}
         state, error, value = "FAIL", None, None
         try:

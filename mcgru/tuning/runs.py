@@ -69,9 +69,28 @@ def tag_child_run(
     return run_id
 
 
-def parent_run(study: optuna.Study, config: Config, tags: dict[str, str]) -> str:
+def mark_stale_trial(job, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
+    """Optuna's callback for a trial it marked FAIL because its heartbeat stopped (its process
+    was killed or its machine lost): its MLflow child run becomes FAILED, with the reason."""
+    worker = trial.user_attrs.get("worker", "its worker")
+    error = (f"no heartbeat from {worker} within the grace period: its process was killed or "
+             "its machine lost")
+    try:
+        tag_child_run(job, trial.number, dict(trial.params), "FAIL", error, None)
+    except Exception as err:  # the study goes on; the run stays as it was
+        _log.warning("could not mark the MLflow run of stale trial %d: %s", trial.number, err)
+
+
+def parent_run(study: optuna.Study, storage, config: Config, tags: dict[str, str]) -> str:
     """The study's MLflow parent run in this config's tracking store: the one recorded on the
-    study (user attribute `PARENT_RUNS_ATTR`: tracking URI -> run id), else a new one."""
+    study (user attribute `PARENT_RUNS_ATTR`: tracking URI -> run id), else a new one, made
+    under the study's "parent" lock of `storage` (a `StudyStorage`), so processes started
+    together on several machines share one parent."""
+    with storage.lock(storage.get_study_id_from_name(study.study_name), "parent"):
+        return _parent_run(study, config, tags)
+
+
+def _parent_run(study: optuna.Study, config: Config, tags: dict[str, str]) -> str:
     store = tracking.Store.from_config(config)
     client = store.client()
     parents = dict(study.user_attrs.get(PARENT_RUNS_ATTR, {}))

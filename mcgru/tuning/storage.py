@@ -1,43 +1,158 @@
-"""Optuna storages: the default SQLite file, any SQLAlchemy URL (PostgreSQL) shared by workers."""
+"""Optuna storages: the default SQLite file, or a PostgreSQL server that processes on several
+machines share; a study-wide trial budget enforced by the storage itself.
+
+`--trials N` is the study's total: every process of every machine, all states (COMPLETE,
+PRUNED, FAIL, and the RUNNING and WAITING ones that will end in one of those). A trial is
+created only under a lock that the storage's users share, after counting the study's trials
+there (`StudyStorage._create_new_trial`), so no two processes can both take the last slot:
+
+* SQLite (one machine): the file lock ``<db>.trials.lock`` next to the database;
+* PostgreSQL (any number of machines): the advisory lock ``pg_advisory_lock(TRIALS_KEY,
+  study_id)``, held on its own connection while counting and creating; the server releases it
+  when the holder's connection ends, so a killed process cannot leave it taken.
+
+Other databases are refused: their lock is not implemented (nor tested) here.
+
+Trials send a heartbeat every `heartbeat_s` seconds; one whose heartbeat is older than
+``3 * heartbeat_s`` (its process was killed, or its machine lost) is marked FAIL by the next
+process that starts a trial or a `tune` call, and its MLflow run FAILED (`on_stale`).
+"""
 
 from __future__ import annotations
 
 import contextlib
 import logging
 import warnings
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import optuna
+import sqlalchemy
 from sqlalchemy.engine import make_url
 
 from mcgru import locking
 
 DEFAULT_STORAGE = "sqlite:///mlruns/optuna.db"
+HEARTBEAT_S = 60
+"""Default heartbeat interval of a running trial (s); a trial silent for 3 x this is FAIL."""
+GRACE_FACTOR = 3
+TRIALS_KEY = 0x6D637431  # "mct1": PostgreSQL advisory lock class of a study's trial creation
+PARENT_KEY = 0x6D637432  # "mct2": ... of a study's MLflow parent run
+CREATE_KEY = 0x6D637433  # "mct3": ... of the creation of Optuna's tables in a new database
+_KEYS = {"trials": TRIALS_KEY, "parent": PARENT_KEY}
+DIALECTS = ("sqlite", "postgresql")
+
+_log = logging.getLogger("mcgru.tuning")
 
 
-def open_storage(url: str) -> optuna.storages.RDBStorage:
-    """Optuna RDB storage for `url`; SQLite files wait up to 30 s for a lock held by a worker.
+class TrialBudgetSpent(Exception):
+    """The study holds its `--trials` trials: this process starts no more."""
 
-    A SQLite file is opened (its tables created when new) under the lock `<db>.lock`, so
-    processes started together against a new storage do not race creating its tables.
-    Trials send a heartbeat, so one whose process died is marked FAIL by the next worker.
+
+class StudyStorage(optuna.storages.RDBStorage):
+    """An `RDBStorage` that creates a study's new trials only while the study holds fewer
+    than `budget` trials (None: no limit), checked and done under `lock(study_id, "trials")`.
+
+    Trials taken from the queue (WAITING, e.g. `study.enqueue_trial`) were counted when they
+    were enqueued and run without a new check.
     """
+
+    def __init__(self, url: str, *, budget: int | None = None, **kwargs: Any):
+        self.budget = budget
+        super().__init__(url, **kwargs)
+
+    def _create_new_trial(self, study_id: int, template_trial=None):
+        # Every trial creation comes here: RDBStorage.create_new_trial and Optuna's cache in
+        # front of it (_CachedStorage, which `optuna.load_study` adds) both call this method.
+        # tests/test_cluster_optuna.py checks that the budget holds, should Optuna rename it.
+        if self.budget is None or template_trial is not None:
+            return super()._create_new_trial(study_id, template_trial)
+        with self.lock(study_id, "trials"):
+            held = self.get_n_trials(study_id)
+            if held >= self.budget:
+                raise TrialBudgetSpent(f"the study holds {held} of its {self.budget} trials")
+            return super()._create_new_trial(study_id)
+
+    @contextlib.contextmanager
+    def lock(self, study_id: int, purpose: str) -> Iterator[None]:
+        """Hold the study's inter-process lock for `purpose` ("trials" or "parent")."""
+        if self.engine.name == "sqlite":
+            db = Path(self.engine.url.database)
+            with locking.exclusive(db.with_name(f"{db.name}.{purpose}.lock"),
+                                   f"the {purpose} lock of study {study_id} in {db}",
+                                   level=logging.DEBUG):
+                yield
+            return
+        with _advisory_lock(self.engine, _KEYS[purpose], study_id):
+            yield
+
+
+@contextlib.contextmanager
+def _advisory_lock(engine: sqlalchemy.Engine, key: int, sub_key: int) -> Iterator[None]:
+    """PostgreSQL session advisory lock (`key`, `sub_key`), held on a connection of its own."""
+    with engine.connect() as connection:
+        connection.execute(sqlalchemy.text("SELECT pg_advisory_lock(:k, :s)"), {"k": key, "s": sub_key})
+        connection.commit()
+        try:
+            yield
+        finally:
+            connection.execute(sqlalchemy.text("SELECT pg_advisory_unlock(:k, :s)"), {"k": key, "s": sub_key})
+            connection.commit()
+
+
+def open_storage(url: str, *, budget: int | None = None, heartbeat_s: int = HEARTBEAT_S,
+                 on_stale: Callable | None = None) -> StudyStorage:
+    """The Optuna storage of `url` (a `StudyStorage`), its tables created when new.
+
+    A new database's tables are created by one process at a time: under the lock `<db>.lock`
+    (SQLite) or an advisory lock (PostgreSQL), so processes started together against a new
+    storage do not race creating them. SQLite files wait up to 30 s for a lock held by a worker.
+
+    Args:
+        budget: the study's total number of trials (see the module docstring); None: no limit.
+        heartbeat_s: heartbeat interval of running trials (s); grace ``3 * heartbeat_s``.
+        on_stale: called as ``on_stale(study, frozen_trial)`` for each trial this process marks
+            FAIL because its heartbeat stopped.
+
+    Raises:
+        ValueError: a database other than SQLite or PostgreSQL.
+    """
+    dialect = make_url(url).get_backend_name()
+    if dialect not in DIALECTS:
+        raise ValueError(f"storage {public_url(url)!r}: {dialect} is not supported; the study-wide "
+                         f"trial budget needs a lock that {' or '.join(DIALECTS)} provide here")
+    if int(heartbeat_s) < 1:
+        raise ValueError(f"heartbeat must be a whole number of seconds >= 1, got {heartbeat_s!r}")
     engine_kwargs: dict[str, Any] = {}
     lock = contextlib.nullcontext()
-    if url.startswith("sqlite:///"):
-        db = Path(url.removeprefix("sqlite:///"))
+    if dialect == "sqlite":
+        db = Path(make_url(url).database)
         db.parent.mkdir(parents=True, exist_ok=True)
         engine_kwargs = {"connect_args": {"timeout": 30}}
         lock = locking.exclusive(
             db.with_name(db.name + ".lock"), f"the creation of the Optuna storage {db}",
             level=logging.INFO,
         )
+    else:
+        engine_kwargs = {"pool_pre_ping": True}
+        lock = _creation_lock(url)
     with lock, warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        return optuna.storages.RDBStorage(
-            url, engine_kwargs=engine_kwargs, heartbeat_interval=60, grace_period=180
+        return StudyStorage(
+            url, budget=budget, engine_kwargs=engine_kwargs, heartbeat_interval=int(heartbeat_s),
+            grace_period=GRACE_FACTOR * int(heartbeat_s), heartbeat_stale_trial_callback=on_stale,
         )
+
+
+@contextlib.contextmanager
+def _creation_lock(url: str) -> Iterator[None]:
+    engine = sqlalchemy.create_engine(url, poolclass=sqlalchemy.pool.NullPool)
+    try:
+        with _advisory_lock(engine, CREATE_KEY, 0):
+            yield
+    finally:
+        engine.dispose()
 
 
 def public_url(url: str) -> str:
