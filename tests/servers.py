@@ -1,0 +1,153 @@
+"""Real servers for the cluster tests, each started in a temporary directory and stopped after:
+a PostgreSQL cluster (Debian's `postgresql`: initdb, pg_ctl) and `make server` (`mlflow server`), both on
+127.0.0.1 and a free port. Nothing is mocked; a missing server binary skips its tests with a
+message that names it."""
+
+from __future__ import annotations
+
+import contextlib
+import glob
+import os
+import pwd
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+POSTGRES_BINARIES = ("initdb", "pg_ctl", "createdb")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def postgres_bindir() -> Path | str:
+    """The folder holding initdb, pg_ctl and createdb (PATH, then Debian's
+    /usr/lib/postgresql/<version>/bin, newest first), or the name of the first one missing."""
+    found = shutil.which("initdb")
+    folders = ([Path(found).resolve().parent] if found else []) + [
+        Path(d) for d in sorted(glob.glob("/usr/lib/postgresql/*/bin"), reverse=True)]
+    for folder in folders:
+        if all((folder / name).is_file() for name in POSTGRES_BINARIES):
+            return folder
+    for name in POSTGRES_BINARIES:
+        if not any((folder / name).is_file() for folder in folders):
+            return name
+    return POSTGRES_BINARIES[0]
+
+
+def _server_user() -> dict:
+    """subprocess keywords that run the PostgreSQL server as an unprivileged user when we are
+    root (postgres refuses to run as root): Debian's `postgres` user, else `nobody`."""
+    if os.geteuid() != 0:
+        return {}
+    for name in ("postgres", "nobody"):
+        with contextlib.suppress(KeyError):
+            entry = pwd.getpwnam(name)
+            return {"user": entry.pw_uid, "group": entry.pw_gid}
+    pytest.skip("running as root without a 'postgres' or 'nobody' user to run PostgreSQL as")
+
+
+@contextlib.contextmanager
+def postgres_server(database: str = "optuna") -> Iterator[str]:
+    """A PostgreSQL server in a temporary directory, on 127.0.0.1 only, trusting local TCP
+    logins of user `mcgru`; yields the SQLAlchemy URL of database `database`; stopped and
+    removed after."""
+    bindir = postgres_bindir()
+    if not isinstance(bindir, Path):
+        pytest.skip(f"PostgreSQL server binary {bindir!r} not found (Debian: apt-get install -y "
+                    "postgresql; .ci/run installs it)")
+    as_user = _server_user()
+    root = Path(tempfile.mkdtemp(prefix="mcgru-postgres-"))
+    if as_user:
+        os.chown(root, as_user["user"], as_user["group"])
+    data, log = root / "data", root / "server.log"
+    port = free_port()
+
+    def run(*command):
+        result = subprocess.run([str(bindir / command[0]), *map(str, command[1:])], cwd=root,
+                                capture_output=True, text=True, timeout=120, **as_user)
+        if result.returncode != 0:
+            raise RuntimeError(f"{command[0]} failed ({result.returncode}): {result.stderr}"
+                               f"{log.read_text() if log.exists() else ''}")
+
+    started = False
+    try:
+        run("initdb", "-D", data, "-U", "mcgru", "--auth=trust", "-E", "UTF8", "--no-sync")
+        run("pg_ctl", "-D", data, "-l", log, "-w", "-t", "60", "-o",
+            f"-c listen_addresses=127.0.0.1 -c port={port} -c unix_socket_directories={root} "
+            "-c fsync=off -c max_connections=100", "start")
+        started = True
+        run("createdb", "-h", "127.0.0.1", "-p", port, "-U", "mcgru", database)
+        yield f"postgresql+psycopg2://mcgru@127.0.0.1:{port}/{database}"
+    finally:
+        if started:
+            run("pg_ctl", "-D", data, "-m", "fast", "-w", "-t", "60", "stop")
+        shutil.rmtree(root, ignore_errors=True)
+
+
+REPOSITORY = Path(__file__).resolve().parents[1]
+
+
+def make_server_command(**variables: str) -> str:
+    """The shell command that `make server` runs with these Makefile variables (``make -n``, the
+    environment's stamp taken as up to date): the tests start the server users start."""
+    if shutil.which("make") is None:
+        pytest.skip("'make' not found: the tracking server is started through `make server`")
+    venv = Path(sys.executable).parent.parent
+    result = subprocess.run(
+        ["make", "-s", "-n", "-o", str(venv / ".installed"), "server", f"VENV={venv}",
+         *(f"{key}={value}" for key, value in variables.items())],
+        cwd=REPOSITORY, capture_output=True, text=True, timeout=60, check=True)
+    return result.stdout.strip()
+
+
+@contextlib.contextmanager
+def mlflow_server(root: Path) -> Iterator[str]:
+    """`make server` (`mlflow server`) over an SQLite backend and an artifact folder under
+    `root`, on 127.0.0.1 and a free port, one worker; yields its http URL; stopped (SIGTERM,
+    then SIGKILL) after."""
+    root.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    command = make_server_command(SERVER_STORE=f"sqlite:///{root}/mlflow.db",
+                                  SERVER_ARTIFACTS=str(root / "artifacts"), SERVER_HOST="127.0.0.1",
+                                  SERVER_PORT=str(port), SERVER_OPTS="--workers 1")
+    log = open(root / "server.log", "w")
+    server = subprocess.Popen(
+        ["bash", "-c", f"exec {command}"], cwd=root,
+        stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+        # no GenAI job runner (its consumer processes): tracking needs none of it
+        env={**os.environ, "MLFLOW_TRACKING_URI": "", "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                with urllib.request.urlopen(f"{url}/health", timeout=2) as response:
+                    if response.status == 200:
+                        break
+            except OSError:
+                pass
+            if server.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"mlflow server did not start: {(root / 'server.log').read_text()}")
+            time.sleep(0.5)
+        yield url
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(server.pid, signal.SIGTERM)
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait()
+        log.close()

@@ -1,0 +1,150 @@
+"""Optuna across machines, on a real PostgreSQL server this module starts (tests/servers.py):
+independent `mcgru tune` processes share one study and its --trials budget; a process killed
+mid-trial loses that trial only (FAIL, its MLflow run FAILED) and a restarted one goes on; the
+budget holds when processes race for the last trials (SQLite and PostgreSQL)."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import optuna
+import pytest
+from mlflow import MlflowClient
+from optuna.trial import TrialState
+
+from mcgru import tuning
+from mcgru.data import build_dataset
+from mcgru.tuning.results import state_counts
+from budget_race import race_for_trials
+from servers import postgres_server
+
+SPACE = """
+defaults:
+  objective: {metric: val/loss, direction: minimize}
+  sampler: {seed: 3, n_startup_trials: 2}
+  pruner: {name: none}
+  parameters:
+    model.hidden_size: {type: int, low: 4, high: 12}
+    model.num_layers: {type: int, low: 1, high: 2}
+models:
+  mcgru: {}
+"""
+HEARTBEAT_S = 2  # grace 6 s
+
+
+@pytest.fixture(scope="module")
+def postgres():
+    with postgres_server() as url:
+        yield url
+
+
+def _env() -> dict:
+    return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+
+
+def _trials(url: str, name: str) -> list[optuna.trial.FrozenTrial]:
+    return optuna.load_study(study_name=name, storage=url).get_trials(deepcopy=False)
+
+
+def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial_only(
+        postgres, tmp_path):
+    """Two `mcgru tune --trials 5` processes (as on two machines) on one PostgreSQL study; the
+    first is SIGKILLed while its trial runs and started again once that trial's heartbeat is
+    stale: the study ends with exactly 5 trials, the killed one FAIL, no trial left running."""
+    space = tmp_path / "space.yaml"
+    space.write_text(SPACE)
+    tracking_uri = f"sqlite:///{tmp_path}/mlruns/mlflow.db"
+    build_dataset("linear", "smoke", data_dir=tmp_path / "data", progress=False)
+    command = [
+        sys.executable, "-m", "mcgru", "tune", "linear", "--model", "mcgru", "--preset", "smoke",
+        "--trials", "5", "--storage", postgres, "--study", "shared", "--search-space", str(space),
+        "--tuned-dir", str(tmp_path / "tuned"), "--heartbeat", str(HEARTBEAT_S),
+        "--set", f"tracking.tracking_uri={tracking_uri}", "--set", f"data.data_dir={tmp_path / 'data'}",
+    ]
+
+    def start(name):
+        return subprocess.Popen(command, env=_env(), stdout=open(tmp_path / f"{name}.log", "w"),
+                                stderr=subprocess.STDOUT, cwd=tmp_path)
+
+    first, second = start("first"), start("second")
+    processes = [first, second]
+    try:
+        worker = f"{socket.gethostname()}:{first.pid}"
+        deadline = time.monotonic() + 240
+        killed = None
+        while killed is None:
+            assert time.monotonic() < deadline, "the first process never ran a trial"
+            assert first.poll() is None, (tmp_path / "first.log").read_text()
+            with_first = [t for t in _trials(postgres, "shared") if t.user_attrs.get("worker") == worker
+                          and t.state == TrialState.RUNNING] if _has_study(postgres) else []
+            if with_first:
+                time.sleep(1.0)  # well inside its training
+                first.send_signal(signal.SIGKILL)
+                first.wait()
+                killed = with_first[0].number
+            time.sleep(0.2)
+        time.sleep(3 * HEARTBEAT_S + 1)  # the killed trial's heartbeat is now stale
+        restarted = start("restarted")
+        processes.append(restarted)
+        for process, name in ((second, "second"), (restarted, "restarted")):
+            assert process.wait(timeout=300) == 0, (tmp_path / f"{name}.log").read_text()
+    finally:
+        for process in processes:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+
+    trials = _trials(postgres, "shared")
+    states = {t.number: t.state.name for t in trials}
+    assert sorted(states) == [0, 1, 2, 3, 4]  # exactly --trials, over all three processes
+    assert states[killed] == "FAIL"
+    assert {state for n, state in states.items() if n != killed} <= {"COMPLETE"}  # no pruner
+    assert len({t.user_attrs["worker"] for t in trials}) >= 2
+    # one MLflow parent for the three processes; the killed trial's run FAILED, with the reason
+    study = optuna.load_study(study_name="shared", storage=postgres)
+    [parent] = study.user_attrs[tuning.PARENT_RUNS_ATTR].values()
+    client = MlflowClient(tracking_uri)
+    children = {int(r.data.tags["optuna.trial"]): r for r in client.search_runs(
+        [client.get_run(parent).info.experiment_id],
+        filter_string=f"tags.mlflow.parentRunId = '{parent}'")}
+    assert sorted(children) == [0, 1, 2, 3, 4]
+    assert children[killed].info.status == "FAILED"
+    assert "heartbeat" in children[killed].data.tags["optuna.error"]
+    assert all(children[n].info.status == "FINISHED" for n in states if n != killed)
+    print(f"\nPostgreSQL study: --trials 5 requested, {len(trials)} stored, states "
+          f"{dict(sorted(state_counts(trials).items()))}, killed trial {killed}")
+
+
+def _has_study(url: str) -> bool:
+    return "shared" in optuna.get_all_study_names(url)
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_the_budget_holds_when_processes_race_for_the_last_trials(backend, postgres, tmp_path):
+    """Four processes released at once, each creating trials without any training in between:
+    together they create exactly the budget, whatever the interleaving."""
+    url = f"sqlite:///{tmp_path}/race.db" if backend == "sqlite" else postgres
+    name = f"race-{backend}"
+    optuna.create_study(study_name=name, storage=tuning.open_storage(url))
+    context = multiprocessing.get_context("spawn")
+    ready, go, made = context.Barrier(5), context.Event(), context.Queue()
+    racers = [context.Process(target=race_for_trials, args=(url, name, 40, ready, go, made)) for _ in range(4)]
+    for racer in racers:
+        racer.start()
+    try:
+        ready.wait(timeout=120)
+        go.set()
+        counts = [made.get(timeout=120) for _ in racers]
+    finally:
+        for racer in racers:
+            racer.join(timeout=30)
+            if racer.is_alive():
+                racer.kill()
+    assert sum(counts) == 40 and len(_trials(url, name)) == 40
+    assert sum(c > 0 for c in counts) >= 2  # they did race
