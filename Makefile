@@ -11,6 +11,12 @@ STRATEGY ?=
 TUNED   ?=
 SET     ?=
 VENV    ?= .venv
+# make server: the shared MLflow tracking server (README "Beyond one machine")
+SERVER_STORE     ?= sqlite:///mlruns/mlflow.db
+SERVER_ARTIFACTS ?= ./mlruns/artifacts
+SERVER_HOST      ?= 127.0.0.1
+SERVER_PORT      ?= 5000
+SERVER_OPTS      ?=
 PYTHON  ?= python3
 # torch is installed first and on its own: the CPU wheel on these machines' disk by default;
 # set TORCH_SPEC (e.g. TORCH_SPEC='torch>=2.4') to use another build.
@@ -25,7 +31,7 @@ TRAIN_FLAGS = --model $(MODEL) --preset $(PRESET) \
 	$(if $(TUNED),--tuned) $(foreach s,$(SET),--set $(s))
 
 .DEFAULT_GOAL := help
-.PHONY: help venv test test-slow data train compare tune ui bench gpu-check clean
+.PHONY: help venv test test-slow data train compare tune ui server bench gpu-check clean
 
 help: ## list the targets
 	@awk 'BEGIN {FS = ":.*## "} /^[a-z-]+:.*## / {printf "  make %-10s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -61,6 +67,10 @@ tune: $(STAMP) ## Optuna study: make tune CASE=column MODEL=mcgru TRIALS=20 WORK
 ui: $(STAMP) ## open the MLflow UI on 127.0.0.1 over ./mlruns
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db \
 		--default-artifact-root ./mlruns/artifacts --host 127.0.0.1 --port 5000
+
+server: $(STAMP) ## MLflow tracking server: SERVER_HOST=0.0.0.0 SERVER_PORT= SERVER_STORE= SERVER_ARTIFACTS=
+	$(VENV)/bin/mlflow server --backend-store-uri $(SERVER_STORE) \
+		--artifacts-destination $(SERVER_ARTIFACTS) --host $(SERVER_HOST) --port $(SERVER_PORT) $(SERVER_OPTS)
 
 bench: $(STAMP) ## speed benchmarks: MC-GRU vs GRU training step, surrogate vs simulator per response -> bench.json
 	$(MCGRU) bench --out bench.json

@@ -4,14 +4,14 @@ One call = one MLflow run: fit with Lightning (any devices/strategy; EarlyStoppi
 ModelCheckpoint on `val/loss`), then, on this process only, the final test over every test
 sample exactly once (a one-device Trainer over the best Lightning checkpoint), the per-subset
 table and figures, the predictions and the exported checkpoint.
-Under `strategy="ddp"` Lightning re-launches the calling script for ranks > 0: those processes
-find the run id in `MCGRU_RUN_ID` (so there is exactly one run) and return `{}` after fitting.
+Several processes (`strategy="ddp"`, whose launcher re-runs the calling script for the other
+devices; `trainer.num_nodes` > 1, one `torchrun` or SLURM task per node): global rank 0 alone
+opens, logs, tests and finishes the run; the other ranks only fit and return `{}`.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import signal
 import sys
 import warnings
@@ -31,7 +31,6 @@ from mcgru.metrics import VAL_LOSS
 
 __all__ = ["train", "load_config", "datamodule", "Interrupted"]
 
-RUN_ID_ENV = "MCGRU_RUN_ID"
 LAST_CHECKPOINT = "last.ckpt"
 
 
@@ -91,61 +90,75 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
     """
     config = config if isinstance(config, Config) else validate(config)
     store = tracking.Store.from_config(config)
-    relaunched = int(os.environ.get("LOCAL_RANK", "0")) > 0 and RUN_ID_ENV in os.environ
     pl.seed_everything(config.seed, workers=True, verbose=False)
     dm = datamodule(config)
+    # the folders of both ModelCheckpoints are set below on global rank 0, which alone writes
+    # checkpoints; Lightning broadcasts rank 0's folder to every rank when fitting starts
+    checkpoint = ModelCheckpoint(filename="best-{epoch}", monitor=VAL_LOSS, mode="min", save_top_k=1)
+    # every epoch, for --resume (save_last=True writes only when the best improves, Lightning 2.6)
+    latest = ModelCheckpoint(filename=LAST_CHECKPOINT.removesuffix(".ckpt"), monitor=None, save_top_k=1,
+                             enable_version_counter=False)
+    trainer = pl.Trainer(
+        **config.trainer.trainer_kwargs(), logger=False,
+        callbacks=[checkpoint, latest, EarlyStopping(VAL_LOSS, patience=config.trainer.patience),
+                   StopOnNonFiniteLoss(), *extra_callbacks],
+        default_root_dir=store.checkpoint_dir, enable_model_summary=False,
+        enable_progress_bar=sys.stderr.isatty())
+    # Lightning knows this process's global rank before fitting, however it was started (its
+    # own DDP launcher, torchrun on each node, SLURM, ddp_spawn's parent): rank 0 alone opens,
+    # logs and finishes the one MLflow run; the other ranks (other devices, other nodes) never
+    # need its id.
+    leader = trainer.global_rank == 0
     client = store.client()
-    if resume_run_id is not None and not relaunched and not continue_finished:
+    if resume_run_id is not None and leader and not continue_finished:
         status = client.get_run(resume_run_id).info.status
         if status == "FINISHED":
             raise ValueError(f"run {resume_run_id} is FINISHED: it was tested and its results are logged; "
                              "resuming would train on from its last epoch and test and log it again. Pass "
                              "--continue-finished (continue_finished=True) to do that, e.g. with a larger "
                              "--max-epochs")
-    if relaunched:
-        run_id = os.environ[RUN_ID_ENV]
-    else:
+    run_id = None
+    if leader:
         dm.prepare_data()  # build (or find) the dataset before a run exists
         if resume_run_id is not None:
             run_id = resume_run_id
             client.update_run(run_id, status="RUNNING")
         else:
             run_id = tracking.open_run(store, config, name=run_name, parent_run_id=parent_run_id)
-        os.environ[RUN_ID_ENV] = run_id
-    checkpoint_dir = store.checkpoint_dir / run_id
-    resume_from = _last_checkpoint(client, run_id) if resume_run_id is not None else None
-    if not relaunched:
+        checkpoint_dir = store.checkpoint_dir / run_id
+        checkpoint.dirpath = latest.dirpath = str(checkpoint_dir)
         client.set_tag(run_id, tracking.TAG_CHECKPOINT_DIR, str(checkpoint_dir))
-
-    checkpoint = ModelCheckpoint(dirpath=checkpoint_dir, filename="best-{epoch}", monitor=VAL_LOSS,
-                                 mode="min", save_top_k=1)
-    # every epoch, for --resume (save_last=True writes only when the best improves, Lightning 2.6)
-    latest = ModelCheckpoint(dirpath=checkpoint_dir, filename=LAST_CHECKPOINT.removesuffix(".ckpt"),
-                             monitor=None, save_top_k=1, enable_version_counter=False)
+        trainer.logger = MLFlowLogger(experiment_name=config.tracking.experiment,
+                                      tracking_uri=store.tracking_uri, run_id=run_id)
+    # every rank loads the checkpoint it resumes from: across nodes its folder must be shared
+    resume_from = _last_checkpoint(client, resume_run_id) if resume_run_id is not None else None
     module = SurrogateModule.from_config(config)
-    trainer = pl.Trainer(
-        **config.trainer.trainer_kwargs(),
-        logger=MLFlowLogger(experiment_name=config.tracking.experiment,
-                            tracking_uri=store.tracking_uri, run_id=run_id),
-        callbacks=[checkpoint, latest, EarlyStopping(VAL_LOSS, patience=config.trainer.patience),
-                   StopOnNonFiniteLoss(), *extra_callbacks],
-        default_root_dir=checkpoint_dir, enable_model_summary=False,
-        enable_progress_bar=sys.stderr.isatty())
     try:
         trainer.fit(module, datamodule=dm, ckpt_path=resume_from)
     except BaseException as err:
         stopped = isinstance(err, NonFiniteLossError) or (  # spawned ranks' errors come wrapped
-            isinstance(err, Exception) and STOP_REASON_TAG in client.get_run(run_id).data.tags)
+            leader and isinstance(err, Exception) and STOP_REASON_TAG in client.get_run(run_id).data.tags)
         if not stopped:  # a non-finite loss goes on to test the best checkpoint so far
-            if not relaunched:
+            if leader:
                 client.set_terminated(run_id, "FAILED" if isinstance(err, Exception) else "KILLED")
             signum = _signal_of(err)
             if signum is not None:
                 raise Interrupted(run_id, signum) from err
             raise
-    if relaunched or trainer.global_rank != 0:
+    _leave_process_group()
+    if not leader:
         return {}
     return _finish(config, store, run_id, checkpoint, log_checkpoint)
+
+
+def _leave_process_group() -> None:
+    """End this process's part in the fit's process group (ddp, torchrun, SLURM; ddp_spawn's
+    parent holds none): the test that follows on rank 0 alone must not wait for the other
+    ranks, which have returned (a one-device Trainer's barriers use the default group)."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
 
 
 def _last_checkpoint(client, run_id: str) -> str:
@@ -188,5 +201,4 @@ def _finish(config: Config, store, run_id, checkpoint: ModelCheckpoint, log_chec
         path = checkpoints.export(best, Path(checkpoint.dirpath) / "best.pt", metrics)
         client.log_artifact(run_id, str(path), Path(tracking.CHECKPOINT_ARTIFACT).parent.as_posix())
     client.set_terminated(run_id, "FINISHED")
-    os.environ.pop(RUN_ID_ENV, None)
     return {**metrics, "run_id": run_id}

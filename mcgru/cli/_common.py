@@ -45,6 +45,28 @@ def print_metrics(metrics: dict) -> None:
         print(f"{key:18s} {value:.6g}" if isinstance(value, float) else f"{key:18s} {value}")
 
 
+def tracking_arguments(parser) -> None:
+    """--tracking-uri and --set tracking.KEY=VALUE: the store of a run id (evaluate, predict)."""
+    parser.add_argument("--tracking-uri", help="store of a RUN_ID, e.g. http://host:5000 "
+                        "(= --set tracking.tracking_uri=...; default: the local sqlite store)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="tracking override, e.g. tracking.tracking_uri=http://host:5000 (repeatable)")
+
+
+def tracking_uri(args) -> str | None:
+    """The tracking URI of `tracking_arguments` (None: the default store); other keys refused."""
+    from mcgru.config import parse_override
+
+    uri = None
+    for text in args.overrides:
+        parsed = parse_override(text)
+        if list(parsed) != ["tracking"] or list(parsed["tracking"]) != ["tracking_uri"]:
+            raise ValueError(f"--set {text}: this command takes tracking.tracking_uri only (the model's "
+                             "own config comes with its checkpoint)")
+        uri = str(parsed["tracking"]["tracking_uri"])
+    return args.tracking_uri or uri
+
+
 def checkpoint_source(source: str, tracking_uri: str | None) -> tuple[Path, str | None, object]:
     """(local checkpoint path, run id or None, store) of a checkpoint file or a run id."""
     from mcgru import tracking

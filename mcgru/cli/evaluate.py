@@ -18,7 +18,7 @@ def register(subparsers) -> None:
     evaluate.add_argument("source", metavar="RUN_ID_OR_CHECKPOINT")
     evaluate.add_argument("--ground-motions", default="farfield", choices=GROUND_MOTION_SETS,
                           help="nearfield: the out-of-distribution near-field records")
-    evaluate.add_argument("--tracking-uri", help="default: the training config's store")
+    _common.tracking_arguments(evaluate)
     evaluate.set_defaults(handler=_evaluate)
 
 
@@ -28,7 +28,7 @@ def _evaluate(args) -> int:
     from mcgru.evaluation import evaluate
     from mcgru.training import datamodule
 
-    path, run_id, store = _common.checkpoint_source(args.source, args.tracking_uri)
+    path, run_id, store = _common.checkpoint_source(args.source, _common.tracking_uri(args))
     module = checkpoints.load(path)
     config = validate(module.hparams.config)
     dm = datamodule(config, scalers=module.scalers, ground_motion_set=args.ground_motions)

@@ -24,7 +24,7 @@ def register(subparsers) -> None:
     predict.add_argument("--out", required=True, type=Path, help="CSV file to write")
     predict.add_argument("--allow-extrapolation", action="store_true",
                          help="predict even outside the training ranges (with a warning)")
-    predict.add_argument("--tracking-uri", help="store of RUN_ID (default: the config's)")
+    _common.tracking_arguments(predict)
     predict.set_defaults(handler=_predict)
 
 
@@ -39,7 +39,7 @@ def _predict(args) -> int:
     for name in ("pga", "mass", "stiffness"):
         if not (np.isfinite(getattr(args, name)) and getattr(args, name) > 0):
             raise ValueError(f"--{name} must be a finite number > 0, got {getattr(args, name)!r}")
-    path, _, _ = _common.checkpoint_source(args.source, args.tracking_uri)
+    path, _, _ = _common.checkpoint_source(args.source, _common.tracking_uri(args))
     module = checkpoints.load(path)
     problems = checkpoints.outside_training(module.ranges(), mass=args.mass, stiffness=args.stiffness,
                                             pga=args.pga)

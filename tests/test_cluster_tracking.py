@@ -1,0 +1,177 @@
+"""A shared tracking server, for real: one `mlflow server` process per module (tests/servers.py)
+on a free local port, artifacts served over HTTP. A training run and a 2-worker tuning smoke log
+their metrics, per-subset table and checkpoint through it; `mcgru evaluate RUN_ID` downloads
+that checkpoint back; a 2-node, 1-process-per-node gloo job (torchrun on localhost) gives exactly
+one run whose test covers every test sample once."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from mlflow import MlflowClient
+
+from mcgru import tracking
+from mcgru.cli import main
+from mcgru.config import TrackingConfig, load_config
+from mcgru.data import build_dataset
+from mcgru.training import datamodule
+from servers import free_port, mlflow_server
+
+SPACE = """
+defaults:
+  objective: {metric: val/loss, direction: minimize}
+  sampler: {seed: 5, n_startup_trials: 2}
+  pruner: {name: none}
+  parameters:
+    model.hidden_size: {type: int, low: 4, high: 12}
+models:
+  mcgru: {}
+"""
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mlflow-server")
+    with mlflow_server(root) as url:
+        yield url, root
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("data")
+    build_dataset("linear", "smoke", data_dir=directory, progress=False)
+    return directory
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _files(client: MlflowClient, run_id: str, path: str | None = None) -> dict[str, int]:
+    """{artifact path: size in bytes} of a run, recursively, as the server lists them."""
+    files = {}
+    for info in client.list_artifacts(run_id, path):
+        files.update(_files(client, run_id, info.path) if info.is_dir else {info.path: info.file_size})
+    return files
+
+
+def _served_file(root: Path, run_id: str, artifact: str) -> Path:
+    [path] = (root / "artifacts").glob(f"*/{run_id}/artifacts/{artifact}")
+    return path
+
+
+def test_a_training_run_logs_over_http_and_evaluate_downloads_its_checkpoint(
+        server, data_dir, tmp_path, capsys):
+    url, root = server
+    overrides = [f"tracking.tracking_uri={url}", f"data.data_dir={data_dir}",
+                 f"tracking.checkpoint_dir={tmp_path / 'checkpoints'}", "tracking.experiment=http-train"]
+    assert main(["train", "linear", "--preset", "smoke", *(f"--set={o}" for o in overrides)]) == 0
+    run_id = capsys.readouterr().out.split("run_id")[1].split()[0]
+    client = MlflowClient(url)
+    run = client.get_run(run_id)
+    assert run.info.status == "FINISHED" and run.info.artifact_uri.startswith("mlflow-artifacts:")
+    assert {"val/loss", "test/r2", "test/mae", "test/n_samples"} <= set(run.data.metrics)
+    assert len(client.get_metric_history(run_id, "val/loss")) == 2
+    files = _files(client, run_id)
+    assert {"checkpoint/best.pt", "test/subsets.csv", "test/subsets.json", "test/predictions.npz",
+            "config.yaml"} <= set(files)
+    # the bytes went over HTTP into the server's own artifact folder
+    served = _served_file(root, run_id, "checkpoint/best.pt")
+    assert served.stat().st_size == files["checkpoint/best.pt"] > 0
+    table = _served_file(root, run_id, "test/subsets.csv").read_text().splitlines()
+    dm = datamodule(load_config("linear", "mcgru", "smoke", overrides))
+    dm.setup("test")
+    assert len(table) == 1 + len(dm.structure_table("test"))
+
+    # evaluate RUN_ID: the checkpoint comes back over HTTP, the evaluation goes into the run
+    assert main(["evaluate", run_id, "--set", f"tracking.tracking_uri={url}"]) == 0
+    assert "farfield/r2" in capsys.readouterr().out
+    downloaded = tracking.download(tracking.Store.from_config(TrackingConfig(tracking_uri=url)),
+                                   run_id, tracking.CHECKPOINT_ARTIFACT)
+    assert hashlib.sha256(downloaded.read_bytes()).digest() == hashlib.sha256(served.read_bytes()).digest()
+    after = _files(client, run_id)
+    assert "farfield/subsets.csv" in after
+    assert client.get_run(run_id).data.metrics["farfield/r2"] == pytest.approx(run.data.metrics["test/r2"])
+    print(f"\ntracking server round trip: run {run_id}, artifacts (bytes): "
+          + ", ".join(f"{k} {after[k]}" for k in ("checkpoint/best.pt", "test/subsets.csv",
+                                                   "test/subsets.json", "test/predictions.npz")))
+
+
+def test_a_two_worker_tuning_smoke_logs_its_trials_over_http(server, data_dir, tmp_path):
+    url, root = server
+    space = tmp_path / "space.yaml"
+    space.write_text(SPACE)
+    assert main([
+        "tune", "linear", "--model", "mcgru", "--preset", "smoke", "--trials", "2", "--workers", "2",
+        "--storage", f"sqlite:///{tmp_path}/optuna.db", "--study", "http", "--search-space", str(space),
+        "--tuned-dir", str(tmp_path / "tuned"), "--set", f"tracking.tracking_uri={url}",
+        "--set", f"data.data_dir={data_dir}", "--set", f"tracking.checkpoint_dir={tmp_path / 'ckpt'}",
+        "--set", "tracking.experiment=http-tune"]) == 0
+    client = MlflowClient(url)
+    experiment = client.get_experiment_by_name("http-tune")
+    runs = client.search_runs([experiment.experiment_id])
+    [parent] = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
+    assert len(children) == 2 and all(r.info.status == "FINISHED" for r in children)
+    assert all("test/r2" in r.data.metrics and "optuna.value" in r.data.metrics for r in children)
+    best = min(children, key=lambda r: r.data.metrics["optuna.value"])
+    assert "checkpoint/best.pt" in _files(client, best.info.run_id)  # the best keeps it
+    assert "test/subsets.csv" in _files(client, best.info.run_id)
+    assert "plots/optimization_history.png" in _files(client, parent.info.run_id)
+    assert _served_file(root, best.info.run_id, "checkpoint/best.pt").stat().st_size > 0
+
+
+def test_two_nodes_one_process_each_give_one_run_testing_every_sample_once(server, tmp_path):
+    """torchrun on localhost as two nodes (--node-rank 0 and 1), gloo, each node with its own
+    data and checkpoint folders (no shared file system): one MLflow run, opened and tested by
+    global rank 0; node 1 writes no checkpoint."""
+    url, _ = server
+    port = free_port()
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo", "PYTHONUNBUFFERED": "1"}
+
+    def node(rank: int) -> subprocess.Popen:
+        return subprocess.Popen([
+            sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--nproc-per-node", "1",
+            "--node-rank", str(rank), "--master-addr", "127.0.0.1", "--master-port", str(port),
+            "-m", "mcgru", "train", "linear", "--preset", "smoke", "--strategy", "ddp",
+            "--num-nodes", "2", "--devices", "1", "--accelerator", "cpu",
+            "--set", f"tracking.tracking_uri={url}", "--set", "tracking.experiment=two-nodes",
+            "--set", f"data.data_dir={tmp_path / f'data-{rank}'}",
+            "--set", f"tracking.checkpoint_dir={tmp_path / f'checkpoints-{rank}'}",
+        ], env=env, cwd=tmp_path, stdout=open(tmp_path / f"node-{rank}.log", "w"), stderr=subprocess.STDOUT)
+
+    nodes = [node(0), node(1)]
+    try:
+        codes = [process.wait(timeout=400) for process in nodes]
+    finally:
+        for process in nodes:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    logs = [(tmp_path / f"node-{rank}.log").read_text() for rank in (0, 1)]
+    assert codes == [0, 0], logs
+    client = MlflowClient(url)
+    [run] = client.search_runs([client.get_experiment_by_name("two-nodes").experiment_id])
+    assert run.info.status == "FINISHED"
+    assert f"run_id             {run.info.run_id}" in logs[0] and "test/n_samples" not in logs[1]
+    config = load_config("linear", "mcgru", "smoke", [f"data.data_dir={tmp_path / 'data-0'}"])
+    dm = datamodule(config)
+    dm.setup("test")
+    assert run.data.metrics["test/n_samples"] == len(dm.dataset("test"))
+    store = tracking.Store.from_config(TrackingConfig(tracking_uri=url))
+    predictions = np.load(tracking.download(store, run.info.run_id, tracking.PREDICTIONS_ARTIFACT))
+    assert len(predictions["prediction"]) == len(dm.dataset("test"))
+    assert list((tmp_path / "checkpoints-0" / run.info.run_id).glob("best-*.ckpt"))
+    assert not list((tmp_path / "checkpoints-1").rglob("*.ckpt"))
+    print(f"\n2-node run: {run.info.run_id} (test/n_samples {int(run.data.metrics['test/n_samples'])})")
