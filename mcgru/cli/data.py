@@ -27,6 +27,9 @@ def register(subparsers) -> None:
                       help="one structure in every split (the case's fixed_structures, e.g. baseline)")
     data.add_argument("--ground-motions", choices=cases.GROUND_MOTION_SETS, default="farfield",
                       help="test records: farfield (default) or an out-of-distribution near-field set")
+    data.add_argument("--scheduler", metavar="ADDRESS",
+                      help="run the column's analyses on a Dask distributed cluster, e.g. tcp://host:8786 "
+                           "(default: $MCGRU_SCHEDULER, else a local process pool); same data either way")
     data.set_defaults(handler=run_data)
 
     simulate = subparsers.add_parser(
@@ -50,7 +53,8 @@ def run_data(args: argparse.Namespace) -> int:
 
     try:
         path, built = find_or_build(args.case, args.preset, data_dir=args.data_dir,
-                                    ground_motion_set=args.ground_motions, fixed_structure=args.fixed_structure)
+                                    ground_motion_set=args.ground_motions, fixed_structure=args.fixed_structure,
+                                    scheduler=args.scheduler)
     except KeyboardInterrupt:
         print("mcgru data: interrupted; run the same command again to resume", file=sys.stderr)
         return 130

@@ -69,6 +69,9 @@ class Simulator:
         examples: typical structures ({input: [n]}) and a PGA (g) for benchmarks.
         batched: one ``simulate_iter`` computes many rows at once (the SDOF oscillators); False
             when every analysis is a process of its own (the column).
+        distributed: ``simulate_iter`` takes ``scheduler=`` (a Dask distributed scheduler's
+            address or client) and runs its analyses on that cluster (the column); the
+            vectorised simulators run in the calling process.
     """
 
     name: str
@@ -80,6 +83,7 @@ class Simulator:
     examples: Mapping[str, tuple[float, ...]]
     example_pga_g: float
     batched: bool
+    distributed: bool = False
 
     @property
     def input_names(self) -> tuple[str, ...]:

@@ -11,7 +11,9 @@ docs/column.md. This module is the public, batch interface:
 
 OpenSees keeps one global model per process, so analyses run in worker processes
 (``ProcessPoolExecutor``, "spawn" context: a calling script needs ``if __name__ == "__main__":``),
-one analysis per task, each with a wall-clock limit.
+one analysis per task, each with a wall-clock limit; or, with ``scheduler=``, as tasks on the
+worker processes of a Dask distributed cluster (`mcgru.simulate._dask`), one analysis at a time
+per worker process.
 OpenSees is imported only in those workers (and by `properties` / `cyclic_pushover`, which build
 one model in the calling process): ``import mcgru`` never loads it.
 
@@ -137,17 +139,23 @@ def _init_worker(started) -> None:
     global _started
     _started = started
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is handled by the parent
-    # OpenSees' warnings (one per failed Newton attempt) would bury the progress bar; the status
-    # and reason of each analysis say what happened.
+    _quiet()
+
+
+def _quiet() -> None:
+    """OpenSees' warnings (one per failed Newton attempt) would bury the progress bar; the
+    status and reason of each analysis say what happened."""
     model.import_opensees().logFile(os.devnull, "-noEcho")
 
 
 def _run_one(index: int, ag: np.ndarray, dt: float, height: float, axial_ratio: float, options: dict):
     _started.put((os.getpid(), index, time.monotonic()))
-    displacement, status, reason = model.transient(
-        model.import_opensees(), ag, dt, height, axial_ratio, **options
-    )
-    return index, displacement, status, reason
+    return (index, *_analysis(ag, dt, height, axial_ratio, options))
+
+
+def _analysis(ag: np.ndarray, dt: float, height: float, axial_ratio: float, options: dict):
+    """One analysis in this (worker) process -> (displacement [T] m, status, reason)."""
+    return model.transient(model.import_opensees(), ag, dt, height, axial_ratio, **options)
 
 
 # --- parent side -------------------------------------------------------------------------------
@@ -184,10 +192,14 @@ def simulate_iter(
     tolerance: float = model.DEFAULT_TOLERANCE,
     section=None,
     geometric_transformation: str = "pdelta",
+    scheduler=None,
 ) -> Iterator[tuple[int, np.ndarray, str, str]]:
     """Run the analyses in worker processes; the iterator yields each as it completes (any order).
 
-    Args: as `simulate`.
+    Args: as `simulate`, and ``scheduler``: None (a local pool of ``workers`` processes), or a
+        Dask distributed scheduler's address (``tcp://host:8786``) or a `distributed.Client`:
+        one task per analysis on that cluster's workers (`mcgru.simulate._dask`; ``workers`` is
+        then unused), with the same statuses and time limits.
 
     Returns:
         An iterator of (row index, displacement [T] m, status, reason), exactly once per row.
@@ -196,6 +208,11 @@ def simulate_iter(
     ag, dt, heights, ratios, options = _check_inputs(
         ground_acceleration, dt, height, axial_ratio, time_limit_s, collapse_drift, tolerance, workers,
         section, geometric_transformation)
+    if scheduler is not None:
+        from mcgru.simulate import _dask
+
+        return _dask.iterate(_analysis, ag, dt, heights, ratios, options, scheduler,
+                             deadline_s=options["time_limit_s"] + WATCHDOG_GRACE_S, init=_quiet)
     n_workers = min(int(workers or os.cpu_count() or 1), ag.shape[0])
     return _iterate(ag, dt, heights, ratios, n_workers, options)
 
@@ -341,5 +358,6 @@ SIMULATOR = Simulator(
                       StructureInput("axial_ratio", "axial_ratio", "P / (f'c A_g)")),
     simulate_iter=simulate_iter, properties=structure_properties, model_options=MODEL_OPTIONS,
     sources=("mcgru.simulate.column", "mcgru.simulate._column_model", "mcgru.simulate._inputs"),
+    distributed=True,
     examples={"height": (1.6, 2.1), "axial_ratio": (0.38, 0.15)},  # Table 10's test columns 1 and 3
     example_pga_g=0.3, batched=False)

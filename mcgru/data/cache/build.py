@@ -35,6 +35,9 @@ from mcgru.data.cache.summary import summarize
 from mcgru.data.cases import SPLITS, DatasetSpec
 
 logger = logging.getLogger("mcgru.data.cache")
+SCHEDULER_ENV = "MCGRU_SCHEDULER"
+"""Environment variable naming the Dask scheduler of builds not given one (any command that
+builds a dataset: data, train, tune, compare)."""
 NETWORK_INPUTS = ("mass", "stiffness")
 """What the networks are fed about a structure (`/structures`); a simulator's other structure
 inputs are stored as ``/structure_properties``."""
@@ -71,10 +74,12 @@ def build_dataset(
     fixed_structure: str | None = None,
     progress: bool = True,
     on_chunk=None,
+    scheduler=None,
 ) -> Path:
     """Find or build (resuming) the dataset of a case -> path of its HDF5 file (see `find_or_build`)."""
     return find_or_build(case, preset, data_dir=data_dir, ground_motion_set=ground_motion_set,
-                         fixed_structure=fixed_structure, progress=progress, on_chunk=on_chunk)[0]
+                         fixed_structure=fixed_structure, progress=progress, on_chunk=on_chunk,
+                         scheduler=scheduler)[0]
 
 
 def find_or_build(
@@ -86,6 +91,7 @@ def find_or_build(
     fixed_structure: str | None = None,
     progress: bool = True,
     on_chunk=None,
+    scheduler=None,
 ) -> tuple[Path, bool]:
     """Find or build (resuming) the dataset of a case -> (path of its HDF5 file, built now).
 
@@ -98,6 +104,10 @@ def find_or_build(
         progress: show a tqdm progress bar while simulating.
         on_chunk: called as ``on_chunk(analyses_saved, analyses_total)`` after each saved
             part; an exception it raises interrupts the build like Ctrl-C (it stays resumable).
+        scheduler: a Dask distributed scheduler (``tcp://host:8786``, or a `distributed.Client`)
+            that runs the analyses of a simulator that can be distributed (the column); None:
+            ``$MCGRU_SCHEDULER`` if set, else a local pool. Where the analyses run does not
+            enter the dataset's hash: the results are the same, bit for bit.
 
     Raises:
         ValueError: unknown names (listing the valid choices), before any work.
@@ -116,10 +126,12 @@ def find_or_build(
                              fixed_structure=fixed_structure)
         if found is not None:
             return found, False
-        return _build(case, preset, directory, ground_motion_set, fixed_structure, progress, on_chunk, stale)
+        return _build(case, preset, directory, ground_motion_set, fixed_structure, progress, on_chunk, stale,
+                      scheduler or os.environ.get(SCHEDULER_ENV) or None)
 
 
-def _build(case, preset, directory, ground_motion_set, fixed_structure, progress, on_chunk, stale):
+def _build(case, preset, directory, ground_motion_set, fixed_structure, progress, on_chunk, stale,
+           scheduler=None):
     """`find_or_build` under the dataset's lock: resolve the dataset in full (records, hash);
     reuse a verified file of that hash, else build it, resuming saved parts. `stale` is the
     owner record of a process that died holding the lock (None normally)."""
@@ -142,7 +154,7 @@ def _build(case, preset, directory, ground_motion_set, fixed_structure, progress
     structures, properties = _structure_inputs(spec)
     cells = _cells(spec)
     responses, status, reason = _simulate_resumable(
-        spec, records, properties, cells, sidecar(path, ".parts"), progress, on_chunk
+        spec, records, properties, cells, sidecar(path, ".parts"), progress, on_chunk, scheduler
     )
     tmp = sidecar(path, ".tmp")
     with h5py.File(tmp, "w") as f:
@@ -247,7 +259,7 @@ def _load_parts(parts_dir: Path, n_rows: int) -> dict[int, tuple]:
     return saved
 
 
-def _simulate_resumable(spec, records, properties, cells, parts_dir, progress, on_chunk):
+def _simulate_resumable(spec, records, properties, cells, parts_dir, progress, on_chunk, scheduler=None):
     """Simulate every triple, saving results in parts; reuse the parts of an interrupted run.
 
     The simulator's ``simulate_iter`` runs every missing analysis; each ``spec.chunk_size``
@@ -283,7 +295,7 @@ def _simulate_resumable(spec, records, properties, cells, parts_dir, progress, o
     try:
         missing = np.array([r for r in range(n) if r not in saved], dtype=np.int64)
         if len(missing):
-            _simulate_missing(spec, records, properties, everything[missing], missing, save)
+            _simulate_missing(spec, records, properties, everything[missing], missing, save, scheduler)
     except BaseException:
         logger.warning("build of %s %s interrupted with %d of %d analyses saved in %s; run it again to resume",
                        spec.case, spec.preset, len(saved), n, parts_dir)
@@ -298,14 +310,22 @@ def _simulate_resumable(spec, records, properties, cells, parts_dir, progress, o
             {s: reason[split_of == i] for i, s in enumerate(SPLITS)})
 
 
-def _simulate_missing(spec, records, properties, triples, rows, save):
+def _simulate_missing(spec, records, properties, triples, rows, save, scheduler=None):
     """Run the analyses of ``triples`` [m, 3] (dataset rows ``rows`` [m]) through the
-    simulator's ``simulate_iter``, saving every ``spec.chunk_size`` completions and, on any
-    interruption, those already finished."""
+    simulator's ``simulate_iter`` (on ``scheduler``'s cluster when the simulator can be
+    distributed), saving every ``spec.chunk_size`` completions and, on any interruption, those
+    already finished."""
     s = triples[:, 0]
-    results = spec.simulator_contract().simulate_iter(
+    simulator = spec.simulator_contract()
+    where = {}
+    if scheduler is not None and simulator.distributed:
+        where = {"scheduler": scheduler}
+        logger.info("running %d %s analyses on the Dask scheduler %s", len(rows), simulator.name, scheduler)
+    elif scheduler is not None:
+        logger.info("%s is vectorised: it runs in this process, not on %s", simulator.name, scheduler)
+    results = simulator.simulate_iter(
         _ground_motions(spec, records, triples), spec.dt, **{k: v[s] for k, v in properties.items()},
-        **spec.simulator_params)
+        **spec.simulator_params, **where)
     buffer = []
 
     def flush():
