@@ -42,7 +42,8 @@ def test_a_wheel_installed_outside_the_checkout_trains_from_an_empty_directory(t
     wheel = next(dist.glob("mcgru-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
     for shipped in ("mcgru/configs/train/column.yaml", "mcgru/configs/cases/column.yaml",
-                    "mcgru/configs/records.yaml", "mcgru/configs/search_space.yaml"):
+                    "mcgru/configs/records.yaml", "mcgru/configs/search_space.yaml",
+                    "mcgru/tuning/study.py"):
         assert shipped in names
 
     venv = tmp_path / "venv"
