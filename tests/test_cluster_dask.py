@@ -1,5 +1,7 @@
 """Column analyses on Dask distributed, for real: a `LocalCluster` of 2 worker processes (one
-thread each) for this module. A dataset built there is bit for bit the local pool's; an
+thread each) for this module. A smoke dataset built there is bit for bit the local pool's (OpenSees's
+last bits depend on each process's earlier analyses, so larger builds, local ones included, may
+differ in a float32 ulp here and there: README "Beyond one machine"); an
 interrupted build resumes from its parts, running only what is missing; statuses and time limits
 are the local pool's; a worker process killed mid-analysis costs nothing but a rerun."""
 
@@ -79,8 +81,7 @@ def test_statuses_and_time_limits_are_the_local_pools(cluster):
                                                       scheduler=client) if s == "ok"}
     local = column.simulate(records, DT, [1.6, 2.1], [0.38, 0.1], workers=2, progress=False)
     # OpenSees' float64 result depends on what the process analysed before, in the last bits
-    # (~1e-13 relative; the local pool with 1 or 2 workers differs as much), far below the float32
-    # that a dataset stores: the build test above compares whole datasets bit for bit)
+    # (~1e-13 relative; the local pool with 1 or 2 workers differs as much): compared to 1e-11
     np.testing.assert_allclose(np.stack([ok[0], ok[1]]), local.displacement, rtol=1e-11, atol=1e-15)
 
 

@@ -29,7 +29,7 @@ def register(subparsers) -> None:
                       help="test records: farfield (default) or an out-of-distribution near-field set")
     data.add_argument("--scheduler", metavar="ADDRESS",
                       help="run the column's analyses on a Dask distributed cluster, e.g. tcp://host:8786 "
-                           "(default: $MCGRU_SCHEDULER, else a local process pool); same data either way")
+                           "(default: $MCGRU_SCHEDULER, else a local process pool); the same dataset either way")
     data.set_defaults(handler=run_data)
 
     simulate = subparsers.add_parser(

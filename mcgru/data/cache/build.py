@@ -9,7 +9,9 @@ parts.
 Builds are resumable: the simulator's results are saved every ``chunk_size`` completions (the
 case config) as ``<file>.parts/part-NNNNN.npz``; an interrupted build (Ctrl-C, kill, an
 exception) leaves those parts, and the next call simulates only what is missing. Every row is an
-independent analysis, so the result equals an uninterrupted build bit for bit. The HDF5 file is
+independent analysis, so the result equals an uninterrupted build (bit for bit for the SDOF
+simulators; the column's OpenSees results depend in their last bits on what the worker process
+analysed before, in the local pool as on a Dask cluster: README "Beyond one machine"). The HDF5 file is
 written to ``<file>.tmp`` and renamed when complete, so a final name never holds a partial file.
 No branch on a case here: each simulator meets the contract of `mcgru.simulate.Simulator`.
 """
@@ -107,7 +109,8 @@ def find_or_build(
         scheduler: a Dask distributed scheduler (``tcp://host:8786``, or a `distributed.Client`)
             that runs the analyses of a simulator that can be distributed (the column); None:
             ``$MCGRU_SCHEDULER`` if set, else a local pool. Where the analyses run does not
-            enter the dataset's hash: the results are the same, bit for bit.
+            enter the dataset's hash: the results are the same (up to the last bits, which
+            the column's OpenSees analyses never guarantee, even in the local pool).
 
     Raises:
         ValueError: unknown names (listing the valid choices), before any work.
