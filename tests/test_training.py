@@ -182,7 +182,7 @@ def test_a_case_can_set_its_own_preset_values_over_the_generic_preset(tmp_path):
     mine = tmp_path / "mine.yaml"
     mine.write_text("trainer:\n  max_epochs: 5\n")
     quick = load_config("column", "mcgru", "quick")
-    assert quick.trainer.max_epochs == 160 and quick.data.train_window_epochs == 100  # column's quick
+    assert quick.trainer.max_epochs == 75 and quick.trainer.patience == 40  # column's quick
     assert quick.trainer.check_val_every_n_epoch == 1  # the generic quick preset
     assert load_config("column", "mcgru", "paper").trainer.max_epochs == 400  # the case layer
     assert load_config("linear", "mcgru", "quick").trainer.max_epochs == 40  # no section: generic
