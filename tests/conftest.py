@@ -16,27 +16,41 @@ import types  # noqa: E402
 import pytest  # noqa: E402
 
 
+@contextlib.contextmanager
+def _one_torch_thread():
+    """Tiny smoke networks run fastest on one thread (and do not oversubscribe shared CPUs)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """torch on one thread for a module (``pytestmark = pytest.mark.usefixtures("one_thread")``)."""
+    with _one_torch_thread():
+        yield
+
+
 @pytest.fixture(scope="session")
 def comparison(tmp_path_factory):
     """`mcgru compare bouc_wen --preset smoke --models gru lstm mcgru` into a store of its own
     (for tests/test_comparison.py and the UI test): root, overrides, exit code, printed table,
     the client, the parent run and the children by model."""
-    import torch
     from mlflow.tracking import MlflowClient
 
     from mcgru.cli import main
 
     root = tmp_path_factory.mktemp("comparison")
     overrides = [f"tracking.tracking_uri=sqlite:///{root}/mlflow.db", f"data.data_dir={root / 'data'}"]
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny smoke networks run fastest on one thread
     printed = io.StringIO()
-    try:
-        with contextlib.redirect_stdout(printed):
-            code = main(["compare", "bouc_wen", "--preset", "smoke", "--models", "gru", "lstm", "mcgru",
-                         *[a for o in overrides for a in ("--set", o)]])
-    finally:
-        torch.set_num_threads(threads)
+    with _one_torch_thread(), contextlib.redirect_stdout(printed):
+        code = main(["compare", "bouc_wen", "--preset", "smoke", "--models", "gru", "lstm", "mcgru",
+                     *[a for o in overrides for a in ("--set", o)]])
     client = MlflowClient(f"sqlite:///{root}/mlflow.db")
     experiment = client.get_experiment_by_name("mcgru")
     runs = client.search_runs([experiment.experiment_id]) if experiment else []

@@ -32,13 +32,7 @@ ARTIFACTS = {"config.yaml", "checkpoint/best.pt", "test/subsets.csv", "test/subs
              "test/predictions.npz"}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny smoke networks run fastest on one thread (and do not oversubscribe shared CPUs)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -67,21 +67,10 @@ def find_dataset(
     return None
 
 
-def build_dataset(
-    case: str,
-    preset: str = "paper",
-    *,
-    data_dir=None,
-    ground_motion_set: str = "farfield",
-    fixed_structure: str | None = None,
-    progress: bool = True,
-    on_chunk=None,
-    scheduler=None,
-) -> Path:
-    """Find or build (resuming) the dataset of a case -> path of its HDF5 file (see `find_or_build`)."""
-    return find_or_build(case, preset, data_dir=data_dir, ground_motion_set=ground_motion_set,
-                         fixed_structure=fixed_structure, progress=progress, on_chunk=on_chunk,
-                         scheduler=scheduler)[0]
+def build_dataset(case: str, preset: str = "paper", **options) -> Path:
+    """Find or build (resuming) the dataset of a case -> path of its HDF5 file; ``options`` are
+    those of `find_or_build`."""
+    return find_or_build(case, preset, **options)[0]
 
 
 def find_or_build(
