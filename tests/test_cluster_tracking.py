@@ -119,7 +119,10 @@ def test_a_two_worker_tuning_smoke_logs_its_trials_over_http(server, data_dir, t
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
     assert len(children) == 2 and all(r.info.status == "FINISHED" for r in children)
     assert all("test/r2" in r.data.metrics and "optuna.value" in r.data.metrics for r in children)
-    best = min(children, key=lambda r: r.data.metrics["optuna.value"])
+    # the study's best trial, as the parent run names it: two trials may tie (the smoke preset
+    # can give equal values), and then Optuna's best is the first of them, not min()'s pick
+    [best] = [r for r in children if r.data.tags["optuna.trial"] == parent.data.tags["optuna.best_trial"]]
+    assert best.data.metrics["optuna.value"] == min(r.data.metrics["optuna.value"] for r in children)
     assert "checkpoint/best.pt" in _files(client, best.info.run_id)  # the best keeps it
     assert "test/subsets.csv" in _files(client, best.info.run_id)
     assert "plots/optimization_history.png" in _files(client, parent.info.run_id)
