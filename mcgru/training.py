@@ -22,7 +22,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-from mcgru import checkpoints, tracking
+from mcgru import checkpoints, progress, tracking
 from mcgru.config import Config, load_config, validate
 from mcgru.data import CaseDataModule
 from mcgru.evaluation import evaluate
@@ -98,12 +98,13 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
     # every epoch, for --resume (save_last=True writes only when the best improves, Lightning 2.6)
     latest = ModelCheckpoint(filename=LAST_CHECKPOINT.removesuffix(".ckpt"), monitor=None, save_top_k=1,
                              enable_version_counter=False)
+    terminal = sys.stderr.isatty()  # the bar on a terminal; one line per epoch on stdout always
     trainer = pl.Trainer(
         **config.trainer.trainer_kwargs(), logger=False,
         callbacks=[checkpoint, latest, EarlyStopping(VAL_LOSS, patience=config.trainer.patience),
-                   StopOnNonFiniteLoss(), *extra_callbacks],
+                   StopOnNonFiniteLoss(), *progress.callbacks(bar=terminal), *extra_callbacks],
         default_root_dir=store.checkpoint_dir, enable_model_summary=False,
-        enable_progress_bar=sys.stderr.isatty())
+        enable_progress_bar=terminal)
     # Lightning knows this process's global rank before fitting, however it was started (its
     # own DDP launcher, torchrun on each node, SLURM, ddp_spawn's parent): rank 0 alone opens,
     # logs and finishes the one MLflow run; the other ranks (other devices, other nodes) never

@@ -1,0 +1,119 @@
+"""Progress of a fit anyone can read: one line per epoch on stdout and the run's ETA in the bar.
+
+`EpochLine` prints, on global rank 0, with or without a terminal (nohup, SLURM, CI, a pipe)::
+
+    epoch  3/40  train/loss 0.01234  val/r2 0.851  val/mae 2.31 mm  elapsed 5m12s  eta 31m05s
+
+`RunProgressBar` is Lightning's tqdm bar with that ETA of the whole run (``run_eta``) in its
+postfix. Both time the epochs of this process only (a resumed run's earlier epochs are not
+timed here) and cap the ETA at what is left of ``trainer.max_time`` (then marked ``(max_time)``).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import lightning.pytorch as pl
+from lightning.pytorch.callbacks import Timer, TQDMProgressBar
+from lightning.pytorch.callbacks.progress.tqdm_progress import Tqdm
+
+from mcgru.metrics import TRAIN_LOSS, VAL_MAE, VAL_R2, unit
+
+__all__ = ["EpochLine", "RunProgressBar", "callbacks", "eta_seconds", "format_duration"]
+
+MM_PER_UNIT = {"m": 1e3}[unit(VAL_MAE)]
+"""Millimetres per unit of `val/mae` (metres)."""
+
+
+def eta_seconds(elapsed: float, epochs_done: int, epochs_total: int, time_left: float | None = None) -> float:
+    """Seconds until the fit ends: the `epochs_total - epochs_done` epochs left at the mean epoch
+    time so far (`elapsed` s over `epochs_done` epochs, both counted in this process), at most
+    `time_left` s (what is left of max_time; none left = 0)."""
+    eta = (epochs_total - epochs_done) * elapsed / epochs_done
+    return eta if time_left is None else min(eta, max(time_left, 0.0))
+
+
+def format_duration(seconds: float) -> str:
+    """``12m05s``, or ``1h02m05s`` from an hour on (rounded to the second)."""
+    minutes, secs = divmod(round(seconds), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}h{minutes:02d}m{secs:02d}s" if hours else f"{minutes}m{secs:02d}s"
+
+
+class RunClock:
+    """Wall time since this process started training, and the run's ETA from it."""
+
+    def start(self, trainer: pl.Trainer) -> None:
+        """At `on_train_start` (a resumed fit starts at its restored epoch)."""
+        self.started, self.first_epoch = time.monotonic(), trainer.current_epoch
+
+    def elapsed(self) -> float:
+        """Seconds since `start`."""
+        return time.monotonic() - self.started
+
+    def eta(self, trainer: pl.Trainer, epochs_completed: int) -> str | None:
+        """``31m05s`` (``3m00s (max_time)`` when max_time ends the fit first) once the run has
+        `epochs_completed` epochs, at least one of them in this process; else None."""
+        done = epochs_completed - self.first_epoch
+        if done < 1:
+            return None
+        timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+        left = timer.time_remaining() if timer is not None else None
+        seconds = eta_seconds(self.elapsed(), done, trainer.max_epochs - self.first_epoch, left)
+        return format_duration(seconds) + (" (max_time)" if left is not None and seconds >= left else "")
+
+
+class EpochLine(pl.Callback):
+    """Prints one flushed line per epoch to stdout on global rank 0: epoch N/max_epochs,
+    `train/loss` (1), `val/r2` (1) and `val/mae` (mm) of that epoch, elapsed time, run ETA."""
+
+    def __init__(self):
+        self.clock = RunClock()
+        self.validated_epoch: int | None = None
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self.clock.start(trainer)
+
+    def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if not trainer.sanity_checking:
+            self.validated_epoch = trainer.current_epoch
+
+    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        # Lightning 2.6 runs an epoch's validation inside its training epoch, before this hook
+        if not trainer.is_global_zero:
+            return
+        epoch, total, metrics = trainer.current_epoch + 1, trainer.max_epochs, trainer.callback_metrics
+        parts = [f"epoch {epoch:>{len(str(total))}}/{total}",
+                 f"{TRAIN_LOSS} {float(metrics[TRAIN_LOSS]):.4g}"]
+        if self.validated_epoch == trainer.current_epoch:
+            parts += [f"{VAL_R2} {float(metrics[VAL_R2]):.3f}",
+                      f"{VAL_MAE} {float(metrics[VAL_MAE]) * MM_PER_UNIT:.3g} mm"]
+        else:
+            parts.append("val not run this epoch")
+        parts += [f"elapsed {format_duration(self.clock.elapsed())}", f"eta {self.clock.eta(trainer, epoch)}"]
+        Tqdm.write("  ".join(parts))  # clears and redraws a bar on the terminal
+        sys.stdout.flush()
+
+
+class RunProgressBar(TQDMProgressBar):
+    """Lightning's tqdm bar, its postfix led by the ETA of the whole run (``run_eta``), from the
+    second epoch of this process on."""
+
+    def __init__(self):
+        super().__init__()
+        self.clock = RunClock()
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        super().on_train_start(trainer, pl_module)
+        self.clock.start(trainer)
+
+    def get_metrics(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> dict:
+        # also called by the sanity check's validation, before training (and the clock) started
+        eta = None if trainer.sanity_checking else self.clock.eta(trainer, trainer.current_epoch)
+        return {**({"run_eta": eta} if eta else {}), **super().get_metrics(trainer, pl_module)}
+
+
+def callbacks(bar: bool) -> list[pl.Callback]:
+    """`EpochLine`, and `RunProgressBar` if `bar` (stderr is a terminal)."""
+    return [EpochLine(), *([RunProgressBar()] if bar else [])]
