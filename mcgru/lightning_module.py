@@ -22,7 +22,8 @@ from torch import nn
 from mcgru.config import OptimConfig, section
 from mcgru.data.scaling import Scalers
 from mcgru.evaluation import Evaluation
-from mcgru.metrics import TRAIN_LOSS, VAL_LOSS, displacement_metrics, masked_pearson, valid_steps
+from mcgru.metrics import (TRAIN_LOSS, VAL_LOSS, SubsetR2, val_r2_key, displacement_metrics, masked_pearson,
+                           valid_steps)
 from mcgru.models import build_model
 
 STOP_REASON_TAG = "mcgru.stop_reason"
@@ -78,6 +79,8 @@ class SurrogateModule(pl.LightningModule):
         self.scalers = Scalers(structure_size=model.get("structure_size", 2))
         self.register_buffer("train_ranges", torch.full((len(TRAIN_RANGES), 2), float("nan"), dtype=torch.float64))
         self.val_metrics = displacement_metrics("val")
+        self.val_structures: dict[int, str] = {}  # structure_id -> name, of the validation split
+        self.val_subset_r2: SubsetR2 | None = None  # `val/<index>/r2`, made at setup
         self.test_prefix = "test"
         self.evaluation: Evaluation | None = None
 
@@ -95,6 +98,9 @@ class SurrogateModule(pl.LightningModule):
         if dm is None or getattr(dm, "fitted_scalers", None) is None:
             return
         self.scalers.load_state_dict(dm.fitted_scalers.state_dict())
+        if stage in ("fit", "validate"):
+            self.val_structures = {row["structure_id"]: row["name"] for row in dm.structure_table("val")}
+            self.val_subset_r2 = SubsetR2(max(self.val_structures, default=-1) + 1)
         if stage == "fit":
             ranges = dm.train_ranges()
             self.train_ranges.copy_(torch.tensor([ranges[key] for key in TRAIN_RANGES], dtype=torch.float64))
@@ -138,6 +144,17 @@ class SurrogateModule(pl.LightningModule):
         prediction, target = valid_steps(batch["mask"], prediction, batch["response"])
         self.val_metrics.update(self._metres(prediction), self._metres(target))
         self.log_dict(self.val_metrics, on_epoch=True, batch_size=batch_size)
+        if self.val_subset_r2 is not None:  # per validation structure: [B, T, 1] ids of every value
+            subset = batch["structure_id"][:, None, None].expand_as(batch["mask"])
+            self.val_subset_r2.update(self._metres(prediction), self._metres(target),
+                                      valid_steps(batch["mask"], subset)[0].flatten())
+
+    def on_validation_epoch_end(self) -> None:
+        if self.val_subset_r2 is None:
+            return
+        r2 = self.val_subset_r2.compute()  # [n], synchronised over ranks
+        self.val_subset_r2.reset()
+        self.log_dict({val_r2_key(name): float(r2[s]) for s, name in self.val_structures.items()})
 
     def on_test_epoch_start(self) -> None:
         self._test_metrics = displacement_metrics(self.test_prefix, sync=False).to(self.device)

@@ -10,7 +10,7 @@ whether a surrogate sees a structure pass the truncation drift (collapses includ
 from __future__ import annotations
 
 import torch
-from torchmetrics import MeanAbsoluteError, MeanSquaredError, MetricCollection, R2Score
+from torchmetrics import MeanAbsoluteError, MeanSquaredError, Metric, MetricCollection, R2Score
 from torchmetrics.functional.classification import binary_stat_scores
 
 TRAIN_LOSS = "train/loss"
@@ -18,6 +18,9 @@ VAL_LOSS = "val/loss"
 VAL_MSE = "val/mse"
 VAL_MAE = "val/mae"
 VAL_R2 = "val/r2"
+VAL_R2_OF = "val/{}/r2"
+"""`val/r2` of one validation structure, by its index: `val/1/r2` for structure `val/1`
+(`val_r2_key`)."""
 TEST_MSE = "test/mse"
 TEST_MAE = "test/mae"
 TEST_R2 = "test/r2"
@@ -48,6 +51,11 @@ UNITS: dict[str, tuple[str, str]] = {
 ``1`` is dimensionless. The keys of `mcgru.comparison` runs (``<model>/mae``) use the same names."""
 
 
+def val_r2_key(structure: str) -> str:
+    """`VAL_R2_OF` of a validation structure's name (``"val/1"`` -> ``"val/1/r2"``)."""
+    return VAL_R2_OF.format(structure.rpartition("/")[2])
+
+
 def unit(key: str) -> str:
     """Unit of metric ``key`` (``"test/mae"`` -> ``"m"``); ``"?"`` for a key not in `UNITS`."""
     return UNITS.get(key.rsplit("/", 1)[-1], ("?", ""))[0]
@@ -64,6 +72,30 @@ class PooledR2(R2Score):
 
     def compute(self) -> torch.Tensor:
         tss = self.sum_squared_error - self.sum_error ** 2 / self.total
+        return 1 - self.residual / tss
+
+
+class SubsetR2(Metric):
+    """`PooledR2` of each subset (structure) at once: update with flat prediction, target [N]
+    (metres) and the subset index [N] of each value (0 .. n_subsets - 1); compute -> [n_subsets]
+    (NaN for a subset with no value or a constant target). Sums reduce over DDP ranks."""
+
+    full_state_update = False
+
+    def __init__(self, n_subsets: int, **kwargs):
+        super().__init__(**kwargs)
+        for name in ("count", "sum_target", "sum_target_squared", "residual"):
+            self.add_state(name, torch.zeros(n_subsets, dtype=torch.float64), dist_reduce_fx="sum")
+
+    def update(self, prediction: torch.Tensor, target: torch.Tensor, subset: torch.Tensor) -> None:
+        target, prediction = target.double(), prediction.double()
+        self.count.index_add_(0, subset, torch.ones_like(target))
+        self.sum_target.index_add_(0, subset, target)
+        self.sum_target_squared.index_add_(0, subset, target.square())
+        self.residual.index_add_(0, subset, (target - prediction).square())
+
+    def compute(self) -> torch.Tensor:
+        tss = self.sum_target_squared - self.sum_target.square() / self.count
         return 1 - self.residual / tss
 
 

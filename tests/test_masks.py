@@ -19,7 +19,7 @@ from mcgru import reports, resources
 from mcgru.data import CaseDataModule, build_dataset, cache, cases
 from mcgru.evaluation import evaluate
 from mcgru.lightning_module import SurrogateModule
-from mcgru.metrics import masked_pearson, r2_score
+from mcgru.metrics import SubsetR2, masked_pearson, r2_score
 from mcgru.simulate import column
 
 
@@ -174,6 +174,22 @@ def test_r2_of_millimetre_displacements_is_not_rounded_to_one():
     by_hand = 1 - torch.sum((prediction - target) ** 2) / torch.sum((target - target.mean()) ** 2)
     assert 0.5 < by_hand < 0.999
     assert float(r2_score(prediction, target)) == pytest.approx(float(by_hand), rel=1e-5)
+
+
+def test_r2_per_subset_is_the_r2_of_each_subset_alone():
+    """`SubsetR2` (val/<structure>/r2) on mm-scale data in two updates equals `r2_score` of each
+    subset's values; a subset with no value is NaN."""
+    generator = torch.Generator().manual_seed(0)
+    target = torch.randn(300, generator=generator, dtype=torch.float64) * 1e-3
+    prediction = target + torch.randn(300, generator=generator, dtype=torch.float64) * 3e-4
+    subset = torch.randint(0, 3, (300,), generator=generator) * 2  # subsets 0, 2, 4 of 6
+    metric = SubsetR2(6)
+    metric.update(prediction[:120], target[:120], subset[:120])
+    metric.update(prediction[120:], target[120:], subset[120:])
+    r2 = metric.compute()
+    for s in (0, 2, 4):
+        assert float(r2[s]) == pytest.approx(float(r2_score(prediction[subset == s], target[subset == s])), rel=1e-12)
+    assert torch.isnan(r2[[1, 3, 5]]).all()
 
 
 def test_masked_pearson_of_full_rows_is_pearson():

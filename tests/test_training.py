@@ -88,6 +88,14 @@ def test_every_model_trains_and_leaves_a_complete_run(model, store_root, data_di
     epochs = [m.step for m in client.get_metric_history(run.info.run_id, keys.VAL_LOSS)]
     assert len(epochs) == config.trainer.max_epochs  # one value per epoch
     assert len(client.get_metric_history(run.info.run_id, keys.TRAIN_LOSS)) == len(epochs)
+    # val R² per validation structure, every epoch; pooled over the structures it is val/r2
+    dm = datamodule(config)
+    dm.setup("fit")
+    names = [row["name"] for row in dm.structure_table("val")]
+    assert names
+    for name in names:
+        history = client.get_metric_history(run.info.run_id, keys.val_r2_key(name))
+        assert [m.step for m in history] == epochs and all(math.isfinite(m.value) for m in history), name
     assert ARTIFACTS <= artifact_files(client, run.info.run_id)
 
 
