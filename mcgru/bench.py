@@ -1,13 +1,23 @@
-"""`make bench`: training-step time of MC-GRU vs `torch.nn.GRU`, surrogate vs simulator per response.
+"""`make bench`: training-step time of MC-GRU vs `torch.nn.GRU` with a roofline, surrogate vs
+simulator per response.
 
-Training step = forward + MSE backward + Adam step on one batch [B, T, 1] (paper: B = 64,
-T = 1500), median of several repeats after warm-up, for
-- `mcgru` (this package's fused implementation of eq. 2-6),
-- `gru` (`torch.nn.GRU` of the same hidden size and layers: C++ loop on CPU, cuDNN on GPU),
-- `naive_mcgru` (eq. 2-6 one step at a time under autograd, `mcgru.models.reference`: the
+Training step = forward + MSE backward + Adam step on one batch [B, T, 1] (B = 32, T = 1500,
+hidden 64, 2 layers: the column's paper-scale training), median of several repeats after
+warm-up, for
+- `mcgru`: what `MCGRU` runs on this device (on a CPU the compiled scan of
+  `mcgru.models.cpu_scan`, on CUDA the Triton scan),
+- `mcgru_loop`: the same network on the torch loop (`mcgru.models.mcgru.SCAN = "loop"`),
+- `gru`: `torch.nn.GRU` of the same hidden size and layers (oneDNN on a CPU, cuDNN on a GPU),
+- `naive_mcgru`: eq. 2-6 one step at a time under autograd (`mcgru.models.reference`: the
   straightforward formulation, and the reference the tests hold the fast one to).
-On CPU it runs with torch's default thread count and with one thread. Times are medians of
+On a CPU it runs with torch's default thread count and with one thread, after
+`mcgru.memory.keep_freed_memory` (as `train` does). Times are medians of
 `torch.utils.benchmark.Timer` measurements (which synchronise CUDA).
+
+Roofline: `training_flops` counts the matrix products of a step from the sizes (the same count
+for MC-GRU and a GRU: three gates of H units each); the peak is the same process's float32
+matrix product `sgemm_peak_flops` at 2048 x 2048 x 2048 with the same threads; each model's
+fraction of peak is its FLOPs per second over that peak.
 
 Inference per response: the surrogate's forward pass over a batch divided by its size, against
 every registered simulator (`mcgru.simulate.REGISTRY`) on its example structures; a simulator
@@ -34,17 +44,18 @@ import torch
 import torch.utils.benchmark as benchmark
 from torch import nn
 
-from mcgru import simulate
+from mcgru import memory, simulate
 from mcgru.groundmotions import DT
 from mcgru.models import build_model
 from mcgru.models.reference import reference_forward
 from mcgru.units import G
 
-FULL = dict(batch=64, steps=1500, hidden=64, layers=2, repeats=3, warmup=1,
-            sdof_responses=1000, column_analyses=2, surrogate_batch=64)
+FULL = dict(batch=32, steps=1500, hidden=64, layers=2, repeats=5, warmup=1,
+            sdof_responses=1000, column_analyses=2, surrogate_batch=64, gemm=2048)
 QUICK = dict(batch=4, steps=50, hidden=8, layers=2, repeats=2, warmup=1,
-             sdof_responses=20, column_analyses=1, surrogate_batch=20)
-"""Sizes of a full (paper-sized) and a quick (seconds-long) run."""
+             sdof_responses=20, column_analyses=1, surrogate_batch=20, gemm=256)
+"""Sizes of a full (paper-sized) and a quick (seconds-long) run; `gemm`: the side of the
+square matrix product that measures the peak."""
 
 
 def _naive(network: nn.Module) -> nn.Module:
@@ -73,20 +84,48 @@ def _median_seconds(runs: dict[str, Callable[[], object]], repeats: int, warmup:
 
 
 def training_step_seconds(sizes: dict, device: torch.device, seed: int = 0) -> dict[str, float]:
-    """Median seconds of one Adam training step for mcgru, gru and naive_mcgru."""
+    """Median seconds of one Adam training step for mcgru, mcgru_loop, gru and naive_mcgru."""
     generator = torch.Generator().manual_seed(seed)
     shape = (sizes["batch"], sizes["steps"], 1)
     ground_motion = torch.rand(shape, generator=generator).mul(2).sub(1).to(device)
     structure = torch.rand(sizes["batch"], 2, generator=generator).mul(2).sub(1).to(device)
     target = torch.rand(shape, generator=generator).mul(2).sub(1).to(device)
-    networks = {
-        "mcgru": build_model("mcgru", hidden_size=sizes["hidden"], num_layers=sizes["layers"]),
-        "gru": build_model("gru", hidden_size=sizes["hidden"], num_layers=sizes["layers"]),
-        "naive_mcgru": _naive(build_model("mcgru", hidden_size=sizes["hidden"], num_layers=sizes["layers"])),
-    }
+    networks = {name: _network(name, sizes, device) for name in ("mcgru", "mcgru_loop", "gru")}
+    networks["naive_mcgru"] = _naive(build_model("mcgru", hidden_size=sizes["hidden"], num_layers=sizes["layers"]))
     steps = {name: _training_step(network.to(device).train(), ground_motion, structure, target)
              for name, network in networks.items()}
     return _median_seconds(steps, sizes["repeats"], sizes["warmup"], device)
+
+
+def training_flops(batch: int, steps: int, hidden: int, layers: int, inputs: int = 1, outputs: int = 1) -> int:
+    """Floating-point operations of the matrix products of one training step (forward and
+    backward; 2 per multiply-add) of a 3-gate recurrent network, MC-GRU or GRU alike.
+
+    Per layer, N = batch x steps rows, I its input size (``inputs``, then ``hidden``):
+    the input projection 2·N·I·3H forward, the same for its weight gradient and, above the
+    first layer, for its input's gradient; the recurrent products 2·N·H·3H forward, as much for
+    the gradient through them and as much for their weight gradients. The head adds
+    2·N·H·O forward, weight gradient and input gradient. The structure channel (B·S·H) and the
+    elementwise gate arithmetic are left out.
+    """
+    rows, gates = batch * steps, 3 * hidden
+    flops = 0
+    for layer in range(layers):
+        width = inputs if layer == 0 else hidden
+        flops += 2 * rows * width * gates * (3 if layer > 0 else 2)  # forward, weight grad, input grad
+        flops += 3 * 2 * rows * hidden * gates  # recurrent: forward, grad through, weight grads
+    return flops + 3 * 2 * rows * hidden * outputs
+
+
+def sgemm_peak_flops(size: int, device: torch.device, repeats: int = 5) -> float:
+    """float32 FLOP/s of one square matrix product of side ``size`` on ``device`` (torch.mm:
+    MKL / oneDNN on a CPU, cuBLAS on CUDA) with torch's current threads, the best of ``repeats``."""
+    generator = torch.Generator().manual_seed(0)
+    a, b = (torch.randn(size, size, generator=generator).to(device) for _ in range(2))
+    timer = benchmark.Timer(stmt="torch.mm(a, b)", globals={"torch": torch, "a": a, "b": b},
+                            num_threads=torch.get_num_threads())
+    timer.timeit(1)  # warm-up
+    return 2 * size ** 3 / min(timer.timeit(1).mean for _ in range(repeats))
 
 
 def _training_step(network: nn.Module, ground_motion, structure, target) -> Callable[[], None]:
@@ -194,16 +233,23 @@ def run(out: str | Path = "bench.json", *, quick: bool = False, device: str | No
         raise ValueError("device 'cuda' requested but torch.cuda.is_available() is False; valid: cpu")
     sizes = QUICK if quick else FULL
     torch_device = torch.device(device)
+    memory.keep_freed_memory()  # as a training does: every step reuses the last one's blocks
     default_threads = torch.get_num_threads()
     thread_counts = [default_threads, 1] if device == "cpu" and default_threads > 1 else [default_threads]
+    flops = training_flops(sizes["batch"], sizes["steps"], sizes["hidden"], sizes["layers"])
     training = []
     try:
         for threads in thread_counts:
             torch.set_num_threads(threads)
             seconds = training_step_seconds(sizes, torch_device)
+            peak = sgemm_peak_flops(sizes["gemm"], torch_device)
             training.append({"threads": threads, **{f"{k}_s": v for k, v in seconds.items()},
+                             "mcgru_over_loop": seconds["mcgru"] / seconds["mcgru_loop"],
                              "mcgru_over_gru": seconds["mcgru"] / seconds["gru"],
-                             "naive_mcgru_over_gru": seconds["naive_mcgru"] / seconds["gru"]})
+                             "naive_mcgru_over_gru": seconds["naive_mcgru"] / seconds["gru"],
+                             "flops": flops, "sgemm_peak_flops": peak,
+                             **{f"{k}_peak_fraction": flops / v / peak for k, v in seconds.items()
+                                if k != "naive_mcgru"}})
     finally:
         torch.set_num_threads(default_threads)
     surrogate = surrogate_seconds_per_response(sizes, torch_device)
@@ -220,7 +266,8 @@ def run(out: str | Path = "bench.json", *, quick: bool = False, device: str | No
         "torch": torch.__version__,
         "quick": quick,
         "sizes": {k: sizes[k] for k in ("batch", "steps", "hidden", "layers", "repeats",
-                                         "surrogate_batch")},
+                                         "surrogate_batch", "gemm")},
+        "mcgru_scan": _scan_name(torch_device, sizes["hidden"]),
         "training_step": training,
         "inference": cases,
     }
@@ -241,15 +288,24 @@ def _device_name(device: torch.device) -> str:
 def format_table(results: dict) -> str:
     """The benchmark results as a readable text table."""
     s = results["sizes"]
+    rows = results["training_step"]
     lines = [f"training step (forward + backward + Adam), B = {s['batch']}, T = {s['steps']}, "
              f"hidden {s['hidden']}, {s['layers']} layers, {results['device']} "
-             f"({results['device_name']}), torch {results['torch']}, median of {s['repeats']}",
-             f"  {'threads':>7}  {'mcgru [s]':>10}  {'nn.GRU [s]':>10}  {'naive [s]':>10}  "
-             f"{'mcgru/GRU':>9}  {'naive/GRU':>9}"]
-    for row in results["training_step"]:
-        lines.append(f"  {row['threads']:>7}  {row['mcgru_s']:>10.4f}  {row['gru_s']:>10.4f}  "
-                     f"{row['naive_mcgru_s']:>10.4f}  {row['mcgru_over_gru']:>9.2f}  "
-                     f"{row['naive_mcgru_over_gru']:>9.2f}")
+             f"({results['device_name']}), torch {results['torch']}, median of {s['repeats']}; "
+             f"mcgru = MC-GRU on its {results['mcgru_scan']} scan, loop = on the torch loop",
+             f"  {'threads':>7}  {'mcgru [s]':>9}  {'loop [s]':>9}  {'nn.GRU [s]':>10}  {'naive [s]':>9}  "
+             f"{'mcgru/loop':>10}  {'mcgru/GRU':>9}  {'naive/GRU':>9}"]
+    for row in rows:
+        lines.append(f"  {row['threads']:>7}  {row['mcgru_s']:>9.4f}  {row['mcgru_loop_s']:>9.4f}  "
+                     f"{row['gru_s']:>10.4f}  {row['naive_mcgru_s']:>9.4f}  {row['mcgru_over_loop']:>10.3f}  "
+                     f"{row['mcgru_over_gru']:>9.3f}  {row['naive_mcgru_over_gru']:>9.2f}")
+    lines += ["", f"roofline: {rows[0]['flops'] / 1e9:.2f} GFLOP of matrix products per step (from the sizes); "
+              f"peak = torch.mm {s['gemm']}^3 float32 in the same run",
+              f"  {'threads':>7}  {'peak GFLOP/s':>12}  {'mcgru':>7}  {'loop':>7}  {'nn.GRU':>7}   (fraction of peak)"]
+    for row in rows:
+        lines.append(f"  {row['threads']:>7}  {row['sgemm_peak_flops'] / 1e9:>12.1f}  "
+                     f"{row['mcgru_peak_fraction']:>7.3f}  {row['mcgru_loop_peak_fraction']:>7.3f}  "
+                     f"{row['gru_peak_fraction']:>7.3f}")
     lines += ["", f"inference per response (surrogate: MC-GRU forward on {s['surrogate_batch']} "
               "responses / their number)",
               f"  {'case':<9}  {'simulator [s]':>13}  {'surrogate [s]':>13}  {'speed-up':>9}  notes"]
@@ -282,16 +338,12 @@ GPU_PRECISIONS = {"float32": None, "bf16-mixed": torch.bfloat16}
 def gpu_benchmarks(sizes: dict, device: torch.device, cases: dict | None = None) -> dict:
     """Per precision (float32, bf16-mixed): training step and inference seconds of
     `mcgru` (what MCGRU runs on `device`: the fused Triton scan on CUDA), `mcgru_loop` (the
-    torch loop, `USE_FUSED = False`) and `gru` (nn.GRU: cuDNN on CUDA) at B, T of `sizes`;
+    torch loop, `SCAN = "loop"`) and `gru` (nn.GRU: cuDNN on CUDA) at B, T of `sizes`;
     MC-GRU responses per second at `surrogate_batch`, and its speed-up over the column
     simulator's seconds per analysis taken from `cases` (`simulator_seconds_per_response`).
     A model that fails records its error instead of its time. Runs on a CPU too (for tests).
     """
-    from mcgru.models import mcgru as mcgru_module
-
-    probe = torch.empty(1, 1, 3 * sizes["hidden"], device=device)
-    weight = torch.empty(sizes["hidden"], sizes["hidden"], device=device)
-    scan = "fused" if mcgru_module._fused_scan(probe, weight, weight) is not None else "loop"
+    scan = _scan_name(device, sizes["hidden"])
     column = next((entry for name, entry in (cases or {}).items()
                    if name in simulate.REGISTRY and not simulate.get(name).batched), {})
     rows = []
@@ -321,8 +373,19 @@ def gpu_benchmarks(sizes: dict, device: torch.device, cases: dict | None = None)
             "column_s_per_analysis": column.get("simulator_s_per_response"), "rows": rows}
 
 
+def _scan_name(device: torch.device, hidden: int) -> str:
+    """Which scan `MCGRU` runs for tensors on ``device``: "compiled", "triton" or "loop"."""
+    from mcgru.models import cpu_scan, fused_scan
+    from mcgru.models import mcgru as mcgru_module
+
+    probe = torch.empty(1, 1, 3 * hidden, device=device)
+    weight = torch.empty(hidden, hidden, device=device)
+    scan = mcgru_module._fused_scan(probe, weight, weight)
+    return {cpu_scan.CompiledMCGRUScan: "compiled", fused_scan.FusedMCGRUScan: "triton"}.get(scan, "loop")
+
+
 def _network(name: str, sizes: dict, device: torch.device) -> nn.Module:
-    """`mcgru_loop` is MCGRU whose forward runs with `USE_FUSED = False`."""
+    """`mcgru_loop` is MCGRU whose forward runs with `SCAN = "loop"`."""
     network = build_model("gru" if name == "gru" else "mcgru", hidden_size=sizes["hidden"],
                           num_layers=sizes["layers"]).to(device)
     if name == "mcgru_loop":
@@ -334,11 +397,11 @@ def _with_loop(forward: Callable) -> Callable:
     from mcgru.models import mcgru as mcgru_module
 
     def loop_forward(*args):
-        previous, mcgru_module.USE_FUSED = mcgru_module.USE_FUSED, False
+        previous, mcgru_module.SCAN = mcgru_module.SCAN, "loop"
         try:
             return forward(*args)
         finally:
-            mcgru_module.USE_FUSED = previous
+            mcgru_module.SCAN = previous
 
     return loop_forward
 

@@ -22,7 +22,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-from mcgru import checkpoints, progress, tracking
+from mcgru import checkpoints, memory, progress, tracking
 from mcgru.config import Config, load_config, validate
 from mcgru.data import CaseDataModule
 from mcgru.evaluation import evaluate
@@ -89,6 +89,7 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
         Interrupted: SIGINT or SIGTERM stopped the fit (the run is marked KILLED).
     """
     config = config if isinstance(config, Config) else validate(config)
+    memory.keep_freed_memory()  # each step reuses the last one's blocks (mcgru.memory)
     store = tracking.Store.from_config(config)
     pl.seed_everything(config.seed, workers=True, verbose=False)
     dm = datamodule(config)

@@ -241,11 +241,11 @@ def _ddp_gradients(rank: int, ddp: dict, device: torch.device, wrap=None) -> dic
 
 
 def _ddp_worker(rank: int, world: int, port: int, folder: str, ddp: dict, device_type: str,
-                use_fused) -> None:
+                scan: str) -> None:
     import torch.distributed as dist
     from torch.nn.parallel import DistributedDataParallel
 
-    mcgru_module.USE_FUSED = use_fused
+    mcgru_module.SCAN = scan
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     dist.init_process_group("gloo", rank=rank, world_size=world)  # two ranks may share one GPU
     device = torch.device(device_type)
@@ -297,7 +297,7 @@ def phase_ddp_and_mixed_precision(device, sizes) -> None:
     ddp = sizes["ddp"]
     with tempfile.TemporaryDirectory() as folder:
         port = 29500 + os.getpid() % 1000
-        mp.spawn(_ddp_worker, args=(2, port, folder, ddp, device.type, mcgru_module.USE_FUSED),
+        mp.spawn(_ddp_worker, args=(2, port, folder, ddp, device.type, mcgru_module.SCAN),
                  nprocs=2, join=True)
         reduced = [torch.load(f"{folder}/rank{r}.pt") for r in range(2)]
     own = [_ddp_gradients(rank, ddp, device) for rank in range(2)]
@@ -419,7 +419,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if args.dry_run:
         os.environ["TRITON_INTERPRET"] = "1"  # before the kernels are first imported
-        mcgru_module.USE_FUSED = True
+        mcgru_module.SCAN = "triton"
         device, sizes = torch.device("cpu"), DRY_SIZES
     elif torch.cuda.is_available():
         device, sizes = torch.device("cuda"), SIZES

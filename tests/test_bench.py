@@ -9,6 +9,7 @@ import torch
 
 from mcgru import bench
 from mcgru.cli import main
+from mcgru.models import build_model, cpu_scan
 
 
 def test_quick_bench_writes_positive_timings(tmp_path, capsys):
@@ -17,11 +18,17 @@ def test_quick_bench_writes_positive_timings(tmp_path, capsys):
     results = json.loads(out.read_text())
     assert results["device"] == "cpu" and results["quick"] is True
     rows = results["training_step"]
-    assert rows and rows[-1]["threads"] >= 1
+    assert rows and rows[-1]["threads"] == 1
+    assert results["mcgru_scan"] == ("compiled" if cpu_scan.available() else "loop")
+    sizes = results["sizes"]
     for row in rows:
-        for key in ("mcgru_s", "gru_s", "naive_mcgru_s"):
+        for key in ("mcgru_s", "mcgru_loop_s", "gru_s", "naive_mcgru_s", "sgemm_peak_flops"):
             assert row[key] > 0, key
         assert row["mcgru_over_gru"] == row["mcgru_s"] / row["gru_s"]
+        assert row["mcgru_over_loop"] == row["mcgru_s"] / row["mcgru_loop_s"]
+        assert row["flops"] == bench.training_flops(sizes["batch"], sizes["steps"], sizes["hidden"], sizes["layers"])
+        for name in ("mcgru", "mcgru_loop", "gru"):
+            assert row[f"{name}_peak_fraction"] == row["flops"] / row[f"{name}_s"] / row["sgemm_peak_flops"]
     assert set(results["inference"]) == {"linear", "bouc_wen", "column"}
     for case, entry in results["inference"].items():
         assert entry["status"] == "ok", (case, entry.get("reason"))
@@ -29,7 +36,28 @@ def test_quick_bench_writes_positive_timings(tmp_path, capsys):
         assert entry["speedup"] == entry["simulator_s_per_response"] / entry["surrogate_s_per_response"]
     assert results["inference"]["column"]["analysis_status"] == ["ok"]
     printed = capsys.readouterr().out
-    assert "mcgru/GRU" in printed and "bouc_wen" in printed
+    assert "mcgru/GRU" in printed and "mcgru/loop" in printed and "roofline" in printed and "bouc_wen" in printed
+
+
+@pytest.mark.parametrize("batch, steps, hidden, layers", [(3, 5, 4, 2), (2, 7, 5, 3), (1, 1, 3, 1)])
+def test_training_flops_count_the_products_that_torch_runs(batch, steps, hidden, layers, monkeypatch):
+    """`training_flops` against torch's own count of the matrix products of one forward and
+    backward of MC-GRU on the torch loop (FlopCounterMode), which also has the structure channel
+    (2·B·S·H forward and as much for its weight gradient per layer) and skips the gradient
+    through the recurrent z and r products at t = 0 (nothing before it): 2·B·2H·H per layer."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from mcgru.models import mcgru as mcgru_module
+
+    monkeypatch.setattr(mcgru_module, "SCAN", "loop")
+    net = build_model("mcgru", hidden_size=hidden, num_layers=layers)
+    ground_motion, structure = torch.randn(batch, steps, 1), torch.randn(batch, 2)
+    with FlopCounterMode(display=False) as counter:
+        net(ground_motion, structure).square().sum().backward()
+    structure_channel = layers * 2 * (2 * batch * 2 * hidden)
+    first_step = layers * 2 * batch * 2 * hidden * hidden
+    assert counter.get_total_flops() == (bench.training_flops(batch, steps, hidden, layers)
+                                         + structure_channel - first_step)
 
 
 def test_a_missing_simulator_is_reported_unavailable(monkeypatch):
@@ -58,7 +86,7 @@ def test_gpu_rows_run_and_compare_the_three_recurrences():
     consistent, the speed-up over the column taken from the simulator's entry."""
     cases = {"column": {"status": "ok", "simulator_s_per_response": 2.0}}
     gpu = bench.gpu_benchmarks(bench.GPU_QUICK, torch.device("cpu"), cases)
-    assert gpu["mcgru_scan"] == "loop"  # CPU tensors: the torch loop
+    assert gpu["mcgru_scan"] == ("compiled" if cpu_scan.available() else "loop")  # CPU tensors
     assert [row["precision"] for row in gpu["rows"]] == ["float32", "bf16-mixed"]
     for row in gpu["rows"]:
         assert not [k for k in row if k.endswith("_error")], row

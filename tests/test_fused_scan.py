@@ -114,7 +114,7 @@ def test_fused_scan_takes_bfloat16_gates_and_computes_in_float32():
 @pytest.fixture
 def fused_on_cpu(monkeypatch):
     """MCGRULayer takes the fused path on CPU tensors (as it does on CUDA ones)."""
-    monkeypatch.setattr(mcgru_module, "USE_FUSED", True)
+    monkeypatch.setattr(mcgru_module, "SCAN", "triton")
 
 
 @interpreted
@@ -135,7 +135,7 @@ def test_mcgru_through_the_fused_scan_equals_the_cpu_path(num_layers, hidden, mo
 
     weights = torch.randn(5, 10, 3)
     reference = outputs_and_gradients()
-    monkeypatch.setattr(mcgru_module, "USE_FUSED", True)
+    monkeypatch.setattr(mcgru_module, "SCAN", "triton")
     calls = []
     monkeypatch.setattr(FusedMCGRUScan, "apply",
                         lambda *a, _apply=FusedMCGRUScan.apply: calls.append(1) or _apply(*a))
@@ -160,17 +160,17 @@ def test_mcgru_trains_under_bf16_autocast_through_the_fused_scan(fused_on_cpu):
         assert torch.isfinite(parameter.grad).all() and parameter.grad.abs().max() > 0, name
 
 
-def test_cpu_tensors_take_the_torch_loop_unless_asked(monkeypatch):
+def test_cpu_tensors_take_the_triton_scan_only_when_asked(monkeypatch):
     gates_x, w = torch.zeros(2, 1, 3 * 4), torch.zeros(4, 4)
-    assert mcgru_module._fused_scan(gates_x, w, w) is None  # what users get on a CPU
-    monkeypatch.setattr(mcgru_module, "USE_FUSED", True)
+    assert mcgru_module._fused_scan(gates_x, w, w) is not FusedMCGRUScan  # what users get on a CPU
+    monkeypatch.setattr(mcgru_module, "SCAN", "triton")
     expected = FusedMCGRUScan if fused_scan.available() else None
     assert mcgru_module._fused_scan(gates_x, w, w) is expected
     # outside the kernel's limits: the loop
     big = torch.zeros(2, 1, 3 * (fused_scan.MAX_HIDDEN + 1))
     assert mcgru_module._fused_scan(big, w, w) is None
     assert mcgru_module._fused_scan(gates_x.double(), w.double(), w.double()) is None
-    monkeypatch.setattr(mcgru_module, "USE_FUSED", False)  # the loop everywhere
+    monkeypatch.setattr(mcgru_module, "SCAN", "loop")  # the loop everywhere
     assert mcgru_module._fused_scan(gates_x, w, w) is None
 
 
@@ -191,7 +191,7 @@ def test_a_kernel_that_cannot_compile_falls_back_to_the_loop(fused_on_cpu, monke
     x, s = torch.randn(2, 5, 1), torch.randn(2, 2)
     with pytest.warns(RuntimeWarning, match="OutOfResources.*torch loop"):
         out = net(x, s)
-    monkeypatch.setattr(mcgru_module, "USE_FUSED", None)
+    monkeypatch.setattr(mcgru_module, "SCAN", "loop")
     torch.testing.assert_close(out, net(x, s), rtol=0, atol=0)
     assert not fused_scan.supports(torch.zeros(1, 1, 12), torch.zeros(4, 4))
 
@@ -215,8 +215,9 @@ def test_without_triton_mcgru_trains_on_the_torch_loop():
         torch.manual_seed(0)
         net = MCGRU(hidden_size=8, num_layers=2)
         x, s = torch.randn(3, 7, 1), torch.randn(3, 2)
+        m.SCAN = "loop"
         reference = net(x, s)
-        m.USE_FUSED = True  # as a CUDA tensor would: ask for the fused scan
+        m.SCAN = "triton"  # as a CUDA tensor would: ask for the Triton scan
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             out = net(x, s)

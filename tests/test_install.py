@@ -43,7 +43,7 @@ def test_a_wheel_installed_outside_the_checkout_trains_from_an_empty_directory(t
     names = zipfile.ZipFile(wheel).namelist()
     for shipped in ("mcgru/configs/train/column.yaml", "mcgru/configs/cases/column.yaml",
                     "mcgru/configs/records.yaml", "mcgru/configs/search_space.yaml",
-                    "mcgru/tuning/study.py"):
+                    "mcgru/tuning/study.py", "mcgru/models/_cpu_scan.cpp"):
         assert shipped in names
 
     venv = tmp_path / "venv"
@@ -55,11 +55,21 @@ def test_a_wheel_installed_outside_the_checkout_trains_from_an_empty_directory(t
 
     work = tmp_path / "empty"
     work.mkdir()
+    # a fresh extension cache: the compiled CPU scan is built from the wheel's own source
     environment = {key: value for key, value in os.environ.items()
-                   if key not in ("PYTHONPATH", "MCGRU_DATA_DIR")} | {"OMP_NUM_THREADS": "1"}
+                   if key not in ("PYTHONPATH", "MCGRU_DATA_DIR")} | {
+        "OMP_NUM_THREADS": "1", "TORCH_EXTENSIONS_DIR": str(tmp_path / "extensions")}
     where = _run([str(python), "-c", "import mcgru, mcgru.resources as r; print(mcgru.__file__, r.CONFIG_DIR)"],
                  cwd=work, env=environment).stdout
     assert str(REPOSITORY) not in where and str(site) in where
     run = _run([str(venv / "bin" / "mcgru"), "train", "linear", "--preset", "smoke"], cwd=work, env=environment)
     assert "test/r2" in run.stdout
+    # MC-GRU trained on the compiled CPU scan, or said in one warning why it fell back to the loop
+    scan = _run([str(python), "-c", "from mcgru.models import cpu_scan as c; print(c.available(), c.__file__)"],
+                cwd=work, env=environment).stdout.split()
+    assert str(site) in scan[1]
+    if scan[0] == "True":
+        assert list((tmp_path / "extensions").glob("mcgru_cpu_scan_*/*.so"))
+    else:
+        assert run.stderr.count("MC-GRU runs its torch time loop on the CPU") == 1, run.stderr
     assert any((work / "data").glob("linear-smoke-*.h5")) and (work / "mlruns" / "mlflow.db").is_file()

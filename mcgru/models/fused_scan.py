@@ -54,7 +54,7 @@ triton is imported only when a CUDA tensor first reaches `MCGRULayer` (module
 `mcgru.models._triton_kernels`); where it is not importable, `available()` is False,
 `unavailable_reason()` says why, and CUDA runs the torch loop (a warning once). Tests run these
 kernels on CPU tensors under Triton's interpreter (`TRITON_INTERPRET=1`, set before triton is
-imported) through `mcgru.models.mcgru.USE_FUSED = True`.
+imported) through `mcgru.models.mcgru.SCAN = "triton"`.
 """
 
 from __future__ import annotations

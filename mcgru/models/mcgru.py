@@ -18,10 +18,13 @@ hand-written backward (back-propagation through time) so autograd holds one node
 instead of ~10 per time step. Weight gradients are summed over time in one product after the
 loop. Tensors inside a layer are time-major, [T, B, F].
 
-On CUDA the loop would launch ~36,000 small kernels per training step (T = 1500, two layers);
-there `MCGRULayer` runs `mcgru.models.fused_scan.FusedMCGRUScan` instead (two Triton kernels,
-the whole time loop inside each; its docstring gives the design and limits). Outside those
-limits, without triton, and on a CPU, `_MCGRUScan` runs: it is the CPU path and the reference.
+The torch loop costs ~28 ATen calls per step (two layers, forward and backward): ~36,000 small
+kernel launches per training step on CUDA (T = 1500), as many dispatches of [B, H]-sized work
+on a CPU. So `MCGRULayer` runs the whole time loop in one compiled piece where it can (`SCAN`):
+on CUDA `mcgru.models.fused_scan.FusedMCGRUScan` (two Triton kernels), on a CPU
+`mcgru.models.cpu_scan.CompiledMCGRUScan` (C++ built on first use); their docstrings give the
+design and limits. Outside those limits, where neither can be built, and with `SCAN = "loop"`,
+`_MCGRUScan` runs: the torch loop, the fallback and the reference.
 """
 
 from __future__ import annotations
@@ -32,12 +35,14 @@ import warnings
 import torch
 from torch import nn
 
-from mcgru.models import fused_scan  # imports triton only when a CUDA tensor asks for it
+from mcgru.models import cpu_scan, fused_scan  # triton / the C++ build: only when a tensor asks
 
-USE_FUSED: bool | None = None
-"""Which scan `MCGRULayer` runs: None (default) the fused Triton scan on CUDA tensors, the
-torch loop elsewhere; False the torch loop everywhere (the benchmark's baseline); True the fused
-scan on CPU tensors too (tests only: needs TRITON_INTERPRET=1, and is slow)."""
+SCANS = ("auto", "loop", "triton")
+SCAN = "auto"
+"""Which scan `MCGRULayer` runs: "auto" (default) the Triton scan on CUDA tensors and the
+compiled C++ scan on CPU tensors, each where it applies, the torch loop otherwise; "loop" the
+torch loop everywhere (the benchmark's baseline, the reference); "triton" the Triton scan on CPU
+tensors too (tests only: needs TRITON_INTERPRET=1, and is slow)."""
 
 
 def check_sizes(**sizes: int) -> None:
@@ -128,25 +133,37 @@ class _MCGRUScan(torch.autograd.Function):
         return grad_gates, grad_w_hrz, grad_w_hh, None
 
 
-_warned_no_triton = False
+_warned: set[str] = set()
+"""The fused scans whose absence was already announced (one warning per process)."""
+
+
+def _warn_once(scan: str, message: str) -> None:
+    if scan not in _warned:
+        _warned.add(scan)
+        warnings.warn(message, RuntimeWarning, stacklevel=4)
 
 
 def _fused_scan(gates_x: torch.Tensor, *weights: torch.Tensor):
-    """`FusedMCGRUScan` where it applies (CUDA, triton importable, size and dtype in its limits).
-
-    None otherwise; triton is imported only when a CUDA tensor (or USE_FUSED) asks for it.
-    """
-    global _warned_no_triton
-    if USE_FUSED is False or not (gates_x.is_cuda or USE_FUSED):
+    """The fused scan that applies to these tensors (`SCAN`): `FusedMCGRUScan` (Triton) or
+    `CompiledMCGRUScan` (C++), or None for the torch loop. triton is imported only when a CUDA
+    tensor (or ``SCAN = "triton"``) asks for it, the C++ scan built only when a CPU tensor does."""
+    if SCAN not in SCANS:
+        raise ValueError(f"mcgru.models.mcgru.SCAN = {SCAN!r} is not valid; valid: {', '.join(SCANS)}")
+    if SCAN == "loop":
         return None
-    if not fused_scan.available():
-        if not _warned_no_triton:
-            warnings.warn(f"MC-GRU runs its torch time loop on CUDA, slowly: "
-                          f"{fused_scan.unavailable_reason()}; `pip install mcgru[gpu]` brings it",
-                          RuntimeWarning, stacklevel=3)
-            _warned_no_triton = True
+    if gates_x.is_cuda or SCAN == "triton":
+        if not fused_scan.available():
+            _warn_once("triton", f"MC-GRU runs its torch time loop on CUDA, slowly: "
+                                 f"{fused_scan.unavailable_reason()}; `pip install mcgru[gpu]` brings it")
+            return None
+        return fused_scan.FusedMCGRUScan if fused_scan.supports(gates_x, *weights) else None
+    if gates_x.device.type != "cpu" or gates_x.dtype not in cpu_scan.DTYPES:
+        return None  # other devices, autocast's half precision: the loop
+    if not cpu_scan.available():
+        _warn_once("cpu", f"MC-GRU runs its torch time loop on the CPU, about 3x slower: "
+                          f"{cpu_scan.unavailable_reason()}")
         return None
-    return fused_scan.FusedMCGRUScan if fused_scan.supports(gates_x, *weights) else None
+    return cpu_scan.CompiledMCGRUScan if cpu_scan.supports(gates_x, *weights) else None
 
 
 class MCGRULayer(nn.Module):
@@ -182,11 +199,14 @@ class MCGRULayer(nn.Module):
         s = nn.functional.linear(structure, self.weight_s, self.bias_s)  # eq. 4, [B, H]
         zeros = s.new_zeros(s.shape[0], 2 * hidden)
         bias = self.bias_x + torch.cat((zeros, s), dim=1)  # [B, 3H]: S enters the candidate only
-        gates_x = nn.functional.linear(x, self.weight_x).add_(bias)  # all steps, [T, B, 3H]
+        projection = nn.functional.linear(x, self.weight_x)  # all steps, [T, B, 3H]
         keep_for_backward = torch.is_grad_enabled() and any(
-            t.requires_grad for t in (gates_x, self.weight_hrz, self.weight_hh))
-        fused = _fused_scan(gates_x, self.weight_hrz, self.weight_hh)
-        if fused is not None:  # float32 weights and arithmetic whatever gates_x's dtype
+            t.requires_grad for t in (projection, bias, self.weight_hrz, self.weight_hh))
+        fused = _fused_scan(projection, self.weight_hrz, self.weight_hh)
+        if fused is cpu_scan.CompiledMCGRUScan:  # adds the bias inside its loop
+            return fused.apply(projection, bias, self.weight_hrz, self.weight_hh, keep_for_backward)
+        gates_x = projection.add_(bias)
+        if fused is not None:  # Triton: float32 weights and arithmetic whatever gates_x's dtype
             try:
                 return fused.apply(gates_x, self.weight_hrz, self.weight_hh, keep_for_backward)
             except fused_scan.launch_errors() as err:  # cannot compile on this GPU: the loop
