@@ -4,8 +4,12 @@
 CASE    ?= linear
 MODEL   ?= mcgru
 PRESET  ?= paper
-TRIALS  ?= 20
-WORKERS ?= 1
+# make tune: a study of TIMEOUT seconds (1 h 55 min: within 2 h on 2 cores) by WORKERS processes,
+# its trials on the quick preset unless PRESET is given (TRIALS=N bounds the count too)
+TRIALS  ?=
+TIMEOUT ?= 6900
+WORKERS ?= 2
+TUNE_PRESET = $(if $(filter command line environment,$(origin PRESET)),$(PRESET),quick)
 DEVICES ?=
 STRATEGY ?=
 TUNED   ?=
@@ -62,8 +66,9 @@ train: $(STAMP) ## train and log an MLflow run: make train CASE=column MODEL=mcg
 compare: $(STAMP) ## the paper's GRU/LSTM vs MC-GRU comparison: make compare CASE=bouc_wen (or RUNS="ID ID ..." of existing runs)
 	$(MCGRU) compare $(CASE) $(if $(RUNS),--runs $(RUNS),--preset $(PRESET))
 
-tune: $(STAMP) ## Optuna study: make tune CASE=column MODEL=mcgru TRIALS=20 WORKERS=2
-	$(MCGRU) tune $(CASE) --model $(MODEL) --preset $(PRESET) --trials $(TRIALS) --workers $(WORKERS)
+tune: $(STAMP) ## Optuna study, 2 workers for 1 h 55 min on the quick preset: make tune CASE=column [TIMEOUT=s TRIALS=n PRESET=]
+	$(MCGRU) tune $(CASE) --model $(MODEL) --preset $(TUNE_PRESET) $(if $(TRIALS),--trials $(TRIALS)) \
+		$(if $(TIMEOUT),--timeout $(TIMEOUT)) --workers $(WORKERS)
 
 ui: $(STAMP) ## open the MLflow UI on 127.0.0.1 over ./mlruns
 	@$(PY) -c 'from mcgru import tracking; from mcgru.config import TrackingConfig; \

@@ -17,13 +17,17 @@ defaults:
     n_startup_trials: 5     # random trials before TPE models the history
   pruner:                   # median | hyperband | none, fed once per epoch with `metric`
     name: median
-    n_startup_trials: 3     # trials that complete before anything is pruned
-    n_warmup_steps: 2       # epochs of a trial that are never pruned
+    n_startup_trials: 4     # trials that complete before anything is pruned
+    n_warmup_steps: 10      # epochs of a trial that are never pruned (early val losses are noisy)
+  # Sizes a CPU study can afford and a paper-scale training can use: a recurrent step costs
+  # ~H² per layer, so hidden 128 x 3 layers is ~6x the default 64 x 2 (a trial of the column's
+  # quick preset ~20 min, its paper-scale training ~3 h on 2 cores). A new study's first trial
+  # is the config's own values (the recipe to beat) when they lie in this space.
   parameters:
-    model.hidden_size: {type: int, low: 16, high: 256, log: true}
-    model.num_layers: {type: int, low: 1, high: 4}
-    optim.lr: {type: float, low: 1.0e-4, high: 1.0e-2, log: true}
-    data.batch_size: {type: categorical, choices: [32, 64, 128]}
+    model.hidden_size: {type: int, low: 32, high: 128, log: true}
+    model.num_layers: {type: int, low: 1, high: 3}
+    optim.lr: {type: float, low: 1.0e-3, high: 1.0e-2, log: true}
+    data.batch_size: {type: categorical, choices: [16, 32, 64]}
 
 models:
   mcgru: {}

@@ -1,12 +1,18 @@
 """Optuna studies: a real 4-trial smoke study with 2 worker processes, its budget raised to 6
 once; a failing trial recorded with its reason; the MLflow parent/child runs; the tuned YAML
-that train accepts. (Several processes on one PostgreSQL study: tests/test_cluster_optuna.py.)"""
+that train accepts; a study with a time budget (2 workers), continued by a second command.
+(Several processes on one PostgreSQL study: tests/test_cluster_optuna.py.)"""
 
 from __future__ import annotations
 
+import contextlib
+import datetime
+import io
+import time
 from pathlib import Path
 
 import optuna
+import pandas as pd
 import pytest
 import yaml
 from mlflow import MlflowClient
@@ -16,6 +22,8 @@ from mcgru import descriptions, training, tuning
 from mcgru.cli import main
 from mcgru.config import flatten
 from mcgru.models import MODELS
+from mcgru.tuning.objective import trial_max_time
+from mcgru.tuning.results import state_counts
 
 TEST_SPACE = """
 defaults:
@@ -30,21 +38,28 @@ models:
 """
 
 
-@pytest.fixture(scope="module")
-def smoke_study(tmp_path_factory):
-    """A study of 4 trials by 2 workers, the first one enqueued with an impossible size (it
-    counts in the 4); then the same command with --trials 6. Returns what the tests inspect."""
-    tmp = tmp_path_factory.mktemp("tune")
+def study_command(tmp: Path, workers: int = 2) -> tuple[list[str], str, str, list[str]]:
+    """`mcgru tune` of the smoke study "smoke" in `tmp` (TEST_SPACE) without a budget; returns
+    the command, the storage URL, the tracking URI and the config overrides."""
     space = tmp / "space.yaml"
     space.write_text(TEST_SPACE)
     storage = f"sqlite:///{tmp}/optuna.db"
     tracking_uri = f"sqlite:///{tmp}/mlruns/mlflow.db"
     overrides = [f"tracking.tracking_uri={tracking_uri}", f"data.data_dir={tmp / 'data'}"]
     command = [
-        "tune", "linear", "--model", "mcgru", "--preset", "smoke", "--workers", "2",
+        "tune", "linear", "--model", "mcgru", "--preset", "smoke", "--workers", str(workers),
         "--storage", storage, "--study", "smoke", "--search-space", str(space),
         "--tuned-dir", str(tmp / "tuned"), *(f"--set={o}" for o in overrides),
     ]
+    return command, storage, tracking_uri, overrides
+
+
+@pytest.fixture(scope="module")
+def smoke_study(tmp_path_factory):
+    """A study of 4 trials by 2 workers, the first one enqueued with an impossible size (it
+    counts in the 4); then the same command with --trials 6. Returns what the tests inspect."""
+    tmp = tmp_path_factory.mktemp("tune")
+    command, storage, tracking_uri, overrides = study_command(tmp)
     study = optuna.create_study(study_name="smoke", storage=storage)
     study.enqueue_trial({"model.hidden_size": 0, "model.num_layers": 1})
     first_rc = main([*command, "--trials", "4"])
@@ -145,6 +160,17 @@ def test_mlflow_parent_has_one_child_per_trial_with_its_state(smoke_study):
     complete = study.get_trials(states=(TrialState.COMPLETE,))
     if len({tuple(sorted(t.params.items())) for t in complete}) >= 2:  # two that differ
         assert {"plots/param_importances.png", "plots/parallel_coordinate.png"} <= plots
+        importances = {k.removeprefix("optuna.importance."): v for k, v in parent.data.metrics.items()
+                       if k.startswith("optuna.importance.")}
+        assert set(importances) == {"model.hidden_size", "model.num_layers"}
+        assert sum(importances.values()) == pytest.approx(1.0)
+    # the history as data, and what the trials trained on
+    history = pd.read_csv(client.download_artifacts(parent.info.run_id, "trials.csv", str(smoke_study["tmp"])))
+    assert list(history["number"]) == [t.number for t in study.trials]
+    assert list(history["state"]) == [t.state.name for t in study.trials]
+    assert list(history["epochs"]) == [len(t.intermediate_values) for t in study.trials]
+    assert parent.data.tags["optuna.fidelity"].startswith("preset smoke (")
+    assert parent.data.tags["optuna.fidelity"].endswith("samples), 2 epochs, median pruner after 0 epochs")
 
 
 def test_tuned_yaml_holds_the_best_trial_and_train_accepts_it(smoke_study):
@@ -152,6 +178,8 @@ def test_tuned_yaml_holds_the_best_trial_and_train_accepts_it(smoke_study):
     path = Path(smoke_study["tmp"]) / "tuned" / "linear-mcgru.yaml"
     text = path.read_text()
     assert text.startswith("# Tuned by `mcgru tune`: study 'smoke'")
+    assert "# case linear, model mcgru, preset smoke\n# trials trained on: preset smoke (" in text
+    assert "# budget: --trials 6\n" in text
     tuned = yaml.safe_load(text)
     assert flatten(tuned) == study.best_trial.params
     overrides = [*smoke_study["overrides"], *(f"{k}={v}" for k, v in flatten(tuned).items())]
@@ -176,8 +204,12 @@ def test_default_search_space_covers_every_model():
     for model in MODELS:
         space = tuning.load_search_space(model)
         hidden, layers = space.parameters["model.hidden_size"], space.parameters["model.num_layers"]
-        assert (hidden.low, hidden.high, layers.low, layers.high) == (16, 256, 1, 4)
+        assert (hidden.low, hidden.high, layers.low, layers.high) == (32, 128, 1, 3)  # what a CPU affords
         assert space.metric == "val/loss" and space.direction == "minimize"
+        # every case's recipe lies in it: a new study's first trial is that recipe
+        for case in ("linear", "bouc_wen", "column"):
+            config = training.load_config(case, model, "paper")
+            assert tuning.baseline_params(config, space) == {key: config.flat()[key] for key in space.parameters}
 
 
 def test_worker_seeds_are_reproducible_and_distinct_per_worker_call_and_process():
@@ -209,3 +241,135 @@ def test_bad_input_is_refused_before_any_work(tmp_path):
         tuning.tune("linear", "mcgru", n_trials=0, storage=storage)
     with pytest.raises(ValueError, match="no study 'nope'"):
         tuning.summary_table("nope", storage)
+
+
+# s: here spawned workers take ~30 s to start their first trial, smoke trials ~3-10 s
+TIMEOUT_S, SECOND_TIMEOUT_S, MIN_TRIAL_S = 60, 20, 5
+
+
+def _timed_call(command: list[str]) -> dict:
+    """Run `command`; its exit code, printout and start and end (Unix time, s)."""
+    printed = io.StringIO()
+    started = time.time()
+    with contextlib.redirect_stdout(printed):
+        rc = main(command)
+    return {"rc": rc, "out": printed.getvalue(), "started": started, "ended": time.time()}
+
+
+def _deadline(attrs: dict) -> datetime.datetime:
+    """The deadline in a study's user attributes."""
+    return datetime.datetime.fromisoformat(attrs[tuning.DEADLINE_ATTR])
+
+
+@pytest.fixture(scope="module")
+def timed_study(tmp_path_factory):
+    """A study with a time budget only: 2 workers for TIMEOUT_S, then the same command on one
+    worker with a new budget of SECOND_TIMEOUT_S. Returns what the tests inspect."""
+    tmp = tmp_path_factory.mktemp("timed")
+    command, storage, tracking_uri, _ = study_command(tmp)
+    budget = ["--min-trial-time", str(MIN_TRIAL_S)]
+    first = _timed_call([*command, "--timeout", str(TIMEOUT_S), *budget])
+    client = MlflowClient(tracking_uri)
+    study = optuna.load_study(study_name="smoke", storage=storage)
+    first.update(trials=study.get_trials(), attrs=dict(study.user_attrs))
+    parent = client.get_run(first["attrs"][tuning.PARENT_RUNS_ATTR][tracking_uri])
+    first["parent_tags"] = parent.data.tags
+    first["children"] = {
+        int(run.data.tags["optuna.trial"]): run for run in client.search_runs(
+            [parent.info.experiment_id], filter_string=f"tags.mlflow.parentRunId = '{parent.info.run_id}'")
+    }
+    tuned = tmp / "tuned" / "linear-mcgru.yaml"
+    first["tuned"] = tuned.read_text() if tuned.is_file() else None  # none: no trial completed
+    second = _timed_call([*study_command(tmp, workers=1)[0], "--timeout", str(SECOND_TIMEOUT_S), *budget])
+    study = optuna.load_study(study_name="smoke", storage=storage)
+    second.update(study=study, attrs=dict(study.user_attrs))
+    return {"tmp": tmp, "tracking_uri": tracking_uri, "first": first, "second": second}
+
+
+def test_a_time_budget_stops_two_workers_at_the_deadline_counting_each_trial_once(timed_study):
+    first, by_trial = timed_study["first"], timed_study["first"]["children"]
+    assert first["rc"] == 0
+    trials, attrs, deadline = first["trials"], first["attrs"], _deadline(first["attrs"])
+    assert deadline.timestamp() == pytest.approx(first["started"] + TIMEOUT_S, abs=2)
+    assert attrs["timeout_s"] == TIMEOUT_S
+    assert f"a new budget of {TIMEOUT_S} s" in first["out"]
+    assert len({t.user_attrs["worker"] for t in trials}) == 2  # both workers ran trials
+    # a new study's first trial is the config's own values (smoke: hidden 8, 1 layer)
+    assert trials[0].params == {"model.hidden_size": 8, "model.num_layers": 1}
+    assert trials[0].user_attrs["baseline"] is True
+    assert all(t.state in (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL) for t in trials)
+    longest = max(t.duration.total_seconds() for t in trials)
+    assert first["ended"] <= deadline.timestamp() + longest + 15  # + the call's closing work
+    assert sorted(by_trial) == [t.number for t in trials]  # one MLflow child per trial
+    tags = first["parent_tags"]
+    assert tags["optuna.n_trials"] == str(len(trials))
+    assert (tags["optuna.timeout_s"], tags["optuna.deadline"], tags["optuna.stopped_by"]) == (
+        str(TIMEOUT_S), deadline.isoformat(), "time")
+    assert tags["optuna.max_trials"] == "none"
+    for trial in trials:
+        start = trial.datetime_start.astimezone(datetime.timezone.utc)  # Optuna's: local time
+        assert start <= deadline - datetime.timedelta(seconds=MIN_TRIAL_S - 1)
+        days, hours, minutes, seconds = map(int, by_trial[trial.number].data.params["trainer.max_time"].split(":"))
+        assert ((days * 24 + hours) * 60 + minutes) * 60 + seconds <= (deadline - start).total_seconds()
+    counts = state_counts(trials)
+    assert (f"trials: {len(trials)} run ({len(trials)} during this call), {counts.get('COMPLETE', 0)} "
+            f"complete, {counts.get('PRUNED', 0)} pruned, {counts.get('FAIL', 0)} failed; stopped by "
+            f"the time budget (--timeout) (deadline {deadline.isoformat()})") in first["out"]
+
+
+def test_a_second_timed_command_continues_the_study_and_rewrites_the_tuned_file(timed_study):
+    first, second = timed_study["first"], timed_study["second"]
+    assert second["rc"] == 0
+    before, study, deadline = first["trials"], second["study"], _deadline(second["attrs"])
+    assert deadline.timestamp() == pytest.approx(second["started"] + SECOND_TIMEOUT_S, abs=2)
+    kept = [(t.number, t.state, t.params, t.value) for t in study.trials[:len(before)]]
+    assert kept == [(t.number, t.state, t.params, t.value) for t in before]
+    added = study.trials[len(before):]
+    assert added and [t.number for t in added] == list(range(len(before), len(study.trials)))
+    assert all(t.datetime_start.astimezone(datetime.timezone.utc) <= deadline for t in added)
+    text = (Path(timed_study["tmp"]) / "tuned" / "linear-mcgru.yaml").read_text()
+    assert text != first["tuned"]
+    assert f"best of {len(study.trials)} trials: trial {study.best_trial.number}," in text
+    assert flatten(yaml.safe_load(text)) == study.best_trial.params
+
+
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage")  # trials asked outside Study.optimize
+def test_the_deadline_is_shared_until_it_passes_and_stops_trial_creation(tmp_path):
+    url = f"sqlite:///{tmp_path}/optuna.db"
+    study = optuna.create_study(study_name="s", storage=tuning.open_storage(url))
+    backend = tuning.open_storage(url)
+    study_id = backend.get_study_id_from_name("s")
+    made = tuning.share_deadline(backend, study_id, 3.0, min_trial_s=1.0)
+    joined = tuning.share_deadline(backend, study_id, 100.0, min_trial_s=1.0)
+    assert not made.joined and joined.joined and (joined.deadline, joined.timeout_s) == (made.deadline, 3.0)
+    limited = optuna.load_study(study_name="s", storage=tuning.open_storage(
+        url, deadline=made.deadline, min_trial_s=1.0))
+    limited.ask()  # about 3 s left
+    time.sleep(max(0.0, made.deadline - 1.0 - time.time()) + 0.1)
+    with pytest.raises(tuning.TrialBudgetSpent, match="time budget is spent"):
+        limited.ask()
+    renewed = tuning.share_deadline(backend, study_id, 100.0, min_trial_s=1.0)
+    assert not renewed.joined and renewed.deadline > made.deadline + 90
+    assert _deadline(optuna.load_study(study_name="s", storage=url).user_attrs).timestamp() == (
+        pytest.approx(renewed.deadline))
+    assert len(study.trials) == 1
+
+
+def test_trial_max_time_is_the_smaller_of_the_time_left_and_the_configs():
+    assert trial_max_time(None, 75.9) == "00:00:01:15"
+    assert trial_max_time(None, 2 * 86400 + 3661) == "02:01:01:01"
+    assert trial_max_time("00:00:00:30", 75) == "00:00:00:30"
+    assert trial_max_time("00:02:00:00", 3600) == "00:01:00:00"
+    assert trial_max_time(None, -5) == "00:00:00:00"
+
+
+@pytest.mark.parametrize("budget, flag", [
+    (["--timeout", "0"], "--timeout"), (["--timeout", "abc"], "--timeout"), ([], "--trials"),
+])
+def test_a_bad_or_missing_budget_is_refused_in_one_line_before_the_storage_exists(
+        tmp_path, capsys, budget, flag):
+    command, *_ = study_command(tmp_path)
+    assert main([*command, *budget]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("mcgru tune: error:") and flag in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["space.yaml"]

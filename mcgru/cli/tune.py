@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 
 def register(subparsers) -> None:
@@ -11,9 +12,10 @@ def register(subparsers) -> None:
         help="Optuna study of network size and training settings (MLflow parent + child runs)",
         description="Run trials of an Optuna study (created, or resumed when the --study name "
         "exists in --storage) by --workers processes on this machine until the study holds "
-        "--trials trials; writes the best parameters to <tuned-dir>/<case>-<model>.yaml for "
-        "`mcgru train --tuned`. Processes on other machines join with the same --storage "
-        "(postgresql://...) and --study; --trials counts the whole study, all of them together.",
+        "--trials trials or its --timeout is spent; writes the best parameters to "
+        "<tuned-dir>/<case>-<model>.yaml for `mcgru train --tuned`. Processes on other machines "
+        "join with the same --storage (postgresql://...) and --study; --trials and --timeout "
+        "count the whole study, all of them together.",
     )
     parser.add_argument("case", help="linear | bouc_wen | column")
     parser.add_argument("--model", required=True, help="mcgru | gru | lstm | gru_static | lstm_static")
@@ -22,6 +24,16 @@ def register(subparsers) -> None:
         "--trials", type=int,
         help="the study's total number of trials, all states, over every process and machine "
         "(a study holding that many runs none; raise it to add trials)",
+    )
+    parser.add_argument(
+        "--timeout", metavar="SECONDS",
+        help="the study's wall-clock budget (s), its deadline stored in the study and shared by "
+        "every process that joins before it passes; started after it passed: a new budget. No "
+        "trial starts after it, none runs past it. With --trials: whichever is spent first",
+    )
+    parser.add_argument(
+        "--min-trial-time", type=float, default=60.0, metavar="SECONDS",
+        help="with --timeout: start no trial with less than this left (default 60)",
     )
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     parser.add_argument(
@@ -54,6 +66,23 @@ def register(subparsers) -> None:
     parser.set_defaults(handler=run)
 
 
+STOPPED_BY = {"trials": "the trial budget (--trials)", "time": "the time budget (--timeout)",
+              "crash": "worker processes that died"}
+
+
+def _seconds(text: str | None) -> float | None:
+    """`--timeout`'s value in s; `ValueError` naming the flag unless a positive number."""
+    if text is None:
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"--timeout must be a positive number of seconds, got {text!r}")
+    return value
+
+
 def run(args: argparse.Namespace) -> int:
     from mcgru import tuning
 
@@ -61,14 +90,21 @@ def run(args: argparse.Namespace) -> int:
     if args.summary:
         print(tuning.summary_table(study_name, args.storage, top=args.top))
         return 0
-    if args.trials is None:
-        raise ValueError("--trials N is required (or --summary to print an existing study)")
+    if args.trials is None and args.timeout is None:
+        raise ValueError("give --trials N, --timeout SECONDS or both "
+                         "(or --summary to print an existing study)")
     result = tuning.tune(
-        args.case, args.model, n_trials=args.trials, workers=args.workers, preset=args.preset,
-        storage=args.storage, study_name=study_name, overrides=args.overrides,
-        search_space=args.search_space, tuned_dir=args.tuned_dir, heartbeat_s=args.heartbeat,
+        args.case, args.model, n_trials=args.trials, timeout_s=_seconds(args.timeout),
+        workers=args.workers, preset=args.preset, storage=args.storage, study_name=study_name,
+        overrides=args.overrides, search_space=args.search_space, tuned_dir=args.tuned_dir,
+        heartbeat_s=args.heartbeat, min_trial_s=args.min_trial_time,
     )
     print(tuning.summary_table(result.study_name, args.storage, top=args.top))
+    states = result.states
+    print(f"trials: {result.n_trials} run ({result.added_trials} during this call), "
+          f"{states.get('COMPLETE', 0)} complete, {states.get('PRUNED', 0)} pruned, "
+          f"{states.get('FAIL', 0)} failed; stopped by {STOPPED_BY[result.stopped_by]}"
+          + (f" (deadline {result.deadline})" if result.deadline else ""))
     print(f"MLflow parent run: {result.parent_run_id}")
     if result.crashed_workers:
         print(f"worker process(es) {result.crashed_workers} died; their errors are above")

@@ -9,7 +9,10 @@ Studies live in an Optuna RDB storage: an SQLite file under `mlruns/` by default
 PostgreSQL database that processes on several machines share (Optuna's distributed mode).
 `n_trials` is the study's total, over every process on every machine and all states: the
 storage creates a trial only under a lock shared by all of them, after counting the study's
-trials (`mcgru.tuning.storage`); raising `n_trials` adds trials to an existing study. A trial
+trials (`mcgru.tuning.storage`); raising `n_trials` adds trials to an existing study.
+`timeout_s` is the study's wall-clock budget: its deadline is stored in the study, shared by
+every process that joins before it passes, checked by the storage under the same lock (no
+trial starts with less than `min_trial_s` left) and each trial's `trainer.max_time`. A trial
 that raises is recorded FAIL, its error in the trial's user attribute `error`, and the study
 goes on; a trial whose process was killed stops sending heartbeats and is marked FAIL.
 
@@ -27,12 +30,13 @@ import importlib
 # name -> submodule; imported on first use (PEP 562), so that `mcgru.tuning.storage` alone, as a
 # worker creating trials needs it, does not import torch, Lightning and MLflow
 _EXPORTS = {
-    "tune": "study", "StudyResult": "study", "worker_seeds": "study",
+    "tune": "study", "StudyResult": "study", "worker_seeds": "study", "baseline_params": "study",
     "load_search_space": "space", "SearchSpace": "space",
     "summary_table": "results", "write_tuned_config": "results",
     "PARENT_RUNS_ATTR": "runs",
     "load_study": "storage", "open_storage": "storage", "default_study_name": "storage",
     "DEFAULT_STORAGE": "storage", "StudyStorage": "storage", "TrialBudgetSpent": "storage",
+    "DEADLINE_ATTR": "storage", "MIN_TRIAL_S": "storage", "share_deadline": "storage",
 }
 __all__ = list(_EXPORTS)
 

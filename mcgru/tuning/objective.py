@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import socket
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,7 +33,9 @@ class Job:
     config: dict[str, Any]  # the trials' base config (`Config.to_dict` of load_config with `overrides`)
     parent_run_id: str
     threads: int  # torch threads per worker
-    n_trials: int  # the study's total (every process, every machine, all states)
+    n_trials: int | None  # the study's total (every process, every machine, all states); None: no limit
+    deadline: float | None  # the study's time budget's end (Unix time, s); None: no limit
+    min_trial_s: float  # no trial starts with less than this left before `deadline` (s)
     heartbeat_s: int  # heartbeat interval of running trials (s)
 
 
@@ -44,6 +47,18 @@ def worker_name() -> str:
 def config_value(value: Any) -> str:
     """`value` as the text of a `key=value` override (YAML, so floats stay floats)."""
     return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
+
+
+def trial_max_time(max_time: str | None, seconds_left: float) -> str:
+    """`trainer.max_time` (DD:HH:MM:SS) of a trial with `seconds_left` (s) before the deadline:
+    the smaller of that and the config's `max_time` (None: no limit of its own)."""
+    left = max(0, int(seconds_left))
+    if max_time is not None:
+        days, hours, minutes, seconds = (int(part) for part in max_time.split(":"))
+        left = min(left, ((days * 24 + hours) * 60 + minutes) * 60 + seconds)
+    days, left = divmod(left, 86400)
+    hours, left = divmod(left, 3600)
+    return f"{days:02d}:{hours:02d}:{left // 60:02d}:{left % 60:02d}"
 
 
 class Objective:
@@ -60,7 +75,11 @@ class Objective:
         params = {key: suggest(trial, key, dist) for key, dist in space.parameters.items()}
         state, error, value = "FAIL", None, None
         try:
-            config = apply_overrides(job.config, [f"{k}={config_value(v)}" for k, v in params.items()])
+            settings = [f"{k}={config_value(v)}" for k, v in params.items()]
+            if job.deadline is not None:  # the fit stops at the deadline; its best epoch is tested
+                max_time = trial_max_time(job.config["trainer"]["max_time"], job.deadline - time.time())
+                settings.append(f"trainer.max_time={config_value(max_time)}")
+            config = apply_overrides(job.config, settings)
             metrics = training.train(
                 config,
                 extra_callbacks=[PyTorchLightningPruningCallback(trial, monitor=space.metric)],

@@ -1,9 +1,12 @@
-"""The study's plots (optimisation history, parameter importances, parallel coordinates)."""
+"""The study's plots (optimisation history, parameter importances, parallel coordinates), and
+its history and importances as data."""
 
 from __future__ import annotations
 
 import logging
+import tempfile
 import warnings
+from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -44,3 +47,28 @@ def log_plots(study: optuna.Study, client, run_id: str) -> list[str]:
             plt.close(figure)
             logged.append(f"plots/{name}.png")
     return logged
+
+
+def log_history(study: optuna.Study, client, run_id: str) -> None:
+    """Every trial as a row of `trials.csv` (number, state, value, parameters, epochs reported,
+    start, duration s) and, with 2 completed trials that differ, each parameter's importance
+    (Optuna's fANOVA) as metric `optuna.importance.<key>`."""
+    frame = study.trials_dataframe(attrs=("number", "state", "value", "params", "datetime_start", "duration"))
+    frame["epochs"] = [len(t.intermediate_values) for t in study.trials]
+    if "duration" in frame:
+        frame["duration"] = frame["duration"].dt.total_seconds()
+    with tempfile.TemporaryDirectory() as tmp:
+        frame.to_csv(Path(tmp) / "trials.csv", index=False)
+        client.log_artifact(run_id, str(Path(tmp) / "trials.csv"))
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    if len(complete) < 2 or len({repr(t.params) for t in complete}) < 2:
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        try:
+            importances = optuna.importance.get_param_importances(study)
+        except (RuntimeError, ValueError) as err:  # e.g. every completed trial alike in a parameter
+            _log.info("no parameter importances: %s", err)
+            return
+    for key, value in importances.items():
+        client.log_metric(run_id, f"optuna.importance.{key}", float(value))

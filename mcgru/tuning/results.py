@@ -15,16 +15,22 @@ from mcgru.config import merge, nest
 from mcgru.tuning.storage import DEFAULT_STORAGE, load_study, public_url
 
 
-def write_tuned_config(study: optuna.Study, path: str | Path, storage: str) -> Path:
+def write_tuned_config(study: optuna.Study, path: str | Path, storage: str, *, fidelity: str = "",
+                       budget: str = "") -> Path:
     """Write the best trial's parameters as a partial training config (nested YAML), the file
-    `load_config(..., tuned=True)` merges over the preset."""
+    `load_config(..., tuned=True)` merges over the preset; its header says where they came from:
+    the study, its preset and fidelity, its budget."""
     best = study.best_trial
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     header = (
         f"# Tuned by `mcgru tune`: study {study.study_name!r} ({public_url(storage)}),\n"
-        f"# best of {len(study.trials)} trials: trial {best.number}, "
+        f"# case {study.user_attrs.get('case')}, model {study.user_attrs.get('model')}, "
+        f"preset {study.user_attrs.get('preset')}\n"
+        + (f"# trials trained on: {fidelity}\n" if fidelity else "")
+        + (f"# budget: {budget}\n" if budget else "")
+        + f"# best of {len(study.trials)} trials: trial {best.number}, "
         f"{study.user_attrs.get('metric', 'value')} = {best.value:.6g}; written {when}.\n"
         "# `mcgru train CASE --model MODEL --tuned` (make train TUNED=1) applies it.\n"
     )

@@ -1,5 +1,5 @@
 """Optuna storages: the default SQLite file, or a PostgreSQL server that processes on several
-machines share; a study-wide trial budget enforced by the storage itself.
+machines share; a study-wide trial budget and time budget enforced by the storage itself.
 
 `--trials N` is the study's total: every process of every machine, all states (COMPLETE,
 PRUNED, FAIL, and the RUNNING and WAITING ones that will end in one of those). A trial is
@@ -13,6 +13,11 @@ there (`StudyStorage._create_new_trial`), so no two processes can both take the 
 
 Other databases are refused: their lock is not implemented (nor tested) here.
 
+`--timeout S` is the study's wall-clock budget: its deadline is a study user attribute
+(`DEADLINE_ATTR`, set by `share_deadline` under the same lock), so every process of every
+machine stops at one deadline; under that lock no trial is created once less than
+`min_trial_s` is left before it.
+
 Trials send a heartbeat every `heartbeat_s` seconds; one whose heartbeat is older than
 ``3 * heartbeat_s`` (its process was killed, or its machine lost) is marked FAIL by the next
 process that starts a trial or a `tune` call, and its MLflow run FAILED (`on_stale`).
@@ -21,9 +26,12 @@ process that starts a trial or a `tune` call, and its MLflow run FAILED (`on_sta
 from __future__ import annotations
 
 import contextlib
+import datetime
 import logging
+import time
 import warnings
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,36 +50,54 @@ PARENT_KEY = 0x6D637432  # "mct2": ... of a study's MLflow parent run
 CREATE_KEY = 0x6D637433  # "mct3": ... of the creation of Optuna's tables in a new database
 _KEYS = {"trials": TRIALS_KEY, "parent": PARENT_KEY}
 DIALECTS = ("sqlite", "postgresql")
+MIN_TRIAL_S = 60.0
+"""Default least time left before the deadline for a trial to start (s)."""
+DEADLINE_ATTR = "deadline"  # study user attr: the time budget's end, ISO 8601 UTC
+TIMEOUT_ATTR = "timeout_s"  # study user attr: the length of that budget (s)
 
 _log = logging.getLogger("mcgru.tuning")
 
 
 class TrialBudgetSpent(Exception):
-    """The study holds its `--trials` trials: this process starts no more."""
+    """The study holds its `--trials` trials, or its time budget is spent: this process
+    starts no more."""
+
+
+def utc_text(when: float) -> str:
+    """Unix time `when` (s) as ISO 8601 UTC text."""
+    return datetime.datetime.fromtimestamp(when, datetime.timezone.utc).isoformat()
 
 
 class StudyStorage(optuna.storages.RDBStorage):
     """An `RDBStorage` that creates a study's new trials only while the study holds fewer
-    than `budget` trials (None: no limit), checked and done under `lock(study_id, "trials")`.
+    than `budget` trials (None: no limit) and at least `min_trial_s` (s) are left before
+    `deadline` (Unix time, s; None: no limit), checked and done under `lock(study_id, "trials")`.
 
     Trials taken from the queue (WAITING, e.g. `study.enqueue_trial`) were counted when they
-    were enqueued and run without a new check.
+    were enqueued and run without a new check of either budget.
     """
 
-    def __init__(self, url: str, *, budget: int | None = None, **kwargs: Any):
+    def __init__(self, url: str, *, budget: int | None = None, deadline: float | None = None,
+                 min_trial_s: float = MIN_TRIAL_S, **kwargs: Any):
         self.budget = budget
+        self.deadline = deadline
+        self.min_trial_s = min_trial_s
         super().__init__(url, **kwargs)
 
     def _create_new_trial(self, study_id: int, template_trial=None):
         # Every trial creation comes here: RDBStorage.create_new_trial and Optuna's cache in
         # front of it (_CachedStorage, which `optuna.load_study` adds) both call this method.
         # tests/test_cluster_optuna.py checks that the budget holds, should Optuna rename it.
-        if self.budget is None or template_trial is not None:
+        if (self.budget is None and self.deadline is None) or template_trial is not None:
             return super()._create_new_trial(study_id, template_trial)
         with self.lock(study_id, "trials"):
             held = self.get_n_trials(study_id)
-            if held >= self.budget:
+            if self.budget is not None and held >= self.budget:
                 raise TrialBudgetSpent(f"the study holds {held} of its {self.budget} trials")
+            if self.deadline is not None and self.deadline - time.time() < self.min_trial_s:
+                raise TrialBudgetSpent(
+                    f"the time budget is spent: less than {self.min_trial_s:g} s left before "
+                    f"the deadline {utc_text(self.deadline)}")
             return super()._create_new_trial(study_id)
 
     @contextlib.contextmanager
@@ -101,7 +127,36 @@ def _advisory_lock(engine: sqlalchemy.Engine, key: int, sub_key: int) -> Iterato
             connection.commit()
 
 
-def open_storage(url: str, *, budget: int | None = None, heartbeat_s: int = HEARTBEAT_S,
+@dataclass(frozen=True)
+class TimeBudget:
+    """A study's time budget as one command finds it."""
+
+    timeout_s: float  # the budget's length (s), as the command that set it gave it
+    deadline: float  # Unix time (s)
+    joined: bool  # set by an earlier command, its deadline still ahead
+
+
+def share_deadline(storage: StudyStorage, study_id: int, timeout_s: float,
+                   min_trial_s: float = MIN_TRIAL_S) -> TimeBudget:
+    """The study's time budget for a command given `timeout_s` (s): the stored one while at
+    least `min_trial_s` (s) are left before its deadline, else a new one ending `timeout_s`
+    from now, stored. Under the study's "trials" lock, so commands starting together share one.
+    """
+    with storage.lock(study_id, "trials"):
+        attrs = storage.get_study_user_attrs(study_id)
+        now = time.time()
+        if DEADLINE_ATTR in attrs:
+            deadline = datetime.datetime.fromisoformat(attrs[DEADLINE_ATTR]).timestamp()
+            if deadline - now >= min_trial_s:
+                return TimeBudget(float(attrs[TIMEOUT_ATTR]), deadline, joined=True)
+        text = utc_text(now + timeout_s)
+        storage.set_study_user_attr(study_id, TIMEOUT_ATTR, float(timeout_s))
+        storage.set_study_user_attr(study_id, DEADLINE_ATTR, text)
+        return TimeBudget(float(timeout_s), datetime.datetime.fromisoformat(text).timestamp(), joined=False)
+
+
+def open_storage(url: str, *, budget: int | None = None, deadline: float | None = None,
+                 min_trial_s: float = MIN_TRIAL_S, heartbeat_s: int = HEARTBEAT_S,
                  on_stale: Callable | None = None) -> StudyStorage:
     """The Optuna storage of `url` (a `StudyStorage`), its tables created when new.
 
@@ -111,6 +166,8 @@ def open_storage(url: str, *, budget: int | None = None, heartbeat_s: int = HEAR
 
     Args:
         budget: the study's total number of trials (see the module docstring); None: no limit.
+        deadline: the study's time budget's end (Unix time, s; `share_deadline`); None: no limit.
+        min_trial_s: no trial starts with less than this left before `deadline` (s).
         heartbeat_s: heartbeat interval of running trials (s); grace ``3 * heartbeat_s``.
         on_stale: called as ``on_stale(study, frozen_trial)`` for each trial this process marks
             FAIL because its heartbeat stopped.
@@ -140,7 +197,8 @@ def open_storage(url: str, *, budget: int | None = None, heartbeat_s: int = HEAR
     with lock, warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         return StudyStorage(
-            url, budget=budget, engine_kwargs=engine_kwargs, heartbeat_interval=int(heartbeat_s),
+            url, budget=budget, deadline=deadline, min_trial_s=min_trial_s,
+            engine_kwargs=engine_kwargs, heartbeat_interval=int(heartbeat_s),
             grace_period=GRACE_FACTOR * int(heartbeat_s), heartbeat_stale_trial_callback=on_stale,
         )
 

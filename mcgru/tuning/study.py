@@ -1,11 +1,14 @@
-"""`tune`: run a study's trials, up to its study-wide budget, by worker processes on this machine."""
+"""`tune`: run a study's trials, up to its study-wide budgets (trials, time), by worker processes on
+this machine."""
 
 from __future__ import annotations
 
 import dataclasses
 import functools
 import logging
+import math
 import multiprocessing
+import time
 import warnings
 import zlib
 from dataclasses import dataclass
@@ -19,12 +22,12 @@ from optuna.trial import TrialState
 
 from mcgru import resources, tracking, training
 from mcgru.tuning.objective import Job, Objective, worker_name
-from mcgru.tuning.plots import log_plots
+from mcgru.tuning.plots import log_history, log_plots
 from mcgru.tuning.results import state_counts, write_tuned_config
 from mcgru.tuning.runs import best_trial, keep_best_checkpoint, mark_stale_trial, parent_run, study_tags
 from mcgru.tuning.space import load_search_space, make_pruner
-from mcgru.tuning.storage import (DEFAULT_STORAGE, HEARTBEAT_S, TrialBudgetSpent, default_study_name,
-                                  open_storage, public_url)
+from mcgru.tuning.storage import (DEFAULT_STORAGE, HEARTBEAT_S, MIN_TRIAL_S, TimeBudget, TrialBudgetSpent,
+                                  default_study_name, open_storage, public_url, share_deadline, utc_text)
 
 _log = logging.getLogger("mcgru.tuning")
 
@@ -45,20 +48,23 @@ def process_key() -> int:
     return zlib.crc32(worker_name().encode())
 
 
-def _open(job: Job, budget: int | None = None):
-    """`job`'s storage in this process, its stale trials' runs marked FAILED."""
-    return open_storage(job.storage, budget=budget, heartbeat_s=job.heartbeat_s,
-                        on_stale=functools.partial(mark_stale_trial, job))
+def _open(job: Job, budgets: bool = False):
+    """`job`'s storage in this process, its stale trials' runs marked FAILED; with `budgets`,
+    one that creates no trial once `job`'s trial or time budget is spent."""
+    return open_storage(job.storage, budget=job.n_trials if budgets else None,
+                        deadline=job.deadline if budgets else None, min_trial_s=job.min_trial_s,
+                        heartbeat_s=job.heartbeat_s, on_stale=functools.partial(mark_stale_trial, job))
 
 
 def _worker(job: Job, seed: int) -> None:
-    """Run trials of `job`'s study until it holds `job.n_trials` trials (all processes, all
-    machines: the storage refuses to create one more, `TrialBudgetSpent`)."""
+    """Run trials of `job`'s study until it holds `job.n_trials` trials or less than
+    `job.min_trial_s` is left before `job.deadline` (all processes, all machines: the storage
+    refuses to create one more, `TrialBudgetSpent`)."""
     torch.set_num_threads(job.threads)
     space = load_search_space(job.model, job.search_space)
     study = optuna.load_study(
         study_name=job.study_name,
-        storage=_open(job, budget=job.n_trials),
+        storage=_open(job, budgets=True),
         sampler=optuna.samplers.TPESampler(seed=seed, n_startup_trials=space.n_startup_trials),
         pruner=make_pruner(space.pruner, job.config["trainer"]["max_epochs"]),  # job.config: plain
     )
@@ -93,6 +99,57 @@ def _fail_stale_trials(study: optuna.Study) -> None:
         optuna.storages.fail_stale_trials(study)
 
 
+def _describe(budget: TimeBudget, timeout_s: float) -> str:
+    """One line on the time budget a call found: its own, or the study's it joined."""
+    left = budget.deadline - time.time()
+    head = f"time budget: until {utc_text(budget.deadline)} ({left:.0f} s from now)"
+    if budget.joined:
+        return (f"{head}: joined the study's budget of {budget.timeout_s:g} s set by an earlier "
+                f"command (this command's {timeout_s:g} s are not used)")
+    return f"{head}: a new budget of {timeout_s:g} s"
+
+
+def baseline_params(config, space) -> dict[str, Any]:
+    """The config's own values of the searched parameters (the untuned recipe), when every one
+    lies in its distribution; else {}."""
+    flat = config.flat()
+    values = {key: flat[key] for key in space.parameters}
+
+    def inside(value, distribution) -> bool:
+        if isinstance(distribution, optuna.distributions.CategoricalDistribution):
+            return value in distribution.choices
+        return isinstance(value, (int, float)) and distribution.low <= value <= distribution.high
+
+    return values if all(inside(values[k], d) for k, d in space.parameters.items()) else {}
+
+
+def fidelity(config, space) -> str:
+    """What a trial trains on: ``preset quick (300 / 60 / 150 samples), 75 epochs, median pruner
+    after 10 epochs``."""
+    from mcgru.data import cases
+
+    counts = cases.resolve(config.case, config.data.preset).sample_counts()
+    pruner = space.pruner["name"] + (f" pruner after {space.pruner['n_warmup_steps']} epochs"
+                                     if "n_warmup_steps" in space.pruner else " pruner")
+    return (f"preset {config.data.preset} ({' / '.join(str(counts[s]) for s in ('train', 'val', 'test'))} "
+            f"samples), {config.trainer.max_epochs} epochs, {pruner}")
+
+
+def _budget_text(job: Job, budget: TimeBudget | None) -> str:
+    parts = [f"--trials {job.n_trials}" if job.n_trials is not None else None,
+             f"--timeout {budget.timeout_s:g} s (until {utc_text(budget.deadline)})" if budget else None]
+    return ", ".join(p for p in parts if p)
+
+
+def _stopped_by(job: Job, held: int) -> str:
+    """Which budget of `job` the study has spent ("trials" first, "time"), else "crash"."""
+    if job.n_trials is not None and held >= job.n_trials:
+        return "trials"
+    if job.deadline is not None and job.deadline - time.time() < job.min_trial_s:
+        return "time"
+    return "crash"
+
+
 @dataclass(frozen=True)
 class StudyResult:
     """What one `tune` call leaves behind."""
@@ -101,7 +158,10 @@ class StudyResult:
     storage: str  # password masked
     parent_run_id: str
     n_trials: int  # trials in the study after this call, all states
+    added_trials: int  # trials created while this call ran (by any process), all states
     states: dict[str, int]  # state name -> number of trials
+    deadline: str | None  # the time budget's end (ISO 8601 UTC); None: no time budget
+    stopped_by: str  # "trials" or "time" (that budget is spent), "crash" (workers died before)
     best_value: float | None
     best_params: dict[str, Any] | None
     tuned_path: Path | None
@@ -113,7 +173,8 @@ def tune(
     case: str,
     model: str,
     *,
-    n_trials: int,
+    n_trials: int | None = None,
+    timeout_s: float | None = None,
     workers: int = 1,
     preset: str = "paper",
     storage: str = DEFAULT_STORAGE,
@@ -122,26 +183,39 @@ def tune(
     search_space: str | Path | None = None,
     tuned_dir: str | Path | None = None,
     heartbeat_s: int = HEARTBEAT_S,
+    min_trial_s: float = MIN_TRIAL_S,
 ) -> StudyResult:
     """Run trials of the study `study_name` (default `<case>-<model>-<preset>`) by `workers`
     processes on this machine until the study holds `n_trials` trials, counted over every
-    process on every machine that shares the storage and over all states; then log plots and
-    the best checkpoint and write the best parameters to `<tuned_dir>/<case>-<model>.yaml`
-    (default `configs/tuned`). A study that holds `n_trials` already runs none.
+    process on every machine that shares the storage and over all states, or its time budget
+    is spent, whichever comes first; then log plots and the best checkpoint and write the best
+    parameters to `<tuned_dir>/<case>-<model>.yaml` (default `configs/tuned`). A study that
+    holds `n_trials` already runs none.
 
+    `timeout_s` (s): the study's wall-clock budget, its deadline stored in the study and
+    shared by every process that joins while it is ahead (`share_deadline`); none starts a
+    trial with less than `min_trial_s` (s) left, and each trial's `trainer.max_time` ends at
+    the deadline. At least one of `n_trials` and `timeout_s` is needed (None: no limit).
     `overrides` ("key=value") apply to every trial's config before the trial's parameters.
-    `heartbeat_s`: running trials' heartbeat; one silent for 3 x that is marked FAIL.
+    `heartbeat_s`: running trials' heartbeat (s); one silent for 3 x that is marked FAIL.
     Raises `ValueError` for bad arguments, before any training.
     """
-    if int(n_trials) < 1:
+    if n_trials is None and timeout_s is None:
+        raise ValueError("give n_trials, timeout_s or both: the study needs a budget")
+    if n_trials is not None and int(n_trials) < 1:
         raise ValueError(f"n_trials must be >= 1, got {n_trials}")
+    if not min_trial_s > 0:
+        raise ValueError(f"min_trial_s (--min-trial-time) must be > 0 s, got {min_trial_s}")
+    if timeout_s is not None and not (math.isfinite(timeout_s) and timeout_s >= min_trial_s):
+        raise ValueError(f"timeout_s (--timeout) must be a number of seconds >= min_trial_s "
+                         f"(--min-trial-time, {min_trial_s:g} s: no trial could start), got {timeout_s}")
     if int(workers) < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     if int(heartbeat_s) < 1:
         raise ValueError(f"heartbeat_s must be >= 1, got {heartbeat_s}")
     overrides = tuple(overrides)
     space = load_search_space(model, search_space)
-    config = training.load_config(case, model, preset, overrides)
+    config = training.load_config(case, model, preset, ["trainer.devices=1", *overrides])  # not one per core
     if config.trainer.devices != 1 or config.trainer.strategy != "auto":
         raise ValueError(
             "tuning trains each trial on one device (trainer.devices=1, trainer.strategy=auto); "
@@ -159,30 +233,43 @@ def tune(
     study = optuna.create_study(
         study_name=study_name, storage=backend, direction=space.direction, load_if_exists=True,
     )
+    n_before = len(study.trials)  # trials of earlier calls (the baseline below is this call's)
     identity = {"case": case, "model": model, "preset": preset, "metric": space.metric}
     if not study.user_attrs:
         for key, value in identity.items():
             study.set_user_attr(key, value)
+        default = baseline_params(config, space)
+        if default and not study.trials:  # a new study starts from the config it would beat
+            study.enqueue_trial(default, user_attrs={"baseline": True})
     recorded = {key: study.user_attrs.get(key) for key in identity}
     if recorded != identity or study.direction.name.lower() != space.direction:
         raise ValueError(
             f"study {study_name!r} was made for {recorded} ({study.direction.name.lower()}), "
             f"not {identity} ({space.direction}): choose another --study name"
         )
+    budget = None
+    if timeout_s is not None:
+        budget = share_deadline(backend, backend.get_study_id_from_name(study_name), float(timeout_s),
+                                min_trial_s)
+        print(_describe(budget, float(timeout_s)), flush=True)
     training.datamodule(config).prepare_data()  # build the dataset once, before the workers
     parent_run_id = parent_run(study, backend, config, study_tags(study, storage))
     client = tracking.Store.from_config(config).client()
     client.log_text(parent_run_id, space.source, "search_space.yaml")
+    client.set_tag(parent_run_id, "optuna.fidelity", fidelity(config, space))
 
     job = Job(
         case=case, model=model, preset=preset, overrides=overrides,
         search_space=str(Path(search_space) if search_space else resources.config_path("search_space.yaml")),
         study_name=study_name, storage=storage, config=config.to_dict(), parent_run_id=parent_run_id,
-        threads=1, n_trials=int(n_trials), heartbeat_s=int(heartbeat_s),
+        threads=1, n_trials=None if n_trials is None else int(n_trials),
+        deadline=None if budget is None else budget.deadline, min_trial_s=float(min_trial_s),
+        heartbeat_s=int(heartbeat_s),
     )
     study = optuna.load_study(study_name=study_name, storage=_open(job))
     _fail_stale_trials(study)  # those of a killed process: FAIL now, not when a trial starts
-    workers = min(int(workers), max(0, int(n_trials) - len(study.trials)))
+    if n_trials is not None:
+        workers = min(int(workers), max(0, int(n_trials) - len(study.trials)))
     crashed = []
     if workers:
         job = dataclasses.replace(job, threads=max(1, torch.get_num_threads() // workers))
@@ -196,13 +283,23 @@ def tune(
     study = optuna.load_study(study_name=study_name, storage=_open(job))
     _fail_stale_trials(study)
     plots = log_plots(study, client, parent_run_id)
-    client.set_tag(parent_run_id, "optuna.n_trials", str(len(study.trials)))
+    log_history(study, client, parent_run_id)
+    stopped_by = _stopped_by(job, len(study.trials))
+    for key, value in {
+        "optuna.n_trials": len(study.trials),
+        "optuna.max_trials": "none" if job.n_trials is None else job.n_trials,
+        "optuna.timeout_s": "none" if budget is None else f"{budget.timeout_s:g}",
+        "optuna.deadline": "none" if budget is None else utc_text(budget.deadline),
+        "optuna.stopped_by": stopped_by,
+    }.items():
+        client.set_tag(parent_run_id, key, str(value))
     best = best_trial(study)
     tuned_path = None
     if best is not None:
         keep_best_checkpoint(study, client)
         tuned_path = Path(tuned_dir or resources.TUNED_DIR) / f"{case}-{model}.yaml"
-        write_tuned_config(study, tuned_path, storage)
+        write_tuned_config(study, tuned_path, storage, fidelity=fidelity(config, space),
+                           budget=_budget_text(job, budget))
         client.log_artifact(parent_run_id, str(tuned_path), "tuned")
         client.log_metric(parent_run_id, "optuna.best_value", best.value)
         client.set_tag(parent_run_id, "optuna.best_trial", str(best.number))
@@ -211,7 +308,9 @@ def tune(
         client.set_terminated(parent_run_id, status="FAILED" if crashed else "FINISHED")
     return StudyResult(
         study_name=study_name, storage=public_url(storage), parent_run_id=parent_run_id,
-        n_trials=len(study.trials), states=state_counts(study.trials),
+        n_trials=len(study.trials), added_trials=len(study.trials) - n_before,
+        states=state_counts(study.trials),
+        deadline=None if budget is None else utc_text(budget.deadline), stopped_by=stopped_by,
         best_value=None if best is None else best.value,
         best_params=None if best is None else dict(best.params),
         tuned_path=tuned_path, plots=plots, crashed_workers=crashed,
