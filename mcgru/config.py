@@ -11,7 +11,9 @@ model section is made from the network's own keyword arguments (`model_schema`).
 Layers, later ones win, each a partial YAML mapping: the schema's defaults <-
 `configs/models/<model>.yaml` (the `model` section) <- `configs/train/<case>.yaml` <-
 `configs/train/presets/<preset>.yaml` <- the case's own settings for that preset (the
-``presets: {<preset>: ...}`` section of `configs/train/<case>.yaml`) <- the user's own files (``--config FILE``) <-
+``presets: {<preset>: ...}`` section of `configs/train/<case>.yaml`) <- when the config trains on
+one fixed structure (`data.fixed_structure`, the GRU/LSTM baselines), that preset's
+``fixed_structure:`` settings <- the user's own files (``--config FILE``) <-
 `configs/tuned/<case>-<model>.yaml` in the working directory (``--tuned``, written by the tuner)
 <- ``key=value`` overrides (the value parsed as YAML). Unknown keys, wrong types and values out
 of range raise `ValueError` naming the key, the bad value and what is valid, before any work.
@@ -55,7 +57,7 @@ class DataConfig(Section):
     """`data`: the case's dataset and its loaders (`mcgru.data.CaseDataModule`)."""
 
     preset: _one_of(PRESETS) = "paper"
-    batch_size: int = Field(64, ge=1)
+    batch_size: int = Field(64, ge=1)  # one optimiser step's samples, over all processes (mcgru.layout)
     num_workers: int = Field(0, ge=0)
     data_dir: str | None = None  # None: $MCGRU_DATA_DIR, else ./data
     ground_motion_set: _one_of(GROUND_MOTION_SETS) = "farfield"  # the test records
@@ -89,9 +91,9 @@ class TrainerConfig(Section):
     check_val_every_n_epoch: int = Field(1, ge=1)
     max_time: str | None = None  # DD:HH:MM:SS; stops at the first batch past it, tests the best checkpoint
     accelerator: str = "auto"
-    devices: Union[Literal["auto"], int, list[int]] = 1
+    devices: Union[Literal["auto"], int, list[int]] = "auto"  # auto: one DDP process per core on a CPU (mcgru.layout)
     num_nodes: int = Field(1, ge=1)  # machines of a multi-node run (torchrun, SLURM)
-    strategy: str = "auto"  # ddp | ddp_spawn for several devices or CPU processes
+    strategy: str = "auto"  # ddp | ddp_spawn for several devices or CPU processes (auto: mcgru.layout)
     precision: _one_of(PRECISIONS) = "32-true"
     gradient_clip_val: float | None = Field(None, gt=0)
     log_every_n_steps: int = Field(10, ge=1)
@@ -319,20 +321,24 @@ def load_config(case: str, model: str, preset: str = "paper", overrides: Iterabl
     if not isinstance(case_presets, dict) or set(case_presets) - set(PRESETS):
         raise ValueError(f"configs/train/{case}.yaml: `presets` must map preset names "
                          f"({', '.join(PRESETS)}) to partial configs, got {case_presets!r}")
-    raw = merge(raw, case_layer)
-    raw = merge(raw, _read(resources.config_path("train", "presets", f"{preset}.yaml")))
-    raw = merge(raw, case_presets.get(preset) or {})
+    case_preset = dict(case_presets.get(preset) or {})
+    fixed_layer = case_preset.pop("fixed_structure", None) or {}
+    layers = [case_layer, _read(resources.config_path("train", "presets", f"{preset}.yaml")), case_preset]
+    later = []
     for path in map(Path, config_files):
         if not path.exists():
             raise ValueError(f"--config {path}: no such file")
-        raw = merge(raw, _read(path))
+        later.append(_read(path))
     if tuned:
         path = resources.TUNED_DIR / f"{case}-{model}.yaml"
         if not path.exists():
             raise ValueError(f"no tuned config {path}; run `mcgru tune {case} --model {model}` "
                              "first or leave out --tuned")
-        raw = merge(raw, _read(path))
-    return apply_overrides(raw, overrides)
+        later.append(_read(path))
+    overrides = tuple(overrides)
+    if fixed_layer and apply_overrides(functools.reduce(merge, [raw, *layers, *later]), overrides).data.fixed_structure:
+        layers.append(fixed_layer)  # one structure's few samples: its own schedule
+    return apply_overrides(functools.reduce(merge, [raw, *layers, *later]), overrides)
 
 
 def cli_trainer_flags() -> tuple[str, ...]:

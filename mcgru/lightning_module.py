@@ -152,9 +152,10 @@ class SurrogateModule(pl.LightningModule):
     def on_validation_epoch_end(self) -> None:
         if self.val_subset_r2 is None:
             return
-        r2 = self.val_subset_r2.compute()  # [n], synchronised over ranks
+        r2 = self.val_subset_r2.compute().reshape(-1)  # [n] (torchmetrics squeezes n = 1), synchronised over ranks
         self.val_subset_r2.reset()
-        self.log_dict({val_r2_key(name): float(r2[s]) for s, name in self.val_structures.items()})
+        # the same numbers on every rank (compute() reduced the sums): sync_dist averages equals
+        self.log_dict({val_r2_key(name): float(r2[s]) for s, name in self.val_structures.items()}, sync_dist=True)
 
     def on_test_epoch_start(self) -> None:
         self._test_metrics = displacement_metrics(self.test_prefix, sync=False).to(self.device)

@@ -20,6 +20,8 @@ import ctypes
 import ctypes.util
 import functools
 
+import lightning.pytorch as pl
+
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
 _KEEP_BYTES = 2**31 - 1
@@ -39,3 +41,11 @@ def keep_freed_memory() -> bool:
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, _KEEP_BYTES))
+
+
+class KeepFreedMemory(pl.Callback):
+    """`keep_freed_memory` in every process of a fit, the processes that `ddp_spawn` starts
+    included (they do not run the caller's code before the fit)."""
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        keep_freed_memory()

@@ -78,7 +78,8 @@ class PooledR2(R2Score):
 class SubsetR2(Metric):
     """`PooledR2` of each subset (structure) at once: update with flat prediction, target [N]
     (metres) and the subset index [N] of each value (0 .. n_subsets - 1); compute -> [n_subsets]
-    (NaN for a subset with no value or a constant target). Sums reduce over DDP ranks."""
+    (NaN for a subset with no value or a constant target; torchmetrics returns a 0-dim tensor
+    for one subset). Sums reduce over DDP ranks."""
 
     full_state_update = False
 

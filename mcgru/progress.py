@@ -20,7 +20,7 @@ from lightning.pytorch.callbacks.progress.tqdm_progress import Tqdm
 
 from mcgru.metrics import TRAIN_LOSS, VAL_MAE, VAL_R2, unit
 
-__all__ = ["EpochLine", "RunProgressBar", "callbacks", "eta_seconds", "format_duration"]
+__all__ = ["EpochLine", "RunProgressBar", "callbacks", "eta_seconds", "format_duration", "plan"]
 
 MM_PER_UNIT = {"m": 1e3}[unit(VAL_MAE)]
 """Millimetres per unit of `val/mae` (metres)."""
@@ -64,6 +64,18 @@ class RunClock:
         return format_duration(seconds) + (" (max_time)" if left is not None and seconds >= left else "")
 
 
+def plan(trainer: pl.Trainer) -> str:
+    """``fit: epochs 1-60 of 94 steps, 2 processes x 16 samples per step (DDPStrategy), max_time
+    00:01:20:00``: what the fit is about to run (printed once, before its first epoch)."""
+    loader = trainer.train_dataloader
+    batch = getattr(loader, "batch_size", None) if loader is not None else None
+    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    limit = f", max_time {format_duration(timer.time_remaining())} left" if timer is not None else ""
+    return (f"fit: epochs {trainer.current_epoch + 1}-{trainer.max_epochs} of {trainer.num_training_batches} steps, "
+            f"{trainer.world_size} process{'es' if trainer.world_size > 1 else ''} x {batch} samples per step "
+            f"({type(trainer.strategy).__name__}){limit}")
+
+
 class EpochLine(pl.Callback):
     """Prints one flushed line per epoch to stdout on global rank 0: epoch N/max_epochs,
     `train/loss` (1), `val/r2` (1) and `val/mae` (mm) of that epoch, elapsed time, run ETA."""
@@ -74,6 +86,8 @@ class EpochLine(pl.Callback):
 
     def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         self.clock.start(trainer)
+        if trainer.is_global_zero:
+            print(plan(trainer), flush=True)
 
     def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if not trainer.sanity_checking:

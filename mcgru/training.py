@@ -22,7 +22,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-from mcgru import checkpoints, memory, progress, tracking
+from mcgru import checkpoints, layout, memory, progress, tracking
 from mcgru.config import Config, load_config, validate
 from mcgru.data import CaseDataModule
 from mcgru.evaluation import evaluate
@@ -32,6 +32,8 @@ from mcgru.metrics import VAL_LOSS
 __all__ = ["train", "load_config", "datamodule", "Interrupted"]
 
 LAST_CHECKPOINT = "last.ckpt"
+TAG_LAYOUT = "mcgru.layout"
+"""Run tag: processes x samples each loads per step (their strategy, accelerator), `mcgru.layout`."""
 
 
 class Interrupted(KeyboardInterrupt):
@@ -92,7 +94,6 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
     memory.keep_freed_memory()  # each step reuses the last one's blocks (mcgru.memory)
     store = tracking.Store.from_config(config)
     pl.seed_everything(config.seed, workers=True, verbose=False)
-    dm = datamodule(config)
     # the folders of both ModelCheckpoints are set below on global rank 0, which alone writes
     # checkpoints; Lightning broadcasts rank 0's folder to every rank when fitting starts
     checkpoint = ModelCheckpoint(filename="best-{epoch}", monitor=VAL_LOSS, mode="min", save_top_k=1)
@@ -101,11 +102,15 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
                              enable_version_counter=False)
     terminal = sys.stderr.isatty()  # the bar on a terminal; one line per epoch on stdout always
     trainer = pl.Trainer(
-        **config.trainer.trainer_kwargs(), logger=False,
+        **{**config.trainer.trainer_kwargs(), **layout.trainer_layout(config.trainer, config.data.batch_size)},
+        logger=False,
         callbacks=[checkpoint, latest, EarlyStopping(VAL_LOSS, patience=config.trainer.patience),
-                   StopOnNonFiniteLoss(), *progress.callbacks(bar=terminal), *extra_callbacks],
+                   StopOnNonFiniteLoss(), memory.KeepFreedMemory(), *progress.callbacks(bar=terminal),
+                   *extra_callbacks],
         default_root_dir=store.checkpoint_dir, enable_model_summary=False,
         enable_progress_bar=terminal)
+    # data.batch_size is the effective batch: each process loads its share (mcgru.layout)
+    dm = datamodule(config, batch_size=layout.batch_per_process(config.data.batch_size, trainer.world_size))
     # Lightning knows this process's global rank before fitting, however it was started (its
     # own DDP launcher, torchrun on each node, SLURM, ddp_spawn's parent): rank 0 alone opens,
     # logs and finishes the one MLflow run; the other ranks (other devices, other nodes) never
@@ -130,6 +135,8 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
         checkpoint_dir = store.checkpoint_dir / run_id
         checkpoint.dirpath = latest.dirpath = str(checkpoint_dir)
         client.set_tag(run_id, tracking.TAG_CHECKPOINT_DIR, str(checkpoint_dir))
+        client.set_tag(run_id, TAG_LAYOUT, f"{trainer.world_size} x {dm.data.batch_size} samples "
+                                           f"({type(trainer.strategy).__name__}, {trainer.accelerator.__class__.__name__})")
         trainer.logger = MLFlowLogger(experiment_name=config.tracking.experiment,
                                       tracking_uri=store.tracking_uri, run_id=run_id)
     # every rank loads the checkpoint it resumes from: across nodes its folder must be shared

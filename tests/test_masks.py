@@ -190,6 +190,9 @@ def test_r2_per_subset_is_the_r2_of_each_subset_alone():
     for s in (0, 2, 4):
         assert float(r2[s]) == pytest.approx(float(r2_score(prediction[subset == s], target[subset == s])), rel=1e-12)
     assert torch.isnan(r2[[1, 3, 5]]).all()
+    one = SubsetR2(1)  # one validation structure, id 0 (a fixed-structure run)
+    one.update(prediction, target, torch.zeros(300, dtype=torch.long))
+    assert float(one.compute()) == pytest.approx(float(r2_score(prediction, target)), rel=1e-12)
 
 
 def test_masked_pearson_of_full_rows_is_pearson():

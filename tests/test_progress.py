@@ -32,9 +32,15 @@ def test_eta_is_the_epochs_left_at_the_mean_epoch_time_capped_by_max_time():
     assert [format_duration(s) for s in (0, 59.6, 1080, 3725.4)] == ["0m00s", "1m00s", "18m00s", "1h02m05s"]
 
 
+class SingleDeviceStrategy:
+    """Stands for Lightning's strategy of that name (the plan line prints the class name)."""
+
+
 def fake_trainer(**fields):
     return types.SimpleNamespace(**{"max_epochs": 40, "callbacks": [], "is_global_zero": True,
-                                    "sanity_checking": False, **fields})
+                                    "sanity_checking": False, "num_training_batches": 94, "world_size": 1,
+                                    "train_dataloader": types.SimpleNamespace(batch_size=16),
+                                    "strategy": SingleDeviceStrategy(), **fields})
 
 
 def test_a_resumed_run_times_only_the_epochs_of_this_process():
@@ -61,6 +67,7 @@ def test_an_epoch_without_validation_says_so_and_other_ranks_print_nothing(capsy
         other_rank = fake_trainer(current_epoch=2, callback_metrics=metrics, is_global_zero=False)
         line.on_train_epoch_end(other_rank, None)
     assert capsys.readouterr().out == (
+        "fit: epochs 1-40 of 94 steps, 1 process x 16 samples per step (SingleDeviceStrategy)\n"
         "epoch  3/40  train/loss 0.01234  val not run this epoch  elapsed 5m12s  eta 1h04m08s\n")
 
 
@@ -72,6 +79,7 @@ def test_train_without_a_terminal_prints_one_line_per_epoch_with_the_logged_numb
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, timeout=300,
         env={**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
     assert done.returncode == 0, done.stderr[-3000:]
+    assert "fit: epochs 1-3 of " in done.stdout and " steps, 1 process x 4 samples per step (SingleDeviceStrategy)" in done.stdout
     lines = [line for line in done.stdout.splitlines() if line.startswith("epoch")]
     parsed = [LINE.fullmatch(line) for line in lines]
     assert all(parsed), lines

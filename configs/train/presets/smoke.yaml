@@ -5,6 +5,7 @@ model:
 data:
   batch_size: 4
 trainer:
+  devices: 1  # one process: seconds, not the spawn of one per core
   check_val_every_n_epoch: 1
   max_epochs: 2
   patience: 2
