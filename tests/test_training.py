@@ -17,7 +17,7 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from mcgru import checkpoints, tracking
+from mcgru import checkpoints, layout, tracking
 from mcgru import metrics as keys
 from mcgru.cli import main
 from mcgru.config import load_config
@@ -25,7 +25,7 @@ from mcgru.evaluation import evaluate, predict
 from mcgru.groundmotions import load_set, prepare_record, write_at2
 from mcgru.lightning_module import STOP_REASON_TAG, SurrogateModule
 from mcgru.models import MODELS
-from mcgru.training import datamodule, train
+from mcgru.training import TAG_LAYOUT, datamodule, train
 
 ARTIFACTS = {"config.yaml", "checkpoint/best.pt", "test/subsets.csv", "test/subsets.json",
              "test/mae_ranking.png", "test/time_histories.png", "test/ci_histogram.png",
@@ -186,7 +186,19 @@ def test_a_case_can_set_its_own_preset_values_over_the_generic_preset(tmp_path):
     quick = load_config("column", "mcgru", "quick")
     assert quick.trainer.max_epochs == 75 and quick.trainer.patience == 40  # column's quick
     assert quick.trainer.check_val_every_n_epoch == 1  # the generic quick preset
-    assert load_config("column", "mcgru", "paper").trainer.max_epochs == 400  # the case layer
+    assert load_config("column", "mcgru", "paper").trainer.max_epochs == 120  # the case layer
+    # one fixed structure (the GRU/LSTM baselines): the preset's fixed_structure settings, under --set
+    fixed = load_config("column", "gru", "paper", ["data.fixed_structure=baseline"])
+    assert (fixed.trainer.max_epochs, fixed.trainer.patience) == (600, 100)
+    assert load_config("column", "gru", "paper").trainer.max_epochs == 120  # not fixed: not applied
+    mine_fixed = tmp_path / "fixed.yaml"
+    mine_fixed.write_text("data:\n  fixed_structure: baseline\n")
+    assert load_config("column", "gru", "paper", config_files=[mine_fixed]).trainer.max_epochs == 600
+    assert load_config("column", "gru", "paper", ["data.fixed_structure=baseline", "trainer.max_epochs=9"],
+                       config_files=[mine]).trainer.max_epochs == 9
+    assert load_config("column", "gru", "paper", ["data.fixed_structure=baseline"],
+                       config_files=[mine]).trainer.max_epochs == 5  # the user's file, over it
+    assert load_config("column", "gru", "quick", ["data.fixed_structure=baseline"]).trainer.max_epochs == 800
     assert load_config("linear", "mcgru", "quick").trainer.max_epochs == 40  # no section: generic
     assert load_config("column", "mcgru", "quick", config_files=[mine]).trainer.max_epochs == 5
 
@@ -211,16 +223,18 @@ def test_unknown_case_and_model_list_the_valid_choices():
         load_config("linear", "transformer")
 
 
-def test_ddp_spawn_on_two_cpu_processes_gives_one_run_testing_every_sample_once(
-        tmp_path, data_dir):
+def test_a_cpu_run_spreads_over_the_cores_and_tests_every_sample_once(tmp_path, data_dir, monkeypatch):
+    """devices auto on a CPU of 2 cores (whatever this machine has): 2 ddp_spawn processes
+    loading half of the effective batch each; one run, tested once over every test sample."""
+    monkeypatch.setattr(layout, "usable_cores", lambda: 2)
     config = load_config("linear", "mcgru", "smoke", [
-        *store_overrides(tmp_path, data_dir), "trainer.strategy=ddp_spawn", "trainer.devices=2",
-        "trainer.accelerator=cpu"])
+        *store_overrides(tmp_path, data_dir), "trainer.devices=auto", "data.batch_size=32"])
     metrics = train(config)
     client = MlflowClient(config.tracking.tracking_uri)
     runs = client.search_runs([tracking.Store.from_config(config).experiment_id("mcgru")])
     assert [r.info.run_id for r in runs] == [metrics["run_id"]]
     assert runs[0].info.status == "FINISHED"
+    assert runs[0].data.tags[TAG_LAYOUT] == "2 x 16 samples (DDPStrategy, CPUAccelerator)"
     assert keys.VAL_LOSS in runs[0].data.metrics and keys.TEST_R2 in runs[0].data.metrics
     dm = datamodule(config)
     dm.setup("test")
