@@ -31,6 +31,8 @@ from mcgru.training import datamodule, train
 
 FIXED_STRUCTURE_MODELS = ("gru", "lstm")
 GENERALISING_MODELS = ("mcgru", "gru_static", "lstm_static")
+PAPER_MODELS = ("gru", "lstm", "mcgru")
+"""The models of the paper's Tables 6 and 12: what `compare` trains unless told otherwise."""
 PREFIX = "compare"
 FOLDER = "compare"
 TRAINING_STRUCTURES = "training structures"
@@ -53,8 +55,7 @@ class Compared:
     evaluation: Evaluation
 
 
-def compare(case: str, preset: str = "paper", *, overrides=(),
-            models=FIXED_STRUCTURE_MODELS + GENERALISING_MODELS,
+def compare(case: str, preset: str = "paper", *, overrides=(), models=PAPER_MODELS,
             fixed_structure: str | None = None, config_files=(), print_only: bool = False) -> pd.DataFrame | None:
     """Train every model of `models` and score it on the fixed structure's test records.
 
@@ -215,11 +216,36 @@ def comparison_table(compared: list[Compared]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def every_test_structure(client, compared: list[Compared]) -> pd.DataFrame:
+    """The paper's Table 11 for every model trained on the training structures: one row per
+    (model, test structure) from its run's own test (`test/subsets.csv`, every test structure,
+    not only the fixed one): structure, its inputs, MSE (mm²), MAE (mm), R², CI mean, samples and
+    exceedance counts where the case has a truncation drift. Empty without such a model."""
+    rows = []
+    for entry in compared:
+        if entry.trained_on != TRAINING_STRUCTURES:
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            subsets = pd.read_csv(client.download_artifacts(entry.run_id, tracking.SUBSETS_ARTIFACT, tmp))
+        for _, subset in subsets.sort_values("structure_id").iterrows():
+            row = {"model": entry.label, "structure": subset["name"]}
+            row.update({key: subset[key] for key in ("height", "axial_ratio") if key in subset})
+            row.update({column: float(f"{subset[name] * factor:.4g}") for name, (column, factor)
+                        in TABLE_COLUMNS.items() if name in subset})
+            row["samples"] = int(subset["n_samples"])
+            row.update({key: subset[key] for key in ("n_truncated", "exceed_tp", "exceed_fn", "exceed_fp")
+                        if key in subset})
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def log_comparison(client, parent: str, case: str, preset: str, fixed: str, compared: list[Compared],
                    dm, *, existing: bool) -> pd.DataFrame:
     """Log a comparison into run `parent` and finish it: its description, params, the metrics
     `<label>/<name>` (SI units), and under `compare/` the table (CSV and MLflow table), the
-    per-subset MAE, the figures and the per-sample CI; returns `comparison_table`."""
+    per-subset MAE, the figures and the per-sample CI; for the models trained on the training
+    structures also every test structure's scores (`every_test_structure`: CSV, MLflow table and
+    metrics `<label>/test/<index>/<name>`); returns `comparison_table`."""
     structure = dm.structure_table("test")[0]
     records = dm.record_table("test")
     models = [{"label": c.label, "model": c.model, "trained_on": c.trained_on, "run_id": c.run_id,
@@ -245,9 +271,18 @@ def log_comparison(client, parent: str, case: str, preset: str, fixed: str, comp
              f"({reports.structure_label(structure)})")
     subsets = reports.comparison_subsets(evaluations, records)
     client.log_table(parent, data=table, artifact_file=f"{FOLDER}/table.json")
+    every_structure = every_test_structure(client, compared)
+    if len(every_structure):
+        client.log_table(parent, data=every_structure, artifact_file=f"{FOLDER}/every_test_structure.json")
+        tracking.log_metrics(client, parent, {
+            f"{row['model']}/test/{row['structure'].rpartition('/')[2]}/{name}": row[column] / factor
+            for _, row in every_structure.iterrows() for name, (column, factor) in TABLE_COLUMNS.items()
+            if column in row})
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         table.to_csv(tmp / "table.csv", index=False)
+        if len(every_structure):
+            every_structure.to_csv(tmp / "every_test_structure.csv", index=False)
         subsets.to_csv(tmp / "subsets.csv", index=False)
         reports.plot_comparison_mae_ranking(subsets, tmp / "mae_ranking.png", colors=colors, legend=legend,
                                             title=title)

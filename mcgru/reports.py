@@ -27,7 +27,7 @@ from mcgru.metrics import exceedance_scores, r2_score  # noqa: E402
 
 def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame:
     """One row per test structure: its parameters, n_samples, mse (m²), mae (m), r2 (over the
-    valid steps), rank_mae; where the case has a truncation drift also the outcomes: n_collapsed,
+    valid steps), ci_mean (the mean of its samples' CI), rank_mae; where the case has a truncation drift also the outcomes: n_collapsed,
     n_truncated (drift past the truncation drift, collapses included) and the exceedance
     flagging (`mcgru.evaluation.exceedance_scores`: exceed_tp / fp / fn / tn, precision, recall).
 
@@ -47,7 +47,8 @@ def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame
         row = {**structure, "n_samples": int(mask.sum()),
                "mse": float(mean_squared_error(prediction, target)),
                "mae": float(mean_absolute_error(prediction, target)),
-               "r2": float(r2_score(prediction, target))}
+               "r2": float(r2_score(prediction, target)),
+               "ci_mean": float(np.nanmean(evaluation.ci[mask]))}
         if outcomes:
             row["n_collapsed"] = int(np.sum(evaluation.status[mask] == STATUS.index("collapsed")))
             row["n_truncated"] = int(evaluation.exceeded[mask].sum())

@@ -31,6 +31,7 @@ from mcgru.evaluation import Evaluation
 _SQLITE = "sqlite:///"
 CHECKPOINT_ARTIFACT = "checkpoint/best.pt"
 PREDICTIONS_ARTIFACT = "test/predictions.npz"
+SUBSETS_ARTIFACT = "test/subsets.csv"
 CONFIG_ARTIFACT = "config.yaml"
 TAG_CHECKPOINT_DIR = "mcgru.checkpoint_dir"
 _CREATED_STORES: set[str] = set()

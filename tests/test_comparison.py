@@ -21,6 +21,7 @@ from mcgru.config import TrackingConfig
 from mcgru.evaluation import Evaluation
 
 COMPARE_ARTIFACTS = {"compare/table.csv", "compare/table.json", "compare/subsets.csv", "compare/ci.npz",
+                     "compare/every_test_structure.csv", "compare/every_test_structure.json",
                      "compare/mae_ranking.png", "compare/ci_histogram.png", "compare/time_histories.png"}
 MODELS = ["gru", "lstm", "mcgru"]
 
@@ -66,6 +67,16 @@ def test_compare_logs_one_parent_with_the_papers_table_and_figures_of_all_models
     mlflow_table = json.loads(tracking.download(store(comparison), parent.info.run_id,
                                                 "compare/table.json").read_text())
     assert mlflow_table["columns"] == list(table.columns) and len(mlflow_table["data"]) == 3
+
+    # Table 11: MC-GRU on every test structure, as its own run's test scored them
+    every = read_csv(comparison, parent.info.run_id, "compare/every_test_structure.csv")
+    own = read_csv(comparison, children["mcgru"].info.run_id, "test/subsets.csv").sort_values("structure_id")
+    assert list(every["model"]) == ["mcgru"] * len(own) and list(every["structure"]) == list(own["name"])
+    assert list(every["R² (-)"]) == [float(f"{v:.4g}") for v in own["r2"]]
+    assert list(every["MAE (mm)"]) == [float(f"{v * 1e3:.4g}") for v in own["mae"]]
+    assert list(every["CI mean (-)"]) == [float(f"{v:.4g}") for v in own["ci_mean"]]
+    index = own["name"].iloc[0].rpartition("/")[2]
+    assert parent.data.metrics[f"mcgru/test/{index}/r2"] == pytest.approx(own["r2"].iloc[0], rel=1e-3)
 
     # per-subset MAE (a subset: one test record at all its PGAs): ranks 1..n per model, and the
     # sample-weighted mean is the model's pooled MAE (every step is valid in an SDOF case)

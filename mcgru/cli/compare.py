@@ -13,14 +13,15 @@ from mcgru.models import MODELS
 def register(subparsers) -> None:
     compare = subparsers.add_parser(
         "compare", help="GRU/LSTM on the fixed structure vs MC-GRU (paper Tables 6, 12)",
-        description="Train gru/lstm on the case's fixed structure and mcgru, gru_static, "
-                    "lstm_static on the training structures; score all on the fixed structure's "
+        description="Train gru/lstm on the case's fixed structure and mcgru (and, with --models, "
+                    "gru_static, lstm_static) on the training structures; score all on the fixed structure's "
                     "test records; one parent MLflow run with a child per model, holding the "
                     "table and the figures of all models. With --runs, compare existing runs "
                     "instead (their checkpoints, scored on the same records; nothing is trained).")
     compare.add_argument("case", nargs="?", choices=CASES, help="required unless --runs is given")
     _common.config_arguments(compare)
-    compare.add_argument("--models", nargs="+", choices=tuple(MODELS), help="default: all five")
+    compare.add_argument("--models", nargs="+", choices=tuple(MODELS),
+                         help="default: the paper's gru lstm mcgru (Tables 6, 12)")
     compare.add_argument("--fixed-structure", help="default: the case's first (baseline); with "
                          "--runs the one the fixed-structure runs were trained on")
     compare.add_argument("--runs", nargs="+", metavar="RUN_ID",
@@ -31,7 +32,7 @@ def register(subparsers) -> None:
 
 
 def _compare(args) -> int:
-    from mcgru.comparison import FIXED_STRUCTURE_MODELS, GENERALISING_MODELS, compare, compare_runs
+    from mcgru.comparison import PAPER_MODELS, compare, compare_runs
 
     if args.runs:
         if args.models or args.config_files or args.print_config:
@@ -43,7 +44,7 @@ def _compare(args) -> int:
         raise ValueError("give a CASE to train and compare, or --runs RUN_ID RUN_ID ...")
     else:
         table = compare(args.case, args.preset, overrides=_common.overrides(args),
-                        models=tuple(args.models or FIXED_STRUCTURE_MODELS + GENERALISING_MODELS),
+                        models=tuple(args.models or PAPER_MODELS),
                         fixed_structure=args.fixed_structure, config_files=args.config_files,
                         print_only=args.print_config)
     if table is not None:
