@@ -48,6 +48,39 @@ class Interrupted(KeyboardInterrupt):
                          f"continue it with --resume {run_id}")
 
 
+class StopOnSignal(pl.Callback):
+    """SIGTERM stops every rank of a fit at the same step, also when several ranks get it.
+
+    Lightning's own SIGTERM handler broadcasts from rank 0 inside the signal handler; when more
+    than one rank is signalled (`pkill`, a scheduler signalling every task, Lightning's own
+    forwarding to its children) the broadcasts no longer pair up and the ranks hang (seen here
+    with 2 gloo processes; Lightning issue 20806 describes the race). For the training epochs
+    this handler replaces it: it only notes the signal; after each training batch the ranks
+    reduce the note (one all-reduce of a flag, as `StopOnNonFiniteLoss` does) and, if any rank
+    was signalled, every rank raises `SIGTERMException` in that step, which `train` turns into
+    a KILLED run and exit code 143.
+    """
+
+    def __init__(self):
+        self.signalled, self._previous = False, None
+
+    def _note(self, signum, frame) -> None:
+        self.signalled = True
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        # after Lightning has installed its handlers (it restores the original ones at teardown)
+        self._previous = signal.signal(signal.SIGTERM, self._note)
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if trainer.strategy.reduce_boolean_decision(self.signalled, all=False):
+            raise SIGTERMException
+
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
+            self._previous = None
+
+
 def _signal_of(err: BaseException) -> int | None:
     """SIGTERM or SIGINT if `err` is how Lightning ends a fit on that signal, else None."""
     if isinstance(err, SIGTERMException):  # raised by the loops after Lightning's SIGTERM handler
@@ -105,7 +138,7 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
         **{**config.trainer.trainer_kwargs(), **layout.trainer_layout(config.trainer, config.data.batch_size)},
         logger=False,
         callbacks=[checkpoint, latest, EarlyStopping(VAL_LOSS, patience=config.trainer.patience),
-                   StopOnNonFiniteLoss(), memory.KeepFreedMemory(), *progress.callbacks(bar=terminal),
+                   StopOnNonFiniteLoss(), StopOnSignal(), memory.KeepFreedMemory(), *progress.callbacks(bar=terminal),
                    *extra_callbacks],
         default_root_dir=store.checkpoint_dir, enable_model_summary=False,
         enable_progress_bar=terminal)

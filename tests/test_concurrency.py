@@ -164,3 +164,26 @@ def test_sigterm_and_ctrl_c_stop_a_training_with_143_and_130_after_marking_it(tm
         assert command.wait() == 128 + sig, command.stderr()[-2000:]
         assert _statuses(tmp_path / sig.name) == ["KILLED"]
         assert f"stopped by {sig.name} and marked KILLED" in command.stderr().splitlines()[-1]
+
+
+def test_sigterm_to_every_rank_of_a_ddp_training_stops_all_of_them_with_143(tmp_path, smoke_data):
+    """2 DDP processes (gloo, Lightning's ddp: the command runs again for rank 1), both sent
+    SIGTERM as a scheduler or `pkill` does (the process group): every rank stops at the same
+    step, the run is KILLED, the command exits 143 and no process of the group is left (with
+    Lightning's own handler the two ranks hung, each in its own broadcast)."""
+    command = Command(tmp_path, "ddp", "train", "linear", "--preset", "smoke", "--devices", "2", "--strategy", "ddp",
+                      "--accelerator", "cpu", "--max-epochs", "1000", "--set", "trainer.patience=1000",
+                      "--set", "data.batch_size=4", *_store_args(tmp_path, smoke_data), start_new_session=True)
+    wait_until(lambda: list((tmp_path / "checkpoints").glob("*/last.ckpt")), [command], "first epoch")
+    os.killpg(command.process.pid, signal.SIGTERM)
+    assert command.wait(timeout=120) == 143, command.stderr()[-3000:]
+    assert _statuses(tmp_path) == ["KILLED"]
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:  # rank 1 ends at the same step, its teardown just after
+        try:
+            os.killpg(command.process.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.2)
+    else:
+        raise AssertionError("a process of the DDP training is still running 30 s after rank 0 exited")
