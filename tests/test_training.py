@@ -189,11 +189,11 @@ def test_a_case_can_set_its_own_preset_values_over_the_generic_preset(tmp_path):
     assert load_config("column", "mcgru", "paper").trainer.max_epochs == 120  # the case layer
     # one fixed structure (the GRU/LSTM baselines): the preset's fixed_structure settings, under --set
     fixed = load_config("column", "gru", "paper", ["data.fixed_structure=baseline"])
-    assert (fixed.trainer.max_epochs, fixed.trainer.patience) == (600, 100)
+    assert (fixed.trainer.max_epochs, fixed.trainer.patience) == (1000, 300)
     assert load_config("column", "gru", "paper").trainer.max_epochs == 120  # not fixed: not applied
     mine_fixed = tmp_path / "fixed.yaml"
     mine_fixed.write_text("data:\n  fixed_structure: baseline\n")
-    assert load_config("column", "gru", "paper", config_files=[mine_fixed]).trainer.max_epochs == 600
+    assert load_config("column", "gru", "paper", config_files=[mine_fixed]).trainer.max_epochs == 1000
     assert load_config("column", "gru", "paper", ["data.fixed_structure=baseline", "trainer.max_epochs=9"],
                        config_files=[mine]).trainer.max_epochs == 9
     assert load_config("column", "gru", "paper", ["data.fixed_structure=baseline"],

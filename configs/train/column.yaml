@@ -24,14 +24,16 @@ trainer:
   max_time: "00:01:15:00"
 # The case's own settings for a preset, over configs/train/presets/<preset>.yaml; under
 # `fixed_structure`, those of a run on the fixed structure alone (data.fixed_structure: the GRU /
-# LSTM baselines of Table 12), whose 100 paper samples make 4 steps an epoch.
+# LSTM baselines of Table 12), whose 100 paper samples make 4 steps an epoch: both sit on a
+# plateau for hundreds of epochs (val R² ~0.2) before they learn; with patience 100 the LSTM
+# stopped there at epoch 140 (test R² 0.03), with 300 it reached 0.23 after 1000 epochs.
 presets:
   paper:
     fixed_structure:
       trainer:
-        max_epochs: 600
-        patience: 100
-        max_time: "00:01:00:00"
+        max_epochs: 1000
+        patience: 300
+        max_time: "00:02:00:00"
   quick:
     trainer:
       max_epochs: 75
