@@ -78,16 +78,18 @@ def plan(trainer: pl.Trainer) -> str:
 
 class EpochLine(pl.Callback):
     """Prints one flushed line per epoch to stdout on global rank 0: epoch N/max_epochs,
-    `train/loss` (1), `val/r2` (1) and `val/mae` (mm) of that epoch, elapsed time, run ETA."""
+    `train/loss` (1), `val/r2` (1) and `val/mae` (mm) of that epoch, elapsed time, run ETA;
+    led by `label` when given (the run's name, so the lines of trials that share a terminal
+    can be told apart)."""
 
-    def __init__(self):
-        self.clock = RunClock()
+    def __init__(self, label: str | None = None):
+        self.clock, self.label = RunClock(), label
         self.validated_epoch: int | None = None
 
     def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         self.clock.start(trainer)
         if trainer.is_global_zero:
-            print(plan(trainer), flush=True)
+            print(self._lead() + plan(trainer), flush=True)
 
     def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if not trainer.sanity_checking:
@@ -106,8 +108,12 @@ class EpochLine(pl.Callback):
         else:
             parts.append("val not run this epoch")
         parts += [f"elapsed {format_duration(self.clock.elapsed())}", f"eta {self.clock.eta(trainer, epoch)}"]
-        Tqdm.write("  ".join(parts))  # clears and redraws a bar on the terminal
+        Tqdm.write(self._lead() + "  ".join(parts))  # clears and redraws a bar on the terminal
         sys.stdout.flush()
+
+
+    def _lead(self) -> str:
+        return f"{self.label}  " if self.label else ""
 
 
 class RunProgressBar(TQDMProgressBar):
@@ -128,6 +134,6 @@ class RunProgressBar(TQDMProgressBar):
         return {**({"run_eta": eta} if eta else {}), **super().get_metrics(trainer, pl_module)}
 
 
-def callbacks(bar: bool) -> list[pl.Callback]:
-    """`EpochLine`, and `RunProgressBar` if `bar` (stderr is a terminal)."""
-    return [EpochLine(), *([RunProgressBar()] if bar else [])]
+def callbacks(bar: bool, label: str | None = None) -> list[pl.Callback]:
+    """`EpochLine` (its lines led by `label`), and `RunProgressBar` if `bar` (stderr is a terminal)."""
+    return [EpochLine(label), *([RunProgressBar()] if bar else [])]

@@ -106,7 +106,7 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
         config: from `load_config` (a mapping is validated first).
         extra_callbacks: more Lightning callbacks (e.g. Optuna's pruning callback).
         parent_run_id: make the run a child of this MLflow run (tuner trials, compare).
-        run_name: instead of `<case>-<model>-<time>`.
+        run_name: instead of `<case>-<model>-<time>`; it then leads each epoch line.
         log_checkpoint: log the exported checkpoint `checkpoint/best.pt` and the test
             predictions as artifacts.
         resume_run_id: continue that interrupted run from its `last.ckpt`, in the same run.
@@ -138,7 +138,8 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
         **{**config.trainer.trainer_kwargs(), **layout.trainer_layout(config.trainer, config.data.batch_size)},
         logger=False,
         callbacks=[checkpoint, latest, EarlyStopping(VAL_LOSS, patience=config.trainer.patience),
-                   StopOnNonFiniteLoss(), StopOnSignal(), memory.KeepFreedMemory(), *progress.callbacks(bar=terminal),
+                   StopOnNonFiniteLoss(), StopOnSignal(), memory.KeepFreedMemory(),
+                   *progress.callbacks(bar=terminal, label=run_name),
                    *extra_callbacks],
         default_root_dir=store.checkpoint_dir, enable_model_summary=False,
         enable_progress_bar=terminal)

@@ -71,6 +71,22 @@ def test_an_epoch_without_validation_says_so_and_other_ranks_print_nothing(capsy
         "epoch  3/40  train/loss 0.01234  val not run this epoch  elapsed 5m12s  eta 1h04m08s\n")
 
 
+def test_a_named_run_leads_its_lines_with_its_name(capsys):
+    """Two tuning workers print into one terminal: each trial's lines carry its run's name."""
+    line = EpochLine("column-mcgru-quick-trial-3")
+    with mock.patch("time.monotonic", return_value=0.0):
+        line.on_train_start(fake_trainer(current_epoch=0), None)
+    metrics = {keys.TRAIN_LOSS: torch.tensor(0.5), keys.VAL_R2: torch.tensor(0.25),
+               keys.VAL_MAE: torch.tensor(4e-3)}
+    with mock.patch("time.monotonic", return_value=30.0):
+        line.on_validation_end(fake_trainer(current_epoch=0), None)
+        line.on_train_epoch_end(fake_trainer(current_epoch=0, callback_metrics=metrics), None)
+    first, second = capsys.readouterr().out.splitlines()
+    assert first.startswith("column-mcgru-quick-trial-3  fit: epochs 1-40 of 94 steps")
+    assert second == ("column-mcgru-quick-trial-3  epoch  1/40  train/loss 0.5  val/r2 0.250  val/mae 4 mm  "
+                      "elapsed 0m30s  eta 19m30s")
+
+
 def test_train_without_a_terminal_prints_one_line_per_epoch_with_the_logged_numbers(tmp_path):
     store = f"sqlite:///{tmp_path}/mlflow.db"
     done = subprocess.run(
