@@ -336,9 +336,10 @@ def load_config(case: str, model: str, preset: str = "paper", overrides: Iterabl
                              "first or leave out --tuned")
         later.append(_read(path))
     overrides = tuple(overrides)
-    if fixed_layer and apply_overrides(functools.reduce(merge, [raw, *layers, *later]), overrides).data.fixed_structure:
-        layers.append(fixed_layer)  # one structure's few samples: its own schedule
-    return apply_overrides(functools.reduce(merge, [raw, *layers, *later]), overrides)
+    config = apply_overrides(functools.reduce(merge, [raw, *layers, *later]), overrides)
+    if fixed_layer and config.data.fixed_structure:  # one structure's few samples: its own schedule
+        config = apply_overrides(functools.reduce(merge, [raw, *layers, fixed_layer, *later]), overrides)
+    return config
 
 
 def cli_trainer_flags() -> tuple[str, ...]:
