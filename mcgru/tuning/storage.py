@@ -63,6 +63,12 @@ class TrialBudgetSpent(Exception):
     starts no more."""
 
 
+def time_budget_spent(deadline: float, min_trial_s: float) -> bool:
+    """Whether less than `min_trial_s` (s) is left before `deadline` (Unix time, s): no trial
+    may start then."""
+    return deadline - time.time() < min_trial_s
+
+
 def utc_text(when: float) -> str:
     """Unix time `when` (s) as ISO 8601 UTC text."""
     return datetime.datetime.fromtimestamp(when, datetime.timezone.utc).isoformat()
@@ -94,7 +100,7 @@ class StudyStorage(optuna.storages.RDBStorage):
             held = self.get_n_trials(study_id)
             if self.budget is not None and held >= self.budget:
                 raise TrialBudgetSpent(f"the study holds {held} of its {self.budget} trials")
-            if self.deadline is not None and self.deadline - time.time() < self.min_trial_s:
+            if self.deadline is not None and time_budget_spent(self.deadline, self.min_trial_s):
                 raise TrialBudgetSpent(
                     f"the time budget is spent: less than {self.min_trial_s:g} s left before "
                     f"the deadline {utc_text(self.deadline)}")
@@ -144,12 +150,11 @@ def share_deadline(storage: StudyStorage, study_id: int, timeout_s: float,
     """
     with storage.lock(study_id, "trials"):
         attrs = storage.get_study_user_attrs(study_id)
-        now = time.time()
         if DEADLINE_ATTR in attrs:
             deadline = datetime.datetime.fromisoformat(attrs[DEADLINE_ATTR]).timestamp()
-            if deadline - now >= min_trial_s:
+            if not time_budget_spent(deadline, min_trial_s):
                 return TimeBudget(float(attrs[TIMEOUT_ATTR]), deadline, joined=True)
-        text = utc_text(now + timeout_s)
+        text = utc_text(time.time() + timeout_s)
         storage.set_study_user_attr(study_id, TIMEOUT_ATTR, float(timeout_s))
         storage.set_study_user_attr(study_id, DEADLINE_ATTR, text)
         return TimeBudget(float(timeout_s), datetime.datetime.fromisoformat(text).timestamp(), joined=False)

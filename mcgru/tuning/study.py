@@ -27,7 +27,8 @@ from mcgru.tuning.results import state_counts, write_tuned_config
 from mcgru.tuning.runs import best_trial, keep_best_checkpoint, mark_stale_trial, parent_run, study_tags
 from mcgru.tuning.space import load_search_space, make_pruner
 from mcgru.tuning.storage import (DEFAULT_STORAGE, HEARTBEAT_S, MIN_TRIAL_S, TimeBudget, TrialBudgetSpent,
-                                  default_study_name, open_storage, public_url, share_deadline, utc_text)
+                                  default_study_name, open_storage, public_url, share_deadline, time_budget_spent,
+                                  utc_text)
 
 _log = logging.getLogger("mcgru.tuning")
 
@@ -145,7 +146,7 @@ def _stopped_by(job: Job, held: int) -> str:
     """Which budget of `job` the study has spent ("trials" first, "time"), else "crash"."""
     if job.n_trials is not None and held >= job.n_trials:
         return "trials"
-    if job.deadline is not None and job.deadline - time.time() < job.min_trial_s:
+    if job.deadline is not None and time_budget_spent(job.deadline, job.min_trial_s):
         return "time"
     return "crash"
 
@@ -256,7 +257,8 @@ def tune(
     parent_run_id = parent_run(study, backend, config, study_tags(study, storage))
     client = tracking.Store.from_config(config).client()
     client.log_text(parent_run_id, space.source, "search_space.yaml")
-    client.set_tag(parent_run_id, "optuna.fidelity", fidelity(config, space))
+    trained_on = fidelity(config, space)
+    client.set_tag(parent_run_id, "optuna.fidelity", trained_on)
 
     job = Job(
         case=case, model=model, preset=preset, overrides=overrides,
@@ -298,7 +300,7 @@ def tune(
     if best is not None:
         keep_best_checkpoint(study, client)
         tuned_path = Path(tuned_dir or resources.TUNED_DIR) / f"{case}-{model}.yaml"
-        write_tuned_config(study, tuned_path, storage, fidelity=fidelity(config, space),
+        write_tuned_config(study, tuned_path, storage, fidelity=trained_on,
                            budget=_budget_text(job, budget))
         client.log_artifact(parent_run_id, str(tuned_path), "tuned")
         client.log_metric(parent_run_id, "optuna.best_value", best.value)
