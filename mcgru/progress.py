@@ -41,6 +41,11 @@ def format_duration(seconds: float) -> str:
     return f"{hours}h{minutes:02d}m{secs:02d}s" if hours else f"{minutes}m{secs:02d}s"
 
 
+def _timer(trainer: pl.Trainer) -> Timer | None:
+    """The Timer callback Lightning adds for `max_time`, if any."""
+    return next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+
+
 class RunClock:
     """Wall time since this process started training, and the run's ETA from it."""
 
@@ -58,7 +63,7 @@ class RunClock:
         done = epochs_completed - self.first_epoch
         if done < 1:
             return None
-        timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+        timer = _timer(trainer)
         left = timer.time_remaining() if timer is not None else None
         seconds = eta_seconds(self.elapsed(), done, trainer.max_epochs - self.first_epoch, left)
         return format_duration(seconds) + (" (max_time)" if left is not None and seconds >= left else "")
@@ -69,7 +74,7 @@ def plan(trainer: pl.Trainer) -> str:
     00:01:20:00``: what the fit is about to run (printed once, before its first epoch)."""
     loader = trainer.train_dataloader
     batch = getattr(loader, "batch_size", None) if loader is not None else None
-    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    timer = _timer(trainer)
     limit = f", max_time {format_duration(timer.time_remaining())} left" if timer is not None else ""
     return (f"fit: epochs {trainer.current_epoch + 1}-{trainer.max_epochs} of {trainer.num_training_batches} steps, "
             f"{trainer.world_size} process{'es' if trainer.world_size > 1 else ''} x {batch} samples per step "
@@ -110,7 +115,6 @@ class EpochLine(pl.Callback):
         parts += [f"elapsed {format_duration(self.clock.elapsed())}", f"eta {self.clock.eta(trainer, epoch)}"]
         Tqdm.write(self._lead() + "  ".join(parts))  # clears and redraws a bar on the terminal
         sys.stdout.flush()
-
 
     def _lead(self) -> str:
         return f"{self.label}  " if self.label else ""
