@@ -20,7 +20,7 @@ matrix product `sgemm_peak_flops` at 2048 x 2048 x 2048 with the same threads; e
 fraction of peak is its FLOPs per second over that peak.
 
 Inference per response: the surrogate's forward pass over a batch divided by its size, against
-every registered simulator (`mcgru.simulate.REGISTRY`) on its example structures; a simulator
+every built-in simulator (`mcgru.simulate.BUILT_IN`) on its example structures; a simulator
 that cannot be imported is reported "unavailable".
 
 On CUDA `gpu_benchmarks` adds the GPU rows (key "gpu" of bench.json): training step and
@@ -195,7 +195,7 @@ def simulator_seconds_per_response(sizes: dict, seed: int = 0) -> dict[str, dict
     """
     rng = np.random.default_rng(seed)
     results = {}
-    for name in simulate.REGISTRY:
+    for name in simulate.BUILT_IN:
         simulator, reason = _simulator(name)
         if simulator is None:
             results[name] = {"status": "unavailable", "reason": reason}
@@ -345,7 +345,7 @@ def gpu_benchmarks(sizes: dict, device: torch.device, cases: dict | None = None)
     """
     scan = _scan_name(device, sizes["hidden"])
     column = next((entry for name, entry in (cases or {}).items()
-                   if name in simulate.REGISTRY and not simulate.get(name).batched), {})
+                   if name in simulate.BUILT_IN and not simulate.get(name).batched), {})
     rows = []
     for precision, dtype in GPU_PRECISIONS.items():
         row = {"precision": precision}

@@ -1,8 +1,9 @@
 """Checkpoints of a trained surrogate: one format, Lightning's.
 
 A run's Lightning checkpoint (``best-<epoch>.ckpt``, ``last.ckpt``) holds the module's
-hyper-parameters (plain containers) and its state, scalers and training ranges included, so
-`load` rebuilds a `SurrogateModule` that predicts in metres from it alone. `export` derives the
+hyper-parameters (plain containers: the config and the `mcgru.simulate.Signature`, the names and
+units of what the network takes and gives) and its state, scalers and training ranges included,
+so `load` rebuilds a `SurrogateModule` that predicts in the responses' units from it alone. `export` derives the
 run's small artifact ``checkpoint/best.pt`` from it: the same checkpoint without the optimiser and
 loop states (loadable with ``torch.load(path, weights_only=True)`` and by `load`), plus the
 run's test metrics.
@@ -14,7 +15,8 @@ from pathlib import Path
 
 import torch
 
-from mcgru.lightning_module import SurrogateModule
+from mcgru.lightning_module import OLD_CHECKPOINT, SurrogateModule
+from mcgru.units import with_unit
 
 EXPORTED_KEYS = ("state_dict", "hyper_parameters", "pytorch-lightning_version", "epoch", "global_step")
 """What `export` keeps of a Lightning checkpoint."""
@@ -59,6 +61,8 @@ def read(path: str | Path) -> dict:
     if missing or "model" not in content.get("hyper_parameters", {}):
         raise ValueError(f"checkpoint {path} is a torch file but not an mcgru checkpoint "
                          f"(no {', '.join(missing) or 'hyper_parameters.model'})")
+    if "signature" not in content["hyper_parameters"]:
+        raise ValueError(f"checkpoint {path} {OLD_CHECKPOINT}")
     return content
 
 
@@ -84,11 +88,19 @@ def export(checkpoint: str | Path, out: str | Path, metrics: dict[str, float]) -
     return out
 
 
-def outside_training(train_ranges: dict[str, list[float]], **values: float) -> list[str]:
-    """Which of ``values`` (mass kg, stiffness N/m, pga g) lie outside the training ranges."""
+RANGE_TOLERANCE = 1e-9
+"""Relative slack of `outside_training`: a feature derived again (e.g. the column's stiffness
+from an OpenSees model) may differ from the dataset's in its last bits."""
+
+
+def outside_training(ranges: dict[str, list[float]], values: dict[str, float], units: dict[str, str]) -> list[str]:
+    """Which of ``values`` ({name: value}) lie outside ``ranges`` ({name: [min, max]}, e.g. a part
+    of `SurrogateModule.ranges`), one line each naming the quantity, its unit and the range."""
     problems = []
     for name, value in values.items():
-        low, high = train_ranges[name]
-        if not low <= value <= high:
-            problems.append(f"{name} = {value:g} outside the training range [{low:g}, {high:g}]")
+        low, high = ranges[name]
+        slack = RANGE_TOLERANCE * max(abs(low), abs(high))
+        if not low - slack <= value <= high + slack:
+            problems.append(f"{with_unit(f'{name} = {value:g}', units.get(name, ''))} outside the training "
+                            f"range [{low:g}, {high:g}]")
     return problems

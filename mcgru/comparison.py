@@ -28,6 +28,7 @@ from mcgru.config import TrackingConfig, apply_overrides, load_config, merge, pa
 from mcgru.data.cases import fixed_structure_names
 from mcgru.evaluation import Evaluation, evaluate
 from mcgru.training import datamodule, train
+from mcgru.units import common_unit, display, squared
 
 FIXED_STRUCTURE_MODELS = ("gru", "lstm")
 GENERALISING_MODELS = ("mcgru", "gru_static", "lstm_static")
@@ -37,9 +38,13 @@ PREFIX = "compare"
 FOLDER = "compare"
 TRAINING_STRUCTURES = "training structures"
 COMPARED_RUNS_TAG = "mcgru.compared_runs"
-TABLE_COLUMNS = {"mse": ("MSE (mm²)", 1e6), "mae": ("MAE (mm)", 1e3), "r2": ("R² (-)", 1.0),
-                 "ci_mean": ("CI mean (-)", 1.0), "ci_median": ("CI median (-)", 1.0)}
-"""Metric name -> (column of the comparison table, factor from SI units)."""
+def table_columns(signature) -> dict[str, tuple[str, float]]:
+    """Metric name -> (column of the comparison tables, factor from SI units), in the unit of
+    the responses (`mcgru.units.display`: metres as mm, "MSE (mm²)", "MAE (mm)")."""
+    unit = common_unit(r.unit for r in signature.responses)
+    (mse_factor, mse_unit), (mae_factor, mae_unit) = display(squared(unit)), display(unit)
+    return {"mse": (f"MSE ({mse_unit})", mse_factor), "mae": (f"MAE ({mae_unit})", mae_factor),
+            "r2": ("R² (-)", 1.0), "ci_mean": ("CI mean (-)", 1.0), "ci_median": ("CI median (-)", 1.0)}
 
 
 @dataclasses.dataclass
@@ -205,13 +210,14 @@ def _open_parent(store, experiment: str, case: str, preset: str, fixed: str) -> 
 
 def comparison_table(compared: list[Compared]) -> pd.DataFrame:
     """One row per model: model, trained on, MSE (mm²), MAE (mm), R² (-), CI mean and median (-)
-    to 4 significant digits, samples, run id."""
+    to 4 significant digits (`table_columns`), samples, run id."""
     rows = []
+    columns = table_columns(compared[0].evaluation.signature)
     for entry in compared:
         scores = {k.split("/", 1)[1]: v for k, v in entry.evaluation.metrics.items()}
         rows.append({"model": entry.label, "trained on": entry.trained_on,
                      **{column: float(f"{scores[name] * factor:.4g}")
-                        for name, (column, factor) in TABLE_COLUMNS.items()},
+                        for name, (column, factor) in columns.items()},
                      "samples": int(scores["n_samples"]), "run id": entry.run_id})
     return pd.DataFrame(rows)
 
@@ -225,13 +231,14 @@ def every_test_structure(client, compared: list[Compared]) -> pd.DataFrame:
     for entry in compared:
         if entry.trained_on != TRAINING_STRUCTURES:
             continue
+        signature = entry.evaluation.signature
         with tempfile.TemporaryDirectory() as tmp:
             subsets = pd.read_csv(client.download_artifacts(entry.run_id, tracking.SUBSETS_ARTIFACT, tmp))
         for _, subset in subsets.sort_values("structure_id").iterrows():
             row = {"model": entry.label, "structure": subset["name"]}
-            row.update({key: subset[key] for key in ("height", "axial_ratio") if key in subset})
+            row.update({key: subset[key] for key in signature.input_names if key in subset})
             row.update({column: float(f"{subset[name] * factor:.4g}") for name, (column, factor)
-                        in TABLE_COLUMNS.items() if name in subset})
+                        in table_columns(signature).items() if name in subset})
             row["samples"] = int(subset["n_samples"])
             row.update({key: subset[key] for key in ("n_truncated", "exceed_tp", "exceed_fn", "exceed_fp")
                         if key in subset})
@@ -248,14 +255,14 @@ def log_comparison(client, parent: str, case: str, preset: str, fixed: str, comp
     metrics `<label>/test/<index>/<name>`); returns `comparison_table`."""
     structure = dm.structure_table("test")[0]
     records = dm.record_table("test")
+    signature = dm.signature
     models = [{"label": c.label, "model": c.model, "trained_on": c.trained_on, "run_id": c.run_id,
                "run_name": c.run_name} for c in compared]
     client.set_tag(parent, descriptions.NOTE_TAG,
                    descriptions.comparison_run(case, fixed, structure, models, existing=existing))
     client.set_tag(parent, COMPARED_RUNS_TAG, ",".join(c.run_id for c in compared))
     params = {"case": case, "preset": preset, "fixed_structure": fixed,
-              "fixed_structure.mass_kg": f"{structure['mass']:.6g}",
-              "fixed_structure.stiffness_N_per_m": f"{structure['stiffness']:.6g}",
+              **{f"fixed_structure.{name}": f"{structure[name]:.6g}" for name in signature.input_names},
               "models": ",".join(c.label for c in compared),
               "source": "existing runs" if existing else "trained", "test_records": len(records),
               **{f"{c.label}.run_id": c.run_id for c in compared},
@@ -268,7 +275,7 @@ def log_comparison(client, parent: str, case: str, preset: str, fixed: str, comp
     colors = reports.comparison_colors({c.label: c.model for c in compared})
     legend = {c.label: f"{c.label} ({c.trained_on})" for c in compared}
     title = (f"{case}: every model on the test records of the fixed structure {fixed} "
-             f"({reports.structure_label(structure)})")
+             f"({structure['label']})")
     subsets = reports.comparison_subsets(evaluations, records)
     client.log_table(parent, data=table, artifact_file=f"{FOLDER}/table.json")
     every_structure = every_test_structure(client, compared)
@@ -276,7 +283,7 @@ def log_comparison(client, parent: str, case: str, preset: str, fixed: str, comp
         client.log_table(parent, data=every_structure, artifact_file=f"{FOLDER}/every_test_structure.json")
         tracking.log_metrics(client, parent, {
             f"{row['model']}/test/{row['structure'].rpartition('/')[2]}/{name}": row[column] / factor
-            for _, row in every_structure.iterrows() for name, (column, factor) in TABLE_COLUMNS.items()
+            for _, row in every_structure.iterrows() for name, (column, factor) in table_columns(signature).items()
             if column in row})
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -285,7 +292,7 @@ def log_comparison(client, parent: str, case: str, preset: str, fixed: str, comp
             every_structure.to_csv(tmp / "every_test_structure.csv", index=False)
         subsets.to_csv(tmp / "subsets.csv", index=False)
         reports.plot_comparison_mae_ranking(subsets, tmp / "mae_ranking.png", colors=colors, legend=legend,
-                                            title=title)
+                                            signature=signature, title=title)
         reports.plot_ci_histogram({c.label: c.evaluation.ci for c in compared},
                                   tmp / "ci_histogram.png", colors=colors,
                                   title=f"CI distribution of every model\n{title}")

@@ -9,7 +9,7 @@ option is one field of `TrainerConfig`: YAML, ``--set trainer.<name>=``, the CLI
 model section is made from the network's own keyword arguments (`model_schema`).
 
 Layers, later ones win, each a partial YAML mapping: the schema's defaults <-
-`configs/models/<model>.yaml` (the `model` section) <- `configs/train/<case>.yaml` <-
+`configs/models/<model>.yaml` (the `model` section) <- `configs/train/<case>.yaml` (optional) <-
 `configs/train/presets/<preset>.yaml` <- the case's own settings for that preset (the
 ``presets: {<preset>: ...}`` section of `configs/train/<case>.yaml`) <- when the config trains on
 one fixed structure (`data.fixed_structure`, the GRU/LSTM baselines), that preset's
@@ -35,7 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationErr
 
 from mcgru import resources
 from mcgru.data.cases import CASES, GROUND_MOTION_SETS, PRESETS, fixed_structure_names
-from mcgru.data.scaling import STRUCTURE_SCALINGS
+from mcgru.simulate.signature import SCALINGS
 from mcgru.models import MODELS, build_model
 
 PRECISIONS = ("32-true", "16-mixed", "bf16-mixed", "16-true", "bf16-true", "64-true", 16, 32, 64)
@@ -65,7 +65,7 @@ class DataConfig(Section):
     sign_flip: bool = False  # train on (-ground motion, -response) too: exact from rest
     train_window: int | None = Field(None, ge=1)  # train on the first N steps (exact from rest)
     train_window_epochs: int | None = Field(None, ge=0)  # epochs on train_window, then whole records (None: all)
-    structure_scaling: _one_of(STRUCTURE_SCALINGS) = "linear"  # mass, stiffness (or their logs) to [-1, 1]
+    structure_scaling: Union[_one_of(SCALINGS), None] = None  # features (or their logs) to [-1, 1]; None: as declared
 
     @field_validator("data_dir", mode="before")
     @classmethod
@@ -316,7 +316,8 @@ def load_config(case: str, model: str, preset: str = "paper", overrides: Iterabl
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
     raw = {"case": case, "model": model_schema(model)().model_dump(), "data": {"preset": preset}}
-    case_layer = _read(resources.config_path("train", f"{case}.yaml"))
+    case_file = resources.config_path("train", f"{case}.yaml")
+    case_layer = _read(case_file) if case_file.exists() else {}  # a user's case may have none
     case_presets = case_layer.pop("presets", None) or {}
     if not isinstance(case_presets, dict) or set(case_presets) - set(PRESETS):
         raise ValueError(f"configs/train/{case}.yaml: `presets` must map preset names "

@@ -43,13 +43,14 @@ RUN_TYPES = {
 TRAIN_ARTIFACTS = (
     ("config.yaml", "the resolved config the run was trained with"),
     ("checkpoint/best.pt", "the best checkpoint (`mcgru predict`, `mcgru evaluate`, `mcgru compare --runs`)"),
-    ("test/subsets.csv, test/subsets.json", "one row per test structure: mass (kg), stiffness (N/m), "
-     "mse (m²), mae (m), r2, rank_mae"),
+    ("test/subsets.csv, test/subsets.json", "one row per test structure: its inputs and features "
+     "(e.g. mass kg, stiffness N/m), mse (m²), mae (m), r2, ci_mean, rank_mae"),
     ("test/mae_ranking.png", "MAE (mm) of every test structure in ascending order (the paper's MAE distribution)"),
-    ("test/time_histories.png", "displacement (mm) vs time (s) of the best, median and worst structures "
-     "under the same records, ground truth and prediction"),
+    ("test/time_histories.png", "the response (displacement, mm) vs time (s) of the best, median and worst "
+     "structures under the same records, ground truth and prediction"),
     ("test/ci_histogram.png", "distribution of the per-sample correlation index CI"),
-    ("test/predictions.npz", "every test prediction (m) with structure_id, record_id, pga (g), valid_steps"),
+    ("test/predictions.npz", "every test prediction [sample, step, response] (m) with the response names, "
+     "structure_id, record_id, pga (g), valid_steps"),
 )
 
 COMPARE_ARTIFACTS = (
@@ -98,10 +99,11 @@ def experiment(name: str, experiment_id: str) -> str:
     return "\n".join([
         f"# {name}: MC-GRU surrogates of structural earthquake response",
         "",
-        "Runs of `mcgru` (MC-GRU: a GRU whose cells take the structure's mass "
-        "and stiffness, so one network predicts the displacement history of many structures under "
-        "ground accelerations; GRU and LSTM trained on one structure are the paper's baselines). "
-        "Cases: `linear` and `bouc_wen` SDOF oscillators, `column` (an RC column in OpenSees).",
+        "Runs of `mcgru` (MC-GRU: a GRU whose cells take the structure's features, "
+        "mass and stiffness in the paper, so one network predicts the response histories of many "
+        "structures under ground accelerations; GRU and LSTM trained on one structure are the "
+        "paper's baselines). Cases: `linear` and `bouc_wen` SDOF oscillators, `column` (an RC column "
+        "in OpenSees), and any a user adds (docs/adding-a-case.md).",
         "",
         "## Run types (tag `mcgru.run_type`)",
         "",
@@ -112,7 +114,7 @@ def experiment(name: str, experiment_id: str) -> str:
         metrics_table(),
         "",
         "A comparison run logs `<model>/<name>` (e.g. `mcgru/mae`, m). "
-        "Figures show displacement in millimetres (mm) and time in seconds (s).",
+        "Figures show responses in their units, metres as millimetres (mm), and time in seconds (s).",
         "",
         "## Where to look",
         "",
@@ -155,7 +157,7 @@ def comparison_run(case: str, fixed_structure: str, structure: dict, models: lis
     """The description of a comparison run.
 
     Args:
-        structure: the fixed structure's row of `structure_table` (name, mass kg, stiffness N/m).
+        structure: the fixed structure's row of `structure_table` (name, label: its inputs).
         models: one mapping per model: label, model, trained_on, run_id, run_name.
         existing: built from existing runs (`mcgru compare --runs`) rather than trained here.
     """
@@ -165,9 +167,8 @@ def comparison_run(case: str, fixed_structure: str, structure: dict, models: lis
             for m in models)
     return "\n".join([
         f"**Comparison on case {case}**, built {how}. Every model is scored on the test records of "
-        f"the fixed structure `{fixed_structure}` ({structure['name']}: m = {structure['mass']:.4g} kg, "
-        f"k = {structure['stiffness'] / 1e3:.4g} kN/m), which the generalising models never saw "
-        "in training.",
+        f"the fixed structure `{fixed_structure}` ({structure['name']}: {structure['label']}), which the "
+        "generalising models never saw in training.",
         "",
         _table(("label", "model", "trained on", "run"), rows),
         "",

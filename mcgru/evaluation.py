@@ -2,8 +2,8 @@
 
 `evaluate` runs `SurrogateModule.test_step` under a Lightning Trainer on one device (no
 DistributedSampler, which pads and duplicates samples under DDP), also after a DDP fit; the
-module collects an `Evaluation`: the predictions in metres, one row per sample, and their scores.
-`predict` runs `predict_step` on structures and records given in physical units.
+module collects an `Evaluation`: the predictions in their units, one row per sample, and their scores.
+`predict` runs `predict_step` on structures (their features) and records given in physical units.
 """
 
 from __future__ import annotations
@@ -15,28 +15,31 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, TensorDataset
 
-from mcgru.metrics import exceedance_scores
+from mcgru.metrics import exceedance_scores, r2_score, response_key
+from mcgru.simulate import Signature
 
 
 @dataclasses.dataclass
 class Evaluation:
-    """Predictions of a whole test set in metres, one row per sample.
+    """Predictions of a whole test set in the responses' units, one row per sample.
 
     Attributes:
-        metrics: `<prefix>/mse` (m²), `<prefix>/mae` (m), `<prefix>/r2` pooled over the valid
-            steps of all samples, `<prefix>/ci_mean`, `<prefix>/ci_median` (the paper's
-            correlation index CI, Pearson per sample over its valid steps, section 3.2),
-            `<prefix>/n_samples`; where the case has a truncation drift also the exceedance
-            flagging of `mcgru.metrics.exceedance_scores` (`<prefix>/exceed_precision`,
-            `..._recall`, `..._tp`, `..._fp`, `..._fn`, `..._tn`).
-        prediction: [N, T] predicted displacement (m), every step.
-        target: [N, T] simulated displacement (m), NaN after each sample's valid steps.
+        metrics: `<prefix>/mse` (unit², m² for displacements), `<prefix>/mae` (unit),
+            `<prefix>/r2` pooled over the valid steps of all samples and responses (with several
+            responses also per response, `mcgru.metrics.response_key`), `<prefix>/ci_mean`,
+            `<prefix>/ci_median` (the paper's correlation index CI, Pearson per sample over its
+            valid steps, section 3.2), `<prefix>/n_samples`; where the case has a truncation drift
+            also the exceedance flagging of `mcgru.metrics.exceedance_scores`
+            (`<prefix>/exceed_precision`, `..._recall`, `..._tp`, `..._fp`, `..._fn`, `..._tn`).
+        prediction: [N, T, R] predicted responses, every step.
+        target: [N, T, R] simulated responses, NaN after each sample's valid steps.
         valid_steps: [N] valid leading steps of each sample (T for SDOF cases).
-        truncation_displacement: [N] |displacement| (m) past which a history is truncated
-            (truncation drift x height), inf where the case has no truncation drift.
+        truncation_displacement: [N] |drift response| past which a history is truncated
+            (truncation drift x the drift's length), inf where the case has no truncation drift.
         status: [N] outcome codes (`mcgru.data.cache.STATUS`).
         ci: [N] correlation index of each sample.
         structure_id, record_id: [N] int; pga: [N] (g).
+        signature: the names and units of the responses (`mcgru.simulate.Signature`).
     """
 
     metrics: dict[str, float]
@@ -49,21 +52,39 @@ class Evaluation:
     structure_id: np.ndarray
     record_id: np.ndarray
     pga: np.ndarray
+    signature: Signature
 
     @classmethod
-    def from_batches(cls, parts: list[dict[str, np.ndarray]], scores: dict[str, float], prefix: str) -> Evaluation:
-        """Concatenate per-batch arrays (the fields but ``metrics``) and complete the scores
-        (``scores``: the pooled MSE / MAE / R²) with CI, the sample count and exceedance."""
+    def from_batches(cls, parts: list[dict[str, np.ndarray]], scores: dict[str, float], prefix: str,
+                     signature: Signature) -> Evaluation:
+        """Concatenate per-batch arrays (the fields but ``metrics`` and ``signature``) and
+        complete the scores (``scores``: the pooled MSE / MAE / R²) with those of each response
+        (several responses only), CI, the sample count and exceedance."""
         if not parts:
             raise ValueError("the test dataloader yielded no samples")
         arrays = {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
         scores = {**scores, f"{prefix}/ci_mean": float(np.nanmean(arrays["ci"])),
                   f"{prefix}/ci_median": float(np.nanmedian(arrays["ci"])),
                   f"{prefix}/n_samples": float(len(arrays["ci"]))}
-        evaluation = cls(metrics=scores, **arrays)
+        evaluation = cls(metrics=scores, signature=signature, **arrays)
+        if len(signature.responses) > 1:
+            scores.update(evaluation.response_scores(prefix))
         if np.isfinite(evaluation.truncation_displacement).any():
             scores.update(exceedance_scores(evaluation.exceeded, evaluation.predicted_exceeded, prefix))
         return evaluation
+
+    def response_scores(self, prefix: str) -> dict[str, float]:
+        """MSE, MAE and R² of each response over the valid steps: `<prefix>/<response>/<name>`."""
+        scores = {}
+        for r, name in enumerate(self.signature.response_names):
+            target = self.target[..., r]
+            valid = np.isfinite(target)
+            prediction, target = (torch.from_numpy(a[valid]).double() for a in (self.prediction[..., r], target))
+            error = prediction - target
+            scores |= {response_key(prefix, name, "mse"): float(error.square().mean()),
+                       response_key(prefix, name, "mae"): float(error.abs().mean()),
+                       response_key(prefix, name, "r2"): float(r2_score(prediction, target))}
+        return scores
 
     @property
     def exceeded(self) -> np.ndarray:
@@ -72,8 +93,9 @@ class Evaluation:
 
     @property
     def predicted_exceeded(self) -> np.ndarray:
-        """[N] bool: the predicted |displacement| passes the truncation displacement at some step."""
-        return np.abs(self.prediction).max(axis=1) > self.truncation_displacement
+        """[N] bool: the predicted |drift response| passes the truncation displacement at some step."""
+        drift = self.signature.drift_index or 0  # without a drift the truncation displacement is inf
+        return np.abs(self.prediction[..., drift]).max(axis=1) > self.truncation_displacement
 
 
 def _one_device_trainer(accelerator: str) -> pl.Trainer:
@@ -97,10 +119,11 @@ def evaluate(module, data, *, prefix: str = "test", accelerator: str = "auto") -
 
 def predict(module, ground_acceleration: np.ndarray, structure: np.ndarray, *, accelerator: str = "auto",
             batch_size: int = 256) -> np.ndarray:
-    """Displacement (m) [n, T] of structures [n, 2] (mass kg, stiffness N/m) under ground
-    accelerations [n, T] (m/s², prepared at dt 0.02 s), by ``module``'s `predict_step`."""
+    """Responses [n, T, R] (in their units) of structures given by their features [n, F] (the
+    module's `signature`, e.g. mass kg and stiffness N/m) under ground accelerations [n, T]
+    (m/s², prepared at dt 0.02 s), by ``module``'s `predict_step`."""
     ground = torch.as_tensor(np.asarray(ground_acceleration, dtype=np.float32))[..., None]  # [n, T, 1]
-    structures = torch.as_tensor(np.asarray(structure, dtype=np.float32))  # [n, 2]
+    structures = torch.as_tensor(np.asarray(structure, dtype=np.float32))  # [n, F]
     loader = DataLoader(TensorDataset(ground, structures), batch_size=batch_size)
     batches = _one_device_trainer(accelerator).predict(module, dataloaders=loader)
     return torch.cat(batches).numpy()

@@ -1,14 +1,17 @@
 """The one LightningModule of mcgru: the network, its data scalers, loss, optimiser and metrics.
 
-`SurrogateModule` builds its network (any `mcgru.models` entry) from the `model` section and
-saves its hyper-parameters (plain containers), and holds the data's `Scalers` and training ranges
-as buffers, so a Lightning checkpoint alone rebuilds a model that predicts in metres:
+`SurrogateModule` builds its network (any `mcgru.models` entry) from the `model` section, sized
+by the case's `mcgru.simulate.Signature` (``structure_size`` = its features F, ``output_size`` =
+its responses R: the head predicts every response), saves its hyper-parameters (plain
+containers, the signature included: names, units, scalings, the drift, the model options), and
+holds the data's `Scalers` and training ranges as buffers, so a Lightning checkpoint alone
+rebuilds a model that predicts in the responses' units and knows what it was trained on:
 ``SurrogateModule.load_from_checkpoint(path)``. The network maps ground motion [B, T, 1] and
-structure [B, 2] to the normalised displacement [B, T, 1]. The loss is the MSE on normalised
-data and the optimiser Adam, as in the paper (section 2.3); metrics are in metres
+structure [B, F] to the normalised responses [B, T, R]. The loss is the MSE on normalised data
+and the optimiser Adam, as in the paper (section 2.3); metrics are in physical units
 (`mcgru.metrics`). Loss and metrics see the valid steps of each sample only (the batch's
 ``mask``). ``test_step`` collects an `mcgru.evaluation.Evaluation`; ``predict_step`` maps
-physical inputs to metres.
+physical inputs to physical responses.
 """
 
 from __future__ import annotations
@@ -20,17 +23,19 @@ from lightning.pytorch.loggers import MLFlowLogger
 from torch import nn
 
 from mcgru.config import OptimConfig, section
+from mcgru.data import cases
 from mcgru.data.scaling import Scalers
 from mcgru.evaluation import Evaluation
 from mcgru.metrics import (TRAIN_LOSS, VAL_LOSS, SubsetR2, val_r2_key, displacement_metrics, masked_pearson,
                            valid_steps)
 from mcgru.models import build_model
+from mcgru.simulate import Signature
 
 STOP_REASON_TAG = "mcgru.stop_reason"
 """MLflow tag that `StopOnNonFiniteLoss` sets on the run when it stops training."""
 
-TRAIN_RANGES = ("mass", "stiffness", "pga")
-"""Rows of the ``train_ranges`` buffer [3, 2]: [min, max] of mass (kg), stiffness (N/m), PGA (g)."""
+OLD_CHECKPOINT = ("was written by an older mcgru: it does not say what its network takes and gives (the "
+                  "hyper-parameter 'signature'); train the model again")
 
 
 class SurrogateModule(pl.LightningModule):
@@ -56,14 +61,20 @@ class SurrogateModule(pl.LightningModule):
         max_epochs: length of the cosine schedule.
         config: the whole training config (plain containers) it was made from, kept in its
             hyper-parameters so that a checkpoint says what it was trained on.
+        signature: what the network takes and gives (`mcgru.simulate.Signature` or its
+            `to_dict`): its sizes, and the names, units and ranges `mcgru predict` checks.
 
     The scalers and training ranges are taken from the trainer's datamodule at `setup` (and come
     back from any checkpoint).
     """
 
     def __init__(self, model, optim=None, *, sign_flip: bool = False, train_window: int | None = None,
-                 train_window_epochs: int | None = None, max_epochs: int = 1, config: dict | None = None):
+                 train_window_epochs: int | None = None, max_epochs: int = 1, config: dict | None = None,
+                 signature: Signature | dict | None = None):
         super().__init__()
+        if signature is None:
+            raise ValueError(f"this checkpoint {OLD_CHECKPOINT}")
+        self.signature = signature if isinstance(signature, Signature) else Signature.from_dict(signature)
         model = dict(model) if isinstance(model, dict) else model.model_dump()
         optim = optim if isinstance(optim, OptimConfig) else section(OptimConfig, optim or {})
         if train_window is not None and (isinstance(train_window, bool) or not isinstance(train_window, int)
@@ -71,13 +82,17 @@ class SurrogateModule(pl.LightningModule):
             raise ValueError(f"train_window must be an integer >= 1 or None, got {train_window!r}")
         self.save_hyperparameters({"model": model, "optim": optim.model_dump(), "sign_flip": bool(sign_flip),
                                    "train_window": train_window, "train_window_epochs": train_window_epochs,
-                                   "max_epochs": int(max_epochs), "config": config},
+                                   "max_epochs": int(max_epochs), "config": config,
+                                   "signature": self.signature.to_dict()},
                                   logger=False)  # the run's params are the flattened config, logged once
-        self.network = build_model(model["name"], **{k: v for k, v in model.items() if k != "name"})
+        sizes = {"structure_size": len(self.signature.features), "output_size": len(self.signature.responses)}
+        self.network = build_model(model["name"], **{k: v for k, v in model.items() if k != "name"}, **sizes)
         self.optim, self.sign_flip, self.max_epochs = optim, sign_flip, max_epochs
         self.train_window, self.train_window_epochs = train_window, train_window_epochs
-        self.scalers = Scalers(structure_size=model.get("structure_size", 2))
-        self.register_buffer("train_ranges", torch.full((len(TRAIN_RANGES), 2), float("nan"), dtype=torch.float64))
+        self.scalers = Scalers(structure_size=sizes["structure_size"], response_size=sizes["output_size"])
+        # rows: the inputs, the features, the PGA (g), in the signature's order; [min, max] each
+        self.register_buffer("train_ranges", torch.full((len(self._range_rows()), 2), float("nan"),
+                                                        dtype=torch.float64))
         self.val_metrics = displacement_metrics("val")
         self.val_structures: dict[int, str] = {}  # structure_id -> name, of the validation split
         self.val_subset_r2: SubsetR2 | None = None  # `val/<index>/r2`, made at setup
@@ -86,39 +101,56 @@ class SurrogateModule(pl.LightningModule):
 
     @classmethod
     def from_config(cls, config) -> SurrogateModule:
-        """The module of a `mcgru.config.Config`."""
+        """The module of a `mcgru.config.Config` (sized by its case's signature)."""
         return cls(config.model, config.optim, sign_flip=config.data.sign_flip,
                    train_window=config.data.train_window, train_window_epochs=config.data.train_window_epochs,
                    max_epochs=config.trainer.max_epochs,
-                   config=config.to_dict())
+                   config=config.to_dict(), signature=cases.signature(config.case))
 
     def setup(self, stage: str) -> None:
         """Take the datamodule's scalers (and, when fitting, its training ranges)."""
         dm = getattr(self.trainer, "datamodule", None)
         if dm is None or getattr(dm, "fitted_scalers", None) is None:
             return
+        if not self.signature.same_quantities(dm.signature):
+            raise ValueError(f"the network takes and gives {self.signature.to_dict()} but the dataset "
+                             f"{dm.dataset_path} holds {dm.signature.to_dict()}")
         self.scalers.load_state_dict(dm.fitted_scalers.state_dict())
         if stage in ("fit", "validate"):
             self.val_structures = {row["structure_id"]: row["name"] for row in dm.structure_table("val")}
             self.val_subset_r2 = SubsetR2(max(self.val_structures, default=-1) + 1)
         if stage == "fit":
             ranges = dm.train_ranges()
-            self.train_ranges.copy_(torch.tensor([ranges[key] for key in TRAIN_RANGES], dtype=torch.float64))
+            rows = [ranges[kind][name] if kind != "pga" else ranges["pga"] for kind, name in self._range_rows()]
+            self.train_ranges.copy_(torch.tensor(rows, dtype=torch.float64))
 
-    def ranges(self) -> dict[str, list[float]]:
-        """{"mass": [min, max] kg, "stiffness": [min, max] N/m, "pga": [min, max] g} of the training data."""
-        return {key: [float(v) for v in row] for key, row in zip(TRAIN_RANGES, self.train_ranges.cpu())}
+    def _range_rows(self) -> list[tuple[str, str]]:
+        """(kind, name) of the rows of ``train_ranges``: the inputs, the features, the PGA."""
+        return ([("inputs", name) for name in self.signature.input_names]
+                + [("features", name) for name in self.signature.feature_names] + [("pga", "pga")])
 
-    def _metres(self, response: torch.Tensor) -> torch.Tensor:
-        """Normalised displacement (any shape) -> metres, flattened on this device."""
+    def ranges(self) -> dict:
+        """The training data's [min, max]: {"inputs": {name: [min, max]}, "features": {name:
+        [min, max]}, "pga": [min, max] (g)}, in the signature's units."""
+        ranges: dict = {"inputs": {}, "features": {}}
+        for (kind, name), row in zip(self._range_rows(), self.train_ranges.cpu()):
+            span = [float(v) for v in row]
+            if kind == "pga":
+                ranges["pga"] = span
+            else:
+                ranges[kind][name] = span
+        return ranges
+
+    def _physical(self, response: torch.Tensor) -> torch.Tensor:
+        """Normalised responses [.., R] -> physical units, flattened on this device."""
         return self.scalers.denormalize("response", response.float()).flatten()
 
     def forward(self, ground_motion: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
-        """Normalised displacement [B, T, 1] from normalised inputs [B, T, 1] and [B, 2]."""
+        """Normalised responses [B, T, R] from normalised inputs [B, T, 1] and [B, F]."""
         return self.network(ground_motion, structure)
 
     def _loss(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """(MSE over the valid steps, prediction [B, T, 1])."""
+        """(MSE over the valid steps, prediction [B, T, R])."""
         prediction = self(batch["ground_motion"], batch["structure"])
         return nn.functional.mse_loss(*valid_steps(batch["mask"], prediction, batch["response"])), prediction
 
@@ -141,13 +173,14 @@ class SurrogateModule(pl.LightningModule):
         loss, prediction = self._loss(batch)
         batch_size = len(batch["response"])
         self.log(VAL_LOSS, loss, on_epoch=True, sync_dist=True, prog_bar=True, batch_size=batch_size)
-        prediction, target = valid_steps(batch["mask"], prediction, batch["response"])
-        self.val_metrics.update(self._metres(prediction), self._metres(target))
+        mask = batch["mask"]
+        prediction, target = valid_steps(mask, prediction, batch["response"])
+        self.val_metrics.update(self._physical(prediction), self._physical(target))
         self.log_dict(self.val_metrics, on_epoch=True, batch_size=batch_size)
-        if self.val_subset_r2 is not None:  # per validation structure: [B, T, 1] ids of every value
-            subset = batch["structure_id"][:, None, None].expand_as(batch["mask"])
-            self.val_subset_r2.update(self._metres(prediction), self._metres(target),
-                                      valid_steps(batch["mask"], subset)[0].flatten())
+        if self.val_subset_r2 is not None:  # per validation structure: [B, T, R] ids of every value
+            subset = batch["structure_id"][:, None, None].expand_as(batch["response"])
+            self.val_subset_r2.update(self._physical(prediction), self._physical(target),
+                                      valid_steps(mask, subset)[0].flatten())
 
     def on_validation_epoch_end(self) -> None:
         if self.val_subset_r2 is None:
@@ -162,27 +195,27 @@ class SurrogateModule(pl.LightningModule):
         self._test_parts: list[dict[str, np.ndarray]] = []
 
     def test_step(self, batch: dict, batch_idx: int) -> None:
-        """Predict a batch in metres and keep it for the `Evaluation` (on one device)."""
-        prediction = self.scalers.denormalize("response", self(batch["ground_motion"], batch["structure"]).float())[..., 0]
-        target = self.scalers.denormalize("response", batch["response"].float())[..., 0]  # [B, T] m
-        mask = batch["mask"][..., 0]
+        """Predict a batch in physical units and keep it for the `Evaluation` (on one device)."""
+        prediction = self.scalers.denormalize("response", self(batch["ground_motion"], batch["structure"]).float())
+        target = self.scalers.denormalize("response", batch["response"].float())  # [B, T, R]
+        mask = batch["mask"]  # [B, T, 1]
         self._test_metrics.update(*(values.flatten() for values in valid_steps(mask, prediction, target)))
         values = {"prediction": prediction, "target": target.masked_fill(~mask, float("nan")),
-                  "valid_steps": mask.sum(dim=1), "ci": masked_pearson(prediction, target, mask),
+                  "valid_steps": mask[..., 0].sum(dim=1), "ci": masked_pearson(prediction, target, mask),
                   **{key: batch[key] for key in ("truncation_displacement", "status", "structure_id",
                                                  "record_id", "pga")}}
         self._test_parts.append({key: value.detach().cpu().numpy() for key, value in values.items()})
 
     def on_test_epoch_end(self) -> None:
         scores = {key: float(value) for key, value in self._test_metrics.compute().items()}
-        self.evaluation = Evaluation.from_batches(self._test_parts, scores, self.test_prefix)
+        self.evaluation = Evaluation.from_batches(self._test_parts, scores, self.test_prefix, self.signature)
 
     def predict_step(self, batch, batch_idx: int) -> torch.Tensor:
-        """(ground acceleration [B, T, 1] m/s², structure [B, 2] kg, N/m) -> displacement [B, T] m."""
+        """(ground acceleration [B, T, 1] m/s², features [B, F]) -> responses [B, T, R]."""
         ground_acceleration, structure = batch
         normalised = self(self.scalers.normalize("ground_motion", ground_acceleration),
                           self.scalers.normalize("structure", structure))
-        return self.scalers.denormalize("response", normalised.float())[..., 0].cpu()
+        return self.scalers.denormalize("response", normalised.float()).cpu()
 
     def configure_optimizers(self):
         optimizer = torch.optim.Adam(self.parameters(), lr=self.optim.lr, weight_decay=self.optim.weight_decay)

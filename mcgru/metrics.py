@@ -1,10 +1,12 @@
 """Every metric of the project, and its key, defined once.
 
-Displacement metrics are in physical units (metres) over the valid steps of each sample (all
-steps for SDOF cases; the column's histories up to the truncation drift): MSE (m²), MAE (m) and
-R² pooled over every valid step of every sample; CI (the paper's correlation index, section
-3.2) is the Pearson correlation of each sample over its valid steps. Exceedance flagging scores
-whether a surrogate sees a structure pass the truncation drift (collapses included).
+Response metrics are in the responses' physical units (metres for the paper's displacements)
+over the valid steps of each sample (all steps for SDOF cases; the column's histories up to the
+truncation drift): MSE (unit²), MAE (unit) and R² pooled over every valid step of every sample
+and every response; with several responses also per response (`response_key`:
+``test/<response>/mae``). CI (the paper's correlation index, section 3.2) is the Pearson
+correlation of each sample over its valid steps (of all its responses). Exceedance flagging
+scores whether a surrogate sees a structure pass the truncation drift (collapses included).
 """
 
 from __future__ import annotations
@@ -31,9 +33,11 @@ TEST_SAMPLES = "test/n_samples"
 uses its own prefix (e.g. ``nearfield/r2``)."""
 
 UNITS: dict[str, tuple[str, str]] = {
-    "loss": ("1", "MSE of the normalised displacement (targets scaled to [-1, 1]), over the valid steps"),
-    "mse": ("m²", "mean squared error of the displacement, pooled over every valid step of every sample"),
-    "mae": ("m", "mean absolute error of the displacement, pooled over every valid step of every sample"),
+    "loss": ("1", "MSE of the normalised responses (targets scaled to [-1, 1]), over the valid steps"),
+    "mse": ("m²", "mean squared error of the responses (m²: the displacements of the paper's cases; in "
+            "general the responses' unit squared), pooled over every valid step of every sample"),
+    "mae": ("m", "mean absolute error of the responses (m: displacements; in general the responses' unit), "
+            "pooled over every valid step of every sample"),
     "r2": ("1", "coefficient of determination R², pooled over every valid step of every sample"),
     "ci_mean": ("1", "mean over the samples of the correlation index CI (Pearson per sample, paper section 3.2)"),
     "ci_median": ("1", "median over the samples of the correlation index CI"),
@@ -49,6 +53,12 @@ UNITS: dict[str, tuple[str, str]] = {
 }
 """Unit and meaning of every metric by its name after the prefix (``test/mae`` -> ``mae``):
 ``1`` is dimensionless. The keys of `mcgru.comparison` runs (``<model>/mae``) use the same names."""
+
+
+def response_key(prefix: str, response: str, name: str) -> str:
+    """The key of metric ``name`` of one response: ``response_key("test", "roof", "mae")`` ->
+    ``"test/roof/mae"`` (logged where a simulator gives several responses)."""
+    return f"{prefix}/{response}/{name}"
 
 
 def val_r2_key(structure: str) -> str:
@@ -120,17 +130,19 @@ def displacement_metrics(prefix: str, *, sync: bool = True) -> MetricCollection:
 
 
 def valid_steps(mask: torch.Tensor, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """The valid steps (``mask`` [B, T, 1] True) of each tensor [B, T, 1], flattened; the whole
+    """The valid steps (``mask`` [B, T, 1] True) of each tensor [B, T, R], flattened; the whole
     tensors when every step is valid (SDOF cases: the same numbers, digit for digit, as
     without a mask)."""
     if bool(mask.all()):
         return tensors
-    return tuple(tensor[mask] for tensor in tensors)
+    return tuple(tensor[mask.expand_as(tensor)] for tensor in tensors)
 
 
 def masked_pearson(prediction: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Pearson correlation of each row [B, T] over its steps where ``mask`` [B, T] is True -> [B]
-    (NaN for a row that is constant on its valid steps)."""
+    """Pearson correlation of each sample [B, T, R] over its steps where ``mask`` [B, T, 1] is
+    True, all its responses together -> [B] (NaN for a sample constant on its valid steps)."""
+    mask = mask.expand_as(prediction)
+    prediction, target, mask = (t.reshape(len(t), -1) for t in (prediction, target, mask))  # [B, T R]
     prediction, target, weight = prediction.double(), target.double(), mask.double()
     count = weight.sum(dim=1, keepdim=True)
     dp = (prediction - (prediction * weight).sum(1, keepdim=True) / count) * weight

@@ -18,13 +18,10 @@ import lightning.pytorch as pl
 from lightning.pytorch.callbacks import Timer, TQDMProgressBar
 from lightning.pytorch.callbacks.progress.tqdm_progress import Tqdm
 
-from mcgru.metrics import TRAIN_LOSS, VAL_MAE, VAL_R2, unit
+from mcgru.metrics import TRAIN_LOSS, VAL_MAE, VAL_R2
+from mcgru.units import common_unit, display
 
 __all__ = ["EpochLine", "RunProgressBar", "callbacks", "eta_seconds", "format_duration", "plan"]
-
-MM_PER_UNIT = {"m": 1e3}[unit(VAL_MAE)]
-"""Millimetres per unit of `val/mae` (metres)."""
-
 
 def eta_seconds(elapsed: float, epochs_done: int, epochs_total: int, time_left: float | None = None) -> float:
     """Seconds until the fit ends: the `epochs_total - epochs_done` epochs left at the mean epoch
@@ -83,9 +80,9 @@ def plan(trainer: pl.Trainer) -> str:
 
 class EpochLine(pl.Callback):
     """Prints one flushed line per epoch to stdout on global rank 0: epoch N/max_epochs,
-    `train/loss` (1), `val/r2` (1) and `val/mae` (mm) of that epoch, elapsed time, run ETA;
-    led by `label` when given (the run's name, so the lines of trials that share a terminal
-    can be told apart)."""
+    `train/loss` (1), `val/r2` (1) and `val/mae` (in the responses' unit, metres as mm) of that
+    epoch, elapsed time, run ETA; led by `label` when given (the run's name, so the lines of
+    trials that share a terminal can be told apart)."""
 
     def __init__(self, label: str | None = None):
         self.clock, self.label = RunClock(), label
@@ -108,8 +105,9 @@ class EpochLine(pl.Callback):
         parts = [f"epoch {epoch:>{len(str(total))}}/{total}",
                  f"{TRAIN_LOSS} {float(metrics[TRAIN_LOSS]):.4g}"]
         if self.validated_epoch == trainer.current_epoch:
+            factor, shown = display(common_unit(r.unit for r in pl_module.signature.responses))
             parts += [f"{VAL_R2} {float(metrics[VAL_R2]):.3f}",
-                      f"{VAL_MAE} {float(metrics[VAL_MAE]) * MM_PER_UNIT:.3g} mm"]
+                      f"{VAL_MAE} {float(metrics[VAL_MAE]) * factor:.3g} {shown}"]
         else:
             parts.append("val not run this epoch")
         parts += [f"elapsed {format_duration(self.clock.elapsed())}", f"eta {self.clock.eta(trainer, epoch)}"]

@@ -22,18 +22,20 @@ from mcgru.data.cache import STATUS  # noqa: E402
 from mcgru.groundmotions import DT  # noqa: E402
 from mcgru.evaluation import Evaluation  # noqa: E402
 from mcgru.metrics import exceedance_scores, r2_score  # noqa: E402
-
+from mcgru.simulate import Signature  # noqa: E402
+from mcgru.units import common_unit, display  # noqa: E402
 
 
 def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame:
-    """One row per test structure: its parameters, n_samples, mse (m²), mae (m), r2 (over the
-    valid steps), ci_mean (the mean of its samples' CI), rank_mae; where the case has a truncation drift also the outcomes: n_collapsed,
+    """One row per test structure: its label, inputs and features, n_samples, mse (unit²), mae
+    (unit), r2 (over the valid steps of every response), ci_mean (the mean of its samples' CI),
+    rank_mae; where the case has a truncation drift also the outcomes: n_collapsed,
     n_truncated (drift past the truncation drift, collapses included) and the exceedance
     flagging (`mcgru.evaluation.exceedance_scores`: exceed_tp / fp / fn / tn, precision, recall).
 
     Args:
-        structures: `dm.structure_table("test")` rows (structure_id, mass, stiffness,
-            frequency, ...), one per structure.
+        structures: `dm.structure_table("test")` rows (structure_id, name, label, inputs,
+            features), one per structure.
     """
     outcomes = bool(np.isfinite(evaluation.truncation_displacement).any())
     rows = []
@@ -60,17 +62,10 @@ def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame
     return table.sort_values("rank_mae").reset_index(drop=True)
 
 
-MM = 1e3
-"""Metres -> millimetres: the unit of every displacement axis."""
-
-
-def structure_label(structure) -> str:
-    """``"220 kg, 90 kN/m"``: a structure's mass and stiffness (kg or t, kN/m or MN/m)."""
-    mass, stiffness = float(structure["mass"]), float(structure["stiffness"])
-    mass_text = f"{mass:.4g} kg" if mass < 1e4 else f"{mass / 1e3:.4g} t"
-    stiffness_text = (f"{stiffness / 1e3:.4g} kN/m" if stiffness < 1e6
-                      else f"{stiffness / 1e6:.4g} MN/m")
-    return f"{mass_text}, {stiffness_text}"
+def response_display(signature: Signature, response: int | None = None) -> tuple[float, str]:
+    """(factor, unit) in which figures show one response (or all of them): metres as mm."""
+    units = [r.unit for r in signature.responses] if response is None else [signature.responses[response].unit]
+    return display(common_unit(units))
 
 
 def record_names(records: list[dict] | None) -> dict[int, str]:
@@ -82,21 +77,23 @@ def _record_name(names: dict[int, str], record_id) -> str:
     return names.get(int(record_id), f"record {int(record_id)}")
 
 
-def plot_mae_ranking(table: pd.DataFrame, path: str | Path, *, title: str | None = None) -> Path:
-    """Bar chart of the subsets' MAE (mm) in ascending order (the paper's "MAE distribution"),
-    one integer tick per rank labelled with its structure's mass and stiffness."""
+def plot_mae_ranking(table: pd.DataFrame, path: str | Path, *, signature: Signature,
+                     title: str | None = None) -> Path:
+    """Bar chart of the subsets' MAE (in the responses' unit, metres as mm) in ascending order
+    (the paper's "MAE distribution"), one integer tick per rank labelled with its structure."""
     n = len(table)
+    factor, unit = response_display(signature)
     fig, ax = plt.subplots(figsize=(max(6.0, 0.26 * n + 2.0), 4.8))
     ranks = table["rank_mae"].to_numpy()
-    ax.bar(ranks, table["mae"] * MM, color="tab:blue")
+    ax.bar(ranks, table["mae"] * factor, color="tab:blue")
     ax.set_xticks(ranks)
     upright = n <= 6
-    ax.set_xticklabels([f"{rank}{chr(10) if upright else ': '}{structure_label(row)}"
+    ax.set_xticklabels([f"{rank}{chr(10) if upright else ': '}{row['label'].replace(', ', chr(10) if upright else ', ')}"
                         for rank, (_, row) in zip(ranks, table.iterrows())],
                        rotation=0 if upright else 90, fontsize=8 if n <= 24 else 6)
     ax.set_xlim(0.4, n + 0.6)
-    ax.set_xlabel("test subset: rank by MAE (1 = smallest): structure mass, stiffness")
-    ax.set_ylabel("MAE (mm)")
+    ax.set_xlabel(f"test subset: rank by MAE (1 = smallest): structure ({', '.join(signature.input_names)})")
+    ax.set_ylabel(f"MAE ({unit})")
     ax.set_title(title or f"MAE distribution across the {n} test subsets (structures)")
     ax.grid(axis="y", lw=0.3)
     return _save(fig, path)
@@ -116,7 +113,9 @@ def _mark_end(ax, evaluation: Evaluation, index: int) -> None:
 
 def plot_time_histories(evaluation: Evaluation, table: pd.DataFrame, path: str | Path,
                         n_records: int = 2, *, records: list[dict] | None = None) -> Path:
-    """Prediction vs ground truth of the best, median and worst subsets under the same records.
+    """Prediction vs ground truth of the best, median and worst subsets under the same records,
+    for the response the figures show (`mcgru.simulate.Signature.headline`: the drift response,
+    else the first).
 
     The records are the `n_records` (record, PGA) pairs shared by the three subsets with the
     largest PGA, so each column of the figure shows one excitation on three structures.
@@ -133,18 +132,20 @@ def plot_time_histories(evaluation: Evaluation, table: pd.DataFrame, path: str |
     fig, axes = plt.subplots(len(chosen), len(shared), figsize=(5 * len(shared), 2.4 * len(chosen)),
                              squeeze=False, sharex=True)
     time = np.arange(evaluation.target.shape[1]) * DT
+    shown = evaluation.signature.headline
+    factor, unit = response_display(evaluation.signature, shown)
     for row, (label, structure) in enumerate(chosen.items()):
         subset = table.set_index("structure_id").loc[structure]
         for col, (record, pga) in enumerate(shared):
             index = np.flatnonzero((evaluation.structure_id == structure)
                                    & (evaluation.record_id == record) & (evaluation.pga == pga))[0]
             ax = axes[row, col]
-            ax.plot(time, evaluation.target[index] * MM, "k-", lw=1.0, label="ground truth")
-            ax.plot(time, evaluation.prediction[index] * MM, "r--", lw=1.0, label="prediction")
+            ax.plot(time, evaluation.target[index, :, shown] * factor, "k-", lw=1.0, label="ground truth")
+            ax.plot(time, evaluation.prediction[index, :, shown] * factor, "r--", lw=1.0, label="prediction")
             _mark_end(ax, evaluation, index)
-            ax.set_title(f"{label} subset (rank {int(subset['rank_mae'])}): {structure_label(subset)}; "
+            ax.set_title(f"{label} subset (rank {int(subset['rank_mae'])}): {subset['label']}; "
                          f"{_record_name(names, record)} at {pga:g} g", fontsize=8)
-            ax.set_ylabel("displacement (mm)")
+            ax.set_ylabel(f"{evaluation.signature.response_names[shown]} ({unit})")
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
     axes[0, 0].legend(fontsize=7)
@@ -222,7 +223,8 @@ def comparison_subsets(evaluations: dict[str, Evaluation], records: list[dict] |
 
 
 def plot_comparison_mae_ranking(subsets: pd.DataFrame, path: str | Path, *, colors: dict[str, str],
-                                legend: dict[str, str] | None = None, title: str = "") -> Path:
+                                signature: Signature, legend: dict[str, str] | None = None,
+                                title: str = "") -> Path:
     """The paper's MAE distribution for every model on shared axes: (a) each model's subsets in
     ascending MAE against their integer rank; (b) each subset's MAE per model, subsets ordered by
     their mean rank over the models and labelled with the record, each bar with its rank."""
@@ -230,29 +232,30 @@ def plot_comparison_mae_ranking(subsets: pd.DataFrame, path: str | Path, *, colo
     legend = legend or {label: label for label in labels}
     order = (subsets.groupby("record", sort=False)["rank_mae"].mean().sort_values(kind="stable").index.tolist())
     n = len(order)
+    factor, unit = response_display(signature)
     fig, (ranked, grouped) = plt.subplots(2, 1, figsize=(max(7.0, 0.22 * n * len(labels) + 3), 8.0),
                                           sharey=True)
     for label in labels:
-        mae = np.sort(subsets.loc[subsets["label"] == label, "mae"].to_numpy()) * MM
+        mae = np.sort(subsets.loc[subsets["label"] == label, "mae"].to_numpy()) * factor
         ranked.plot(np.arange(1, n + 1), mae, "o-", ms=4, lw=1.2, color=colors[label], label=legend[label])
     ranked.set_xticks(np.arange(1, n + 1))
     ranked.set_xlim(0.5, n + 0.5)
     ranked.set_xlabel("rank of the subset by MAE, per model (1 = smallest)")
-    ranked.set_ylabel("MAE (mm)")
+    ranked.set_ylabel(f"MAE ({unit})")
     ranked.set_title("(a) MAE distribution: each model's test subsets in ascending order", fontsize=9)
     ranked.legend(fontsize=7)
     width = 0.8 / len(labels)
     x = np.arange(n)
     for i, label in enumerate(labels):
         rows = subsets[subsets["label"] == label].set_index("record").loc[order]
-        bars = grouped.bar(x + (i - (len(labels) - 1) / 2) * width, rows["mae"] * MM, width,
+        bars = grouped.bar(x + (i - (len(labels) - 1) / 2) * width, rows["mae"] * factor, width,
                            color=colors[label], label=legend[label])
         if n * len(labels) <= 60:
             grouped.bar_label(bars, labels=[str(r) for r in rows["rank_mae"]], fontsize=6, padding=1)
     grouped.set_xticks(x)
     grouped.set_xticklabels(order, rotation=30 if n > 6 else 0, ha="right" if n > 6 else "center", fontsize=8)
     grouped.set_xlabel("test subset: record at all its PGAs (bar labels: the subset's rank for that model)")
-    grouped.set_ylabel("MAE (mm)")
+    grouped.set_ylabel(f"MAE ({unit})")
     grouped.set_title("(b) MAE per test subset and model", fontsize=9)
     for ax in (ranked, grouped):
         ax.grid(axis="y", lw=0.3)
@@ -265,7 +268,8 @@ def plot_comparison_time_histories(evaluations: dict[str, Evaluation], path: str
                                    records: list[dict] | None = None, n_records: int = 4,
                                    title: str = "") -> Path:
     """Ground truth and every model's prediction under the same records: up to `n_records`
-    distinct records, each at its largest PGA, one panel each."""
+    distinct records, each at its largest PGA, one panel each, of the response the figures show
+    (`mcgru.simulate.Signature.headline`)."""
     names = record_names(records)
     legend = legend or {label: label for label in evaluations}
     first = _same_samples(evaluations)
@@ -277,14 +281,16 @@ def plot_comparison_time_histories(evaluations: dict[str, Evaluation], path: str
     fig, axes = plt.subplots(len(samples), 1, figsize=(10, 2.5 * len(samples) + 0.6), squeeze=False,
                              sharex=True)
     time = np.arange(first.target.shape[1]) * DT
+    shown = first.signature.headline
+    factor, unit = response_display(first.signature, shown)
     for ax, index in zip(axes[:, 0], samples):
-        ax.plot(time, first.target[index] * MM, "k-", lw=1.6, label="ground truth")
+        ax.plot(time, first.target[index, :, shown] * factor, "k-", lw=1.6, label="ground truth")
         for label, evaluation in evaluations.items():
-            ax.plot(time, evaluation.prediction[index] * MM, "-", lw=0.9, color=colors[label],
+            ax.plot(time, evaluation.prediction[index, :, shown] * factor, "-", lw=0.9, color=colors[label],
                     label=legend[label])
         _mark_end(ax, first, index)
         ax.set_title(f"{_record_name(names, first.record_id[index])} at {first.pga[index]:g} g", fontsize=8)
-        ax.set_ylabel("displacement (mm)")
+        ax.set_ylabel(f"{first.signature.response_names[shown]} ({unit})")
     axes[-1, 0].set_xlabel("time (s)")
     axes[0, 0].legend(fontsize=7, ncol=min(3, len(evaluations) + 1), loc="upper right")
     fig.suptitle(title, fontsize=10)

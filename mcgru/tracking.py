@@ -176,16 +176,18 @@ def log_evaluation(client: MlflowClient, run_id: str, evaluation: Evaluation,
         table.to_csv(tmp / "subsets.csv", index=False)
         if predictions:
             save_predictions(evaluation, tmp / Path(PREDICTIONS_ARTIFACT).name)
-        reports.plot_mae_ranking(table, tmp / "mae_ranking.png")
+        reports.plot_mae_ranking(table, tmp / "mae_ranking.png", signature=evaluation.signature)
         reports.plot_time_histories(evaluation, table, tmp / "time_histories.png", records=records)
         reports.plot_ci_histogram({"CI": evaluation.ci}, tmp / "ci_histogram.png")
         client.log_artifacts(run_id, str(tmp), folder)
 
 
 def save_predictions(evaluation: Evaluation, path: Path) -> Path:
-    """The test predictions, compressed: ``prediction`` [N, T] float32 (m, every step) and per
-    sample ``structure_id``, ``record_id``, ``pga`` (g), ``valid_steps``."""
+    """The test predictions, compressed: ``prediction`` [N, T, R] float32 (every step, in the
+    units of the ``responses`` [R] named), and per sample ``structure_id``, ``record_id``, ``pga``
+    (g), ``valid_steps``."""
     np.savez_compressed(path, prediction=evaluation.prediction.astype(np.float32),
+                        responses=np.array(evaluation.signature.response_names),
                         structure_id=evaluation.structure_id, record_id=evaluation.record_id,
                         pga=evaluation.pga, valid_steps=evaluation.valid_steps)
     return path

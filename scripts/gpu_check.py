@@ -260,6 +260,7 @@ def phase_ddp_and_mixed_precision(device, sizes) -> None:
     import lightning.pytorch as pl
     from torch.utils.data import DataLoader, Dataset
 
+    from mcgru.data.cases import signature
     from mcgru.lightning_module import SurrogateModule
 
     lit = sizes["lightning"]
@@ -277,7 +278,7 @@ def phase_ddp_and_mixed_precision(device, sizes) -> None:
 
     torch.manual_seed(0)
     module = SurrogateModule({"name": "mcgru", "hidden_size": lit["hidden"], "num_layers": 2},
-                             sign_flip=True)  # unit scalers
+                             sign_flip=True, signature=signature("linear"))  # unit scalers
     before = {n: p.detach().clone() for n, p in module.named_parameters()}
     batches = 4
     trainer = pl.Trainer(accelerator="gpu" if device.type == "cuda" else "cpu", devices=1,

@@ -16,9 +16,13 @@ from mlflow.tracking import MlflowClient
 
 from mcgru import descriptions, reports, tracking
 from mcgru.cli import main
-from mcgru.comparison import TABLE_COLUMNS
+from mcgru.comparison import table_columns
 from mcgru.config import TrackingConfig
+from mcgru.data import cases
 from mcgru.evaluation import Evaluation
+
+TABLE_COLUMNS = table_columns(cases.signature("bouc_wen"))  # displacements in m: shown in mm
+SDOF = cases.signature("linear")
 
 COMPARE_ARTIFACTS = {"compare/table.csv", "compare/table.json", "compare/subsets.csv", "compare/ci.npz",
                      "compare/every_test_structure.csv", "compare/every_test_structure.json",
@@ -94,12 +98,12 @@ def test_compare_logs_one_parent_with_the_papers_table_and_figures_of_all_models
     # what the UI shows: params, the description, the run type
     assert parent.data.params["models"] == "gru,lstm,mcgru"
     assert parent.data.params["source"] == "trained"
-    assert parent.data.params["fixed_structure.stiffness_N_per_m"] == "90000"
+    assert parent.data.params["fixed_structure.stiffness"] == "90000"
     assert {m: parent.data.params[f"{m}.run_id"] for m in MODELS} == {
         m: c.info.run_id for m, c in children.items()}
     note = parent.data.tags[descriptions.NOTE_TAG]
     assert all(c.info.run_id in note for c in children.values())
-    assert "m = 220 kg, k = 90 kN/m" in note and "mae (m)" in note and "compare/mae_ranking.png" in note
+    assert "mass 220 kg, stiffness 90 kN/m" in note and "mae (m)" in note and "compare/mae_ranking.png" in note
     assert parent.data.tags[descriptions.RUN_TYPE_TAG] == "compare"
     for child in children.values():
         assert child.data.tags[descriptions.RUN_TYPE_TAG] == "train"
@@ -187,15 +191,15 @@ def synthetic_evaluation(offset: float, steps: int = 60) -> Evaluation:
     valid = np.where(record_id == 1, 40, steps)
     target[np.arange(steps)[None, :] >= valid[:, None]] = np.nan
     prediction = np.nan_to_num(target) + offset * (1 + structure_id[:, None]) * 1e-4
-    return Evaluation(metrics={}, prediction=prediction, target=target, valid_steps=valid,
+    return Evaluation(metrics={}, prediction=prediction[..., None], target=target[..., None], valid_steps=valid,
                       truncation_displacement=np.full(6, np.inf), status=np.zeros(6, int),
                       ci=np.linspace(0.9, 1.0, 6) - offset / 10, structure_id=structure_id,
-                      record_id=record_id, pga=np.full(6, 0.5))
+                      record_id=record_id, pga=np.full(6, 0.5), signature=SDOF)
 
 
-STRUCTURES = [{"structure_id": 0, "name": "table2/53", "mass": 220.0, "stiffness": 90e3},
-              {"structure_id": 1, "name": "table2/8", "mass": 100.0, "stiffness": 20e3},
-              {"structure_id": 2, "name": "test/2", "mass": 31_600.0, "stiffness": 2.5e6}]
+STRUCTURES = [{"structure_id": i, "name": name, "label": SDOF.label({"mass": m, "stiffness": k}), "mass": m,
+               "stiffness": k} for i, (name, m, k) in enumerate([("table2/53", 220.0, 90e3), ("table2/8", 100.0, 20e3),
+                                                                  ("test/2", 31_600.0, 2.5e6)])]
 RECORDS = [{"record_id": 0, "name": "farfield/4a"}, {"record_id": 1, "name": "farfield/15b"}]
 
 
@@ -211,18 +215,19 @@ def figures(monkeypatch):
 def test_single_run_figures_label_ranks_with_structures_records_by_id_and_units(figures):
     evaluation = synthetic_evaluation(1.0)
     table = reports.subset_table(evaluation, STRUCTURES)
-    reports.plot_mae_ranking(table, "ranking.png")
+    reports.plot_mae_ranking(table, "ranking.png", signature=SDOF)
     reports.plot_time_histories(evaluation, table, "histories.png", records=RECORDS)
     reports.plot_ci_histogram({"CI": evaluation.ci}, "ci.png")
     ranking, histories, ci = (fig.axes for fig in figures)
     ticks = ranking[0].get_xticks()
     assert list(ticks) == [1, 2, 3]  # one integer tick per rank, none between
     labels = [t.get_text() for t in ranking[0].get_xticklabels()]
-    assert labels == ["1\n220 kg, 90 kN/m", "2\n100 kg, 20 kN/m", "3\n31.6 t, 2.5 MN/m"]
+    assert labels == ["1\nmass 220 kg\nstiffness 90 kN/m", "2\nmass 100 kg\nstiffness 20 kN/m",
+                      "3\nmass 31.6 t\nstiffness 2.5 MN/m"]
     assert ranking[0].get_ylabel() == "MAE (mm)"
     titles = " ".join(ax.get_title() for ax in histories)
     assert "farfield/4a at 0.5 g" in titles and "record 0" not in titles
-    assert "best subset (rank 1): 220 kg, 90 kN/m" in titles
+    assert "best subset (rank 1): mass 220 kg, stiffness 90 kN/m" in titles
     assert {ax.get_ylabel() for ax in histories} == {"displacement (mm)"}
     assert histories[-1].get_xlabel() == "time (s)"
     assert ci[0].get_xlabel().endswith("(1)") and ci[0].get_ylabel() == "probability density (1)"
@@ -239,7 +244,7 @@ def test_comparison_figures_put_every_model_on_shared_axes(figures):
     assert subsets.set_index(["label", "record"]).loc[("gru", "farfield/15b"), "mae"] == pytest.approx(by_hand)
     colors = reports.comparison_colors({label: label for label in evaluations})
     assert colors == {"gru": "tab:blue", "lstm": "tab:green", "mcgru": "tab:red"}
-    reports.plot_comparison_mae_ranking(subsets, "ranking.png", colors=colors)
+    reports.plot_comparison_mae_ranking(subsets, "ranking.png", colors=colors, signature=SDOF)
     reports.plot_comparison_time_histories(evaluations, "histories.png", colors=colors, records=RECORDS)
     (ranked, grouped), histories = (fig.axes for fig in figures)
     assert [line.get_label() for line in ranked.get_lines()] == ["gru", "lstm", "mcgru"]

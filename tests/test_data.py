@@ -160,11 +160,13 @@ def test_summary_reports_each_structure_from_the_data(smoke_dir):
     with h5py.File(path) as f:
         cells, responses = f["test"]["cells"][...], f["test"]["responses"][...]
     soft = cells[:, 0] == cells[0, 0]
-    peaks = np.abs(responses[soft]).max(axis=1)
-    assert test_rows[0]["peak_displacement_m"] == pytest.approx([peaks.min(), peaks.max()])
+    peaks = np.abs(responses[soft, :, 0]).max(axis=1)
+    assert test_rows[0]["peak"] == {"displacement": pytest.approx([peaks.min(), peaks.max()])}
     assert test_rows[0]["analyses"] == test_rows[0]["ok"] == 4
-    assert test_rows[0]["frequency_Hz"] == pytest.approx(math.sqrt(20e3 / 300) / (2 * math.pi))
-    assert "table2/53" in cache.format_summary(summary)
+    assert test_rows[0]["inputs"] == test_rows[0]["features"] == {"mass": 300.0, "stiffness": 20e3}
+    assert "peak_drift_pct" not in test_rows[0] and summary["signature"]["simulator"] == "linear"
+    printed = cache.format_summary(summary)
+    assert "table2/53" in printed and "mass kg" in printed and "peak displacement m" in printed
 
 
 def test_changed_parameter_makes_a_new_dataset_and_a_comment_does_not(tmp_path, monkeypatch):
@@ -280,6 +282,21 @@ def test_an_edited_dataset_is_rebuilt(tmp_path, caplog):
         assert f["record_ids"].asstr()[0] != "farfield/99z"
 
 
+def test_a_dataset_of_an_older_format_is_built_anew_saying_so(tmp_path, caplog):
+    path = build_dataset("linear", "smoke", data_dir=tmp_path, progress=False)
+    old = path.with_name("linear-smoke-0123456789ab.h5")
+    path.rename(old)
+    for suffix in (".inputs", ".summary.json"):
+        path.with_name(path.name + suffix).unlink()
+    with h5py.File(old, "r+") as f:
+        f.attrs["format"] = "2"
+    assert "has the dataset format 2" in cache.verify(old)
+    with caplog.at_level(logging.WARNING, logger="mcgru.data.cache"):
+        rebuilt, built = cache.find_or_build("linear", "smoke", data_dir=tmp_path, progress=False)
+    assert built and rebuilt == path and cache.verify(path) is None
+    assert f"dataset {old} has the format 2 of an older mcgru (now {cache.FORMAT_VERSION})" in caplog.text
+
+
 @pytest.mark.parametrize("interruption", [KeyboardInterrupt, RuntimeError])
 def test_interrupted_build_resumes_to_the_same_data(tmp_path, monkeypatch, interruption):
     clean = build_dataset("linear", "smoke", data_dir=tmp_path / "clean", progress=False)
@@ -324,7 +341,7 @@ def test_failed_analyses_are_recorded_and_excluded_not_zero_filled(tmp_path, mon
         status, reason = f["test"]["status"][...], f["test"]["reason"].asstr()[...]
         responses = f["test"]["responses"][...]
     failed = status == cache.STATUS.index("failed")
-    assert failed.sum() == 4 and set(reason[failed]) == {"non-finite displacement"}
+    assert failed.sum() == 4 and set(reason[failed]) == {"non-finite response"}
     assert np.isnan(responses[failed]).all() and np.isfinite(responses[~failed]).all()
     summary = cache.load_summary(path)
     assert summary["splits"]["test"] == {"samples": 8, "kept": 4, "excluded": 4}
@@ -342,11 +359,12 @@ def test_failed_analyses_are_recorded_and_excluded_not_zero_filled(tmp_path, mon
 
 def test_scalers_map_training_data_into_unit_range_and_invert():
     rng = np.random.default_rng(0)
-    responses = rng.normal(size=(7, 50)) * 0.03
+    responses = rng.normal(size=(7, 50, 2)) * np.array([0.03, 3.0])  # two responses, each its own scale
     structures = np.array([[120.0, 30e3], [240.0, 65e3], [160.0, 40e3]])
     scalers = Scalers.fit(np.array([2.0, -9.5, 4.0]), structures, responses)
     normalized = scalers.normalize("response", responses)
-    assert np.abs(normalized).max() == pytest.approx(1.0) and np.sign(normalized).tolist() == np.sign(responses).tolist()
+    assert np.abs(normalized).max(axis=(0, 1)) == pytest.approx([1.0, 1.0])
+    assert np.sign(normalized).tolist() == np.sign(responses).tolist()
     np.testing.assert_allclose(scalers.normalize("structure", structures),
                                [[-1.0, -1.0], [1.0, 1.0], [-1 / 3, -1 + 2 * 10 / 35]])
     assert scalers.normalize("ground_motion", np.array([9.5, 0.0]))[0] == pytest.approx(1.0)
@@ -360,21 +378,27 @@ def test_scalers_map_training_data_into_unit_range_and_invert():
 
 
 def test_log_structure_scaling_maps_the_logs_into_unit_range_and_back():
-    """structure_log: log(mass), log(stiffness) min-max mapped; a log-midpoint lands on 0."""
+    """structure_log: log(mass), log(stiffness) min-max mapped; a log-midpoint lands on 0; a
+    feature declared linear beside them keeps its linear map (any sign)."""
     columns = np.array([[77e3, 16.4e6], [231e3, 336e6]])
-    scalers = Scalers.fit(np.array([1.0]), columns, np.ones((1, 3)), structure_log=True)
+    scalers = Scalers.fit(np.array([1.0]), columns, np.ones((1, 3, 1)), structure_log=True)
     midpoint = np.sqrt(columns[0] * columns[1])  # geometric mean: 0 in log coordinates
     np.testing.assert_allclose(scalers.normalize("structure", np.vstack([columns, midpoint])),
                                [[-1, -1], [1, 1], [0, 0]], atol=1e-12)
     rebuilt = Scalers.from_state(scalers.state_dict())
-    assert rebuilt.structure_log and not Scalers.from_state(Scalers.fit(
-        np.array([1.0]), columns, np.ones((1, 3))).state_dict()).structure_log
+    assert rebuilt.structure_log.all() and not Scalers.from_state(Scalers.fit(
+        np.array([1.0]), columns, np.ones((1, 3, 1))).state_dict()).structure_log.any()
     x = torch.tensor([[146e3, 38e6], [250e3, 13.4e6]], dtype=torch.float64)  # test columns 1, 2
     torch.testing.assert_close(rebuilt.denormalize("structure", rebuilt.normalize("structure", x)), x)
+    mixed = Scalers.fit(np.array([1.0]), np.array([[1.0, -2.0], [100.0, 2.0]]), np.ones((1, 3, 1)),
+                        structure_log=[True, False])
+    np.testing.assert_allclose(mixed.normalize("structure", np.array([[10.0, 0.0]])), [[0.0, 0.0]], atol=1e-12)
+    back = mixed.denormalize("structure", torch.tensor([[1.0, -1.0]], dtype=torch.float64))
+    torch.testing.assert_close(back, torch.tensor([[100.0, -2.0]], dtype=torch.float64))
 
 
 def test_degenerate_structure_column_maps_to_zero_and_back():
-    scalers = Scalers.fit(np.array([1.0]), np.array([[220.0, 90e3]]), np.ones((1, 3)))
+    scalers = Scalers.fit(np.array([1.0]), np.array([[220.0, 90e3]]), np.ones((1, 3, 1)))
     assert scalers.normalize("structure", np.array([[220.0, 90e3]])).tolist() == [[0.0, 0.0]]
     assert scalers.denormalize("structure", torch.zeros(1, 2)).tolist() == [[220.0, 90e3]]
 
@@ -510,10 +534,13 @@ def test_mcgru_simulate_writes_the_response_csv(tmp_path):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["column", "--mass", "100", "--stiffness", "1e5"], "is given by --height and --axial-ratio, not --mass/--stiffness"),
-        (["linear", "--mass", "100"], "--stiffness must be a finite number > 0"),
-        (["linear", "--mass", "100", "--stiffness", "1e5", "--height", "2"], "--mass and --stiffness"),
-        (["linear", "--mass", "100", "--stiffness", "-5"], "--stiffness must be"),
+        (["column", "--mass", "100", "--stiffness", "1e5"],
+         "case column (column) is given by --height, --axial-ratio (or --input NAME=VALUE), got --mass, --stiffness"),
+        (["linear", "--mass", "100"], "is given by --mass, --stiffness (or --input NAME=VALUE), got --mass"),
+        (["linear", "--mass", "100", "--stiffness", "1e5", "--height", "2"], "got --mass, --stiffness, --height"),
+        (["linear", "--mass", "100", "--stiffness", "-5"], "stiffness = -5.0 N/m: must lie in (0, inf)"),
+        (["column", "--height", "1.6", "--input", "axial_ratio=1.2"], "axial_ratio = 1.2: must lie in (0, 1)"),
+        (["column", "--height", "1.6", "--input", "axial-ratio"], "--input 'axial-ratio' must look like NAME=VALUE"),
     ],
 )
 def test_mcgru_simulate_rejects_bad_arguments(argv, message, tmp_path, capsys):
@@ -539,11 +566,13 @@ def test_column_smoke_dataset_feeds_the_datamodule(tmp_path):
     assert [r["name"] for r in table] == ["train/7"] and table[0]["height"] == 0.8
     mass, stiffness, frequency = column.properties(0.8, 0.3)
     assert (table[0]["mass"], table[0]["stiffness"]) == pytest.approx((mass, stiffness))
-    assert table[0]["frequency"] == pytest.approx(frequency, rel=1e-3)
+    assert table[0]["label"] == "height 0.8 m, axial_ratio 0.3"
+    assert dm.fitted_scalers.structure_log.all()  # as the column declares its features
     summary = cache.load_summary(dm.dataset_path)
     row = next(s for s in summary["structures"] if s["split"] == "train")
     assert row["analyses"] == row["ok"] + row["collapsed"] + row["failed"] + row["timeout"] == 2
-    assert row["peak_drift_pct"] == pytest.approx([100 * v / 0.8 for v in row["peak_displacement_m"]])
+    assert row["peak_drift_pct"] == pytest.approx([100 * v / 0.8 for v in row["peak"]["displacement"]])
+    assert row["inputs"] == {"height": 0.8, "axial_ratio": 0.3}
     assert sum(len(dm.dataset(s)) + dm.excluded(s) for s in cases.SPLITS) == 4
 
 
@@ -552,6 +581,6 @@ def test_linear_paper_dataset_holds_the_papers_samples(tmp_path):
     path = build_dataset("linear", "paper", data_dir=tmp_path, progress=False)
     with h5py.File(path) as f:
         assert {s: f[s]["responses"].shape for s in cases.SPLITS} == {
-            "train": (2500, 1500), "val": (5120, 1500), "test": (1920, 1500)}
+            "train": (2500, 1500, 1), "val": (5120, 1500, 1), "test": (1920, 1500, 1)}
         assert f["ground_motions"].shape == (42, 1500) and f["structures"].shape == (89, 2)
         assert all(np.isfinite(f[s]["responses"][...]).all() for s in cases.SPLITS)

@@ -47,10 +47,10 @@ def test_every_column_history_is_the_simulators_up_to_the_truncation_drift(colum
     path, _ = column_case
     with h5py.File(path) as f:
         records, pga = f["ground_motions"][...], f["pga_g"][...]
-        height = f["structure_properties"]["height"][...]
-        ratio = f["structure_properties"]["axial_ratio"][...]
+        height = f["inputs"]["height"][...]
+        ratio = f["inputs"]["axial_ratio"][...]
         cells = f["test"]["cells"][...]
-        stored, valid = f["test"]["responses"][...], f["test"]["valid_steps"][...]
+        stored, valid = f["test"]["responses"][..., 0], f["test"]["valid_steps"][...]  # [n, T] of the one response
         status = [cache.STATUS[code] for code in f["test"]["status"][...]]
         drift = f.attrs["truncation_drift"]
     s = cells[:, 0]
@@ -80,7 +80,7 @@ def test_the_datamodule_serves_every_kept_history_with_its_mask(column_case):
     batch = next(iter(dm.test_dataloader()))
     with h5py.File(path) as f:
         valid = f["test"]["valid_steps"][...]
-        height = f["structure_properties"]["height"][...]
+        height = f["inputs"]["height"][...]
     assert len(dm.dataset("test")) == 3 and dm.excluded("test") == 0
     assert batch["mask"][..., 0].sum(dim=1).tolist() == valid.tolist()
     assert (batch["response"][~batch["mask"]] == 0).all()  # invalid steps hold 0, not NaN
@@ -109,7 +109,8 @@ def test_masked_scores_equal_the_scores_of_the_valid_steps_by_hand():
         def forward(self, ground_motion, structure):
             return torch.tensor(prediction, dtype=torch.float32)[..., None]
 
-    module = SurrogateModule({"name": "gru", "hidden_size": 2, "num_layers": 1})  # unit scalers
+    module = SurrogateModule({"name": "gru", "hidden_size": 2, "num_layers": 1},  # unit scalers
+                             signature=cases.signature("column"))
     module.network = Fixed()
     result = evaluate(module, DataLoader([batch], batch_size=None), accelerator="cpu")
     p, t = prediction.astype(np.float32)[mask], target.astype(np.float32)[mask]
@@ -145,7 +146,7 @@ def test_sdof_scores_are_those_of_every_step(tmp_path):
     dm = CaseDataModule("linear", preset="smoke", data_dir=str(tmp_path), batch_size=8)
     dm.setup("test")
     torch.manual_seed(0)
-    module = SurrogateModule({"name": "gru", "hidden_size": 4, "num_layers": 1})
+    module = SurrogateModule({"name": "gru", "hidden_size": 4, "num_layers": 1}, signature=cases.signature("linear"))
     module.scalers.load_state_dict(dm.scalers)
 
     batch = next(iter(dm.test_dataloader()))
@@ -160,8 +161,8 @@ def test_sdof_scores_are_those_of_every_step(tmp_path):
     assert result.metrics["test/mae"] == float(mean_absolute_error(prediction, target))
     r2 = 1 - torch.sum((prediction - target) ** 2) / torch.sum((target - target.mean()) ** 2)
     assert result.metrics["test/r2"] == pytest.approx(float(r2), rel=1e-5)
-    unmasked_ci = pearson_corrcoef(torch.from_numpy(result.prediction).T.double(),
-                                   torch.from_numpy(result.target).T.double())
+    unmasked_ci = pearson_corrcoef(torch.from_numpy(result.prediction[..., 0]).T.double(),
+                                   torch.from_numpy(result.target[..., 0]).T.double())
     np.testing.assert_allclose(result.ci, unmasked_ci.numpy(), rtol=1e-12)
     assert not any(key.startswith("test/exceed") for key in result.metrics)
     assert "n_truncated" not in reports.subset_table(result, dm.structure_table("test"))

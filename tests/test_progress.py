@@ -17,6 +17,7 @@ from lightning.pytorch.callbacks import Timer
 from mlflow.tracking import MlflowClient
 
 from mcgru import metrics as keys
+from mcgru.data import cases
 from mcgru.progress import EpochLine, RunClock, eta_seconds, format_duration
 
 LINE = re.compile(r"epoch +(\d+)/(\d+)  train/loss (\S+)  val/r2 (\S+)  val/mae (\S+) mm  "
@@ -41,6 +42,11 @@ def fake_trainer(**fields):
                                     "sanity_checking": False, "num_training_batches": 94, "world_size": 1,
                                     "train_dataloader": types.SimpleNamespace(batch_size=16),
                                     "strategy": SingleDeviceStrategy(), **fields})
+
+
+def column_module():
+    """Stands for a module trained on the column: its responses are in metres (shown as mm)."""
+    return types.SimpleNamespace(signature=cases.signature("column"))
 
 
 def test_a_resumed_run_times_only_the_epochs_of_this_process():
@@ -80,7 +86,7 @@ def test_a_named_run_leads_its_lines_with_its_name(capsys):
                keys.VAL_MAE: torch.tensor(4e-3)}
     with mock.patch("time.monotonic", return_value=30.0):
         line.on_validation_end(fake_trainer(current_epoch=0), None)
-        line.on_train_epoch_end(fake_trainer(current_epoch=0, callback_metrics=metrics), None)
+        line.on_train_epoch_end(fake_trainer(current_epoch=0, callback_metrics=metrics), column_module())
     first, second = capsys.readouterr().out.splitlines()
     assert first.startswith("column-mcgru-quick-trial-3  fit: epochs 1-40 of 94 steps")
     assert second == ("column-mcgru-quick-trial-3  epoch  1/40  train/loss 0.5  val/r2 0.250  val/mae 4 mm  "

@@ -21,6 +21,7 @@ from mcgru import checkpoints, layout, tracking
 from mcgru import metrics as keys
 from mcgru.cli import main
 from mcgru.config import load_config
+from mcgru.data import cases
 from mcgru.evaluation import evaluate, predict
 from mcgru.groundmotions import load_set, prepare_record, write_at2
 from mcgru.lightning_module import STOP_REASON_TAG, SurrogateModule
@@ -108,6 +109,12 @@ def test_lightning_checkpoint_alone_rebuilds_the_model_and_its_logged_prediction
     module = SurrogateModule.load_from_checkpoint(best, map_location="cpu")
     assert module.hparams.model == config.model.model_dump() and module.hparams.config == config.to_dict()
     assert bool(torch.isfinite(module.train_ranges).all()) and module.scalers.response_scale > 0
+    # what the network takes and gives travels with it: names, units, the training ranges
+    assert module.hparams.signature == cases.signature("linear").to_dict() == module.signature.to_dict()
+    assert module.network.head.out_features == 1 and module.scalers.structure_min.shape == (2,)
+    assert module.ranges() == {"inputs": {"mass": [120.0, 240.0], "stiffness": [30e3, 65e3]},
+                               "features": {"mass": [120.0, 240.0], "stiffness": [30e3, 65e3]},
+                               "pga": [0.2, 1.0]}
     dm = datamodule(config, scalers=module.scalers)
     again = evaluate(module, dm, accelerator="cpu")
     logged = np.load(tracking.download(store, metrics["run_id"], tracking.PREDICTIONS_ARTIFACT))
@@ -136,7 +143,7 @@ def test_lightning_checkpoint_alone_rebuilds_the_model_and_its_logged_prediction
         r2 = 1 - (error ** 2).sum() / ((target - target.mean()) ** 2).sum()
         assert row.r2 == pytest.approx(r2, rel=1e-4, abs=1e-6)
     # CI is the Pearson correlation of each sample
-    assert again.ci[0] == pytest.approx(np.corrcoef(again.prediction[0], again.target[0])[0, 1],
+    assert again.ci[0] == pytest.approx(np.corrcoef(again.prediction[0, :, 0], again.target[0, :, 0])[0, 1],
                                         rel=1e-6)
 
 
@@ -364,8 +371,8 @@ def test_predict_round_trips_an_at2_record_and_refuses_extrapolation(mcgru_run, 
     np.testing.assert_allclose(out[:, 1], expected_ground, rtol=1e-5, atol=1e-6 * abs(raw).max())
     np.testing.assert_allclose(out[:, 0], np.arange(len(out)) * 0.02, atol=1e-9)
     direct = predict(module, expected_ground[None], np.array([[structure["mass"], structure["stiffness"]]]),
-                     accelerator="cpu")[0]
-    np.testing.assert_allclose(out[:, 2], direct, rtol=1e-4, atol=1e-7)
+                     accelerator="cpu")[0]  # [T, 1]
+    np.testing.assert_allclose(out[:, 2], direct[:, 0], rtol=1e-4, atol=1e-7)
 
     # the same path reproduces the evaluation of a test sample (dataset normalisation)
     sample = dm.dataset("test")[0]
@@ -397,7 +404,65 @@ def test_predict_takes_record_ids_like_simulate(mcgru_run, tmp_path):
     ground = farfield.acceleration[farfield.ids.index("farfield/12a")] * 0.6
     np.testing.assert_allclose(out[:, 1], ground, rtol=1e-6)
     np.testing.assert_allclose(out[:, 2], predict(module, ground[None], np.array([[150.0, 40000.0]]),
-                                                  accelerator="cpu")[0], rtol=1e-4, atol=1e-7)
+                                                  accelerator="cpu")[0, :, 0], rtol=1e-4, atol=1e-7)
+
+
+def test_a_checkpoint_of_an_older_mcgru_is_refused_naming_what_to_do(mcgru_run, tmp_path, capsys):
+    config, metrics = mcgru_run
+    content = torch.load(tracking.download(tracking.Store.from_config(config), metrics["run_id"],
+                                           tracking.CHECKPOINT_ARTIFACT), weights_only=True)
+    del content["hyper_parameters"]["signature"]  # as mcgru wrote them before the signature
+    old = tmp_path / "old.pt"
+    torch.save(content, old)
+    assert main(["predict", str(old), "--record", "farfield/12a", "--pga", "0.5", "--mass", "150",
+                 "--stiffness", "40000", "--out", str(tmp_path / "out.csv")]) == 2
+    err = capsys.readouterr().err
+    assert f"checkpoint {old} was written by an older mcgru" in err and "train the model again" in err
+    with pytest.raises(ValueError, match="train the model again"):
+        SurrogateModule.load_from_checkpoint(old, weights_only=True)
+
+
+@pytest.fixture(scope="module")
+def column_run(store_root, data_dir):
+    """The column's smoke training (its dataset: 4 OpenSees analyses)."""
+    config = smoke_config(store_root, data_dir, case="column")
+    return config, train(config)
+
+
+def test_predict_takes_the_column_by_its_height_and_axial_ratio(column_run, tmp_path, capsys):
+    """--height and --axial-ratio give the prediction of the mass and stiffness they imply (the
+    features derived as the dataset did), both checked against the training ranges."""
+    from mcgru.simulate import column
+
+    config, metrics = column_run
+    path = tracking.download(tracking.Store.from_config(config), metrics["run_id"], tracking.CHECKPOINT_ARTIFACT)
+    module = checkpoints.load(path)
+    assert module.ranges()["inputs"] == {"height": [0.8, 0.8], "axial_ratio": [0.3, 0.3]}  # smoke: train/7
+    mass, stiffness = column.features(0.8, 0.3, **{k: v for k, v in cases.simulator_options("column").items()
+                                                   if k in column.MODEL_OPTIONS})[0]
+    common = ["predict", str(path), "--record", "farfield/12a", "--pga", "0.2"]
+    assert main([*common, "--height", "0.8", "--axial-ratio", "0.3", "--out", str(tmp_path / "inputs.csv")]) == 0
+    by_inputs = capsys.readouterr().out
+    assert main([*common, "--mass", repr(float(mass)), "--input", f"stiffness={float(stiffness)!r}",
+                 "--out", str(tmp_path / "features.csv")]) == 0
+    by_features = capsys.readouterr().out
+    inputs, features = (np.loadtxt(tmp_path / f, delimiter=",", skiprows=1) for f in ("inputs.csv", "features.csv"))
+    np.testing.assert_array_equal(inputs, features)
+    ground = load_set("farfield").acceleration[load_set("farfield").ids.index("farfield/12a")] * 0.2
+    np.testing.assert_allclose(inputs[:, 2], predict(module, ground[None], np.array([[mass, stiffness]]),
+                                                     accelerator="cpu")[0, :, 0], rtol=1e-5, atol=1e-8)
+    peak = np.abs(inputs[:, 2]).max()
+    assert f"displacement: peak |x| {peak:.4g} m" in by_inputs and f"peak {100 * peak / 0.8:.3g} %" in by_inputs
+    assert "drift: give the inputs (--height, --axial-ratio)" in by_features
+
+    for argv, message in ((["--height", "1.6", "--axial-ratio", "0.3"], "height = 1.6 m outside the training range"),
+                          (["--height", "0.8"], "by its inputs --height, --axial-ratio or by its features --mass, --stiffness"),
+                          (["--height", "0.8", "--axial-ratio", "0.3", "--input", "span=2"], "got --height, --axial-ratio, --span"),
+                          (["--height", "0.8", "--axial-ratio", "1.3"], "axial_ratio = 1.3: must lie in (0, 1)")):
+        assert main([*common, *argv, "--out", str(tmp_path / "refused.csv")]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "refused.csv").exists()
 
 
 @pytest.mark.parametrize("kind, message", [
@@ -434,11 +499,12 @@ def test_predict_answers_a_bad_checkpoint_in_one_line_naming_it(kind, message, m
 
 
 TINY = {"name": "gru", "hidden_size": 2, "num_layers": 1}
+LINEAR = cases.signature("linear")
 
 
 def module_with(network, **options) -> SurrogateModule:
     """A SurrogateModule whose network is replaced by ``network`` (to see what it is fed)."""
-    module = SurrogateModule(TINY, **options)
+    module = SurrogateModule(TINY, signature=LINEAR, **options)
     module.network = network
     module.log = lambda *args, **kwargs: None
     return module
@@ -454,14 +520,14 @@ def test_the_last_lightning_checkpoint_predicts_too(mcgru_run, tmp_path, capsys)
 
 
 def test_schedulers_are_the_configured_torch_ones():
-    cosine = SurrogateModule(TINY, {"scheduler": "cosine"}, max_epochs=7).configure_optimizers()
+    cosine = SurrogateModule(TINY, {"scheduler": "cosine"}, max_epochs=7, signature=LINEAR).configure_optimizers()
     assert isinstance(cosine["optimizer"], torch.optim.Adam)
     assert cosine["lr_scheduler"].T_max == 7
-    plateau = SurrogateModule(TINY, {"scheduler": "plateau", "plateau_patience": 3}).configure_optimizers()
+    plateau = SurrogateModule(TINY, {"scheduler": "plateau", "plateau_patience": 3}, signature=LINEAR).configure_optimizers()
     assert plateau["lr_scheduler"]["monitor"] == keys.VAL_LOSS
     assert plateau["lr_scheduler"]["scheduler"].patience == 3
     with pytest.raises(ValueError, match="'none', 'cosine' or 'plateau'"):
-        SurrogateModule(TINY, {"scheduler": "step"})
+        SurrogateModule(TINY, {"scheduler": "step"}, signature=LINEAR)
 
 
 def test_sign_flip_trains_on_negated_pairs_for_half_the_batch():
@@ -535,4 +601,4 @@ def test_train_window_trains_on_the_first_steps_only():
         assert seen == [torch.Size([4, steps, 1])], epoch
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match="train_window must be an integer >= 1"):
-            SurrogateModule(TINY, train_window=bad)
+            SurrogateModule(TINY, train_window=bad, signature=LINEAR)

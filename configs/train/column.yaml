@@ -3,13 +3,12 @@
 # CPU"). Whole records: the late free vibration and the
 # residual drift of the columns, most of the response of the heavy and slender ones, are only learnt
 # from whole records (10 s windows, exact for the SDOF cases, scored R² 0.0-0.2 on test column 2).
-# Sign flip (exact for every case); structure inputs log-scaled (mass and stiffness span a factor
-# of 6 and 25 across the columns); a cosine schedule; gradient clipping (large, residual-laden
-# responses).
+# Sign flip (exact for every case); the features log-scaled as the column declares them (mass
+# and stiffness span a factor of 6 and 25 across the columns, mcgru.simulate.column); a cosine
+# schedule; gradient clipping (large, residual-laden responses).
 data:
   batch_size: 32
   sign_flip: true
-  structure_scaling: log
 optim:
   lr: 3.0e-3
   scheduler: cosine

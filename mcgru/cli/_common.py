@@ -93,3 +93,64 @@ def _run_exists(store, run_id: str) -> bool:
         return False
     return True
 
+
+
+INPUT_FLAG = "input"
+"""``--input NAME=VALUE``: any structure input or feature by name (repeatable)."""
+
+
+def _flag(name: str) -> str:
+    return f"--{name.replace('_', '-')}"
+
+
+def known_quantities(kinds: tuple[str, ...]) -> dict[str, tuple[str, list[str]]]:
+    """{name: (unit, simulators)} of the ``kinds`` ("inputs", "features") of every case's
+    simulator (a simulator that cannot be loaded is left out: using it says why)."""
+    from mcgru import simulate
+    from mcgru.data import cases
+
+    quantities: dict[str, tuple[str, list[str]]] = {}
+    for case in cases.CASES:
+        try:
+            simulator = simulate.get(cases.simulator_name(case))
+        except ValueError:
+            continue
+        for item in (item for kind in kinds for item in getattr(simulator, kind)):
+            users = quantities.setdefault(item.name, (item.unit, []))[1]
+            if simulator.name not in users:
+                users.append(simulator.name)
+    return quantities
+
+
+def structure_arguments(parser, kinds: tuple[str, ...]) -> None:
+    """``--<name> VALUE`` for each input (and feature) of the known simulators, and
+    ``--input NAME=VALUE`` for any (a name whose flag the command already has, too)."""
+    for name, (unit, users) in known_quantities(kinds).items():
+        if _flag(name) not in parser._option_string_actions:
+            parser.add_argument(_flag(name), dest=f"structure_{name}", type=float, metavar="VALUE",
+                                help=f"{unit} ({', '.join(users)})")
+    parser.add_argument(f"--{INPUT_FLAG}", dest="structure_values", action="append", default=[],
+                        metavar="NAME=VALUE", help="a structure input by name, e.g. --input height=1.6 (repeatable)")
+
+
+def structure_values(args) -> dict[str, float]:
+    """{name: value} of the flags of `structure_arguments` that were given."""
+    values = {key.removeprefix("structure_"): value for key, value in vars(args).items()
+              if key.startswith("structure_") and key != "structure_values" and value is not None}
+    for text in args.structure_values:
+        name, sep, value = text.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or not name:
+            raise ValueError(f"--{INPUT_FLAG} {text!r} must look like NAME=VALUE, e.g. height=1.6")
+        if name in values:
+            raise ValueError(f"{name} is given twice")
+        try:
+            values[name] = float(value)
+        except ValueError:
+            raise ValueError(f"--{INPUT_FLAG} {text!r}: {value!r} is not a number") from None
+    return values
+
+
+def flags(names) -> str:
+    """``--height --axial-ratio``: the flags of some names."""
+    return ", ".join(map(_flag, names)) or "(none)"

@@ -1,4 +1,5 @@
-"""`mcgru data` (build or find a case's cached dataset) and `mcgru simulate` (one ground-truth response).
+"""`mcgru data` (build or find a case's cached dataset) and `mcgru simulate` (one ground-truth
+history of every response of a structure given by its inputs).
 
 Heavy modules (simulators, record preparation, torch) are imported inside the handlers, so
 finding an existing dataset stays well under a second.
@@ -10,6 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from mcgru.cli import _common
 from mcgru.data import cases
 
 
@@ -28,23 +30,24 @@ def register(subparsers) -> None:
     data.add_argument("--ground-motions", choices=cases.GROUND_MOTION_SETS, default="farfield",
                       help="test records: farfield (default) or an out-of-distribution near-field set")
     data.add_argument("--scheduler", metavar="ADDRESS",
-                      help="run the column's analyses on a Dask distributed cluster, e.g. tcp://host:8786 "
-                           "(default: $MCGRU_SCHEDULER, else a local process pool); the same dataset either way")
+                      help="run the analyses of a simulator whose analyses are processes (the column) on a Dask "
+                           "distributed cluster, e.g. tcp://host:8786 (default: $MCGRU_SCHEDULER, else a local "
+                           "process pool); the same dataset either way")
     data.set_defaults(handler=run_data)
 
     simulate = subparsers.add_parser(
         "simulate",
-        help="simulate one response and write it as CSV (time, ground acceleration, displacement)",
-        description="Ground truth for one structure under one record scaled to a PGA: CSV columns "
-        "time_s, ground_acceleration_m_s2, displacement_m.",
+        help="simulate one structure under one record and write its responses as CSV",
+        description="Ground truth for one structure, given by the inputs of the case's simulator, "
+        "under one record scaled to a PGA: CSV columns time_s, ground_acceleration_m_s2 and one per "
+        "response (<name>_<unit>, e.g. displacement_m).",
     )
     simulate.add_argument("case", choices=cases.CASES)
     simulate.add_argument("--record", required=True,
                           help="a record id such as farfield/12a (see `mcgru records`) or a PEER .AT2 file")
     simulate.add_argument("--pga", type=float, required=True, help="PGA the record is scaled to, g")
-    for name, (unit, users) in _structure_options().items():
-        simulate.add_argument(f"--{name.replace('_', '-')}", type=float, help=f"{unit} ({', '.join(users)})")
     simulate.add_argument("--out", required=True, type=Path, help="CSV file to write")
+    _common.structure_arguments(simulate, ("inputs",))
     simulate.set_defaults(handler=run_simulate)
 
 
@@ -69,32 +72,14 @@ def _check_positive(name: str, value) -> None:
         raise ValueError(f"--{name} must be a finite number > 0, got {value}")
 
 
-def _structure_options() -> dict[str, tuple[str, list[str]]]:
-    """{structure input: (unit, simulators taking it)} over every registered simulator."""
-    from mcgru import simulate
+def response_columns(signature) -> list[str]:
+    """CSV column names of the responses: ``<name>_<unit>`` (``displacement_m``, ``floor_1_m``;
+    the name alone for a dimensionless response)."""
+    from mcgru.units import DIMENSIONLESS
 
-    options: dict[str, tuple[str, list[str]]] = {}
-    for name in simulate.REGISTRY:
-        for item in simulate.get(name).structure_inputs:
-            options.setdefault(item.name, (item.unit, []))[1].append(name)
-    return options
-
-
-def _flag(name: str) -> str:
-    return f"--{name.replace('_', '-')}"
-
-
-def _structure_arguments(args, simulator) -> dict:
-    """The simulator's structure keywords from the arguments, checked for the case."""
-    wanted = simulator.input_names
-    given = [name for name in _structure_options() if getattr(args, name) is not None]
-    foreign = [name for name in given if name not in wanted]
-    if foreign:
-        raise ValueError(f"case {args.case} ({simulator.name}) is given by {' and '.join(map(_flag, wanted))}, "
-                         f"not {'/'.join(map(_flag, foreign))}")
-    for name in wanted:
-        _check_positive(name.replace("_", "-"), getattr(args, name))
-    return {name: getattr(args, name) for name in wanted}
+    def plain(unit):
+        return "".join(c if c.isalnum() else "_" for c in unit.replace("²", "2")).strip("_")
+    return [r.name if r.unit in DIMENSIONLESS else f"{r.name}_{plain(r.unit)}" for r in signature.responses]
 
 
 def load_record(record: str):
@@ -121,13 +106,18 @@ def run_simulate(args: argparse.Namespace) -> int:
     from mcgru import simulate
 
     _check_positive("pga", args.pga)
-    simulator = simulate.get(cases.load_case(args.case)["simulator"]["name"])
-    structure = _structure_arguments(args, simulator)
+    signature = cases.signature(args.case)
+    simulator = simulate.get(signature.simulator)
+    given = _common.structure_values(args)
+    if set(given) != set(signature.input_names):
+        raise ValueError(f"case {args.case} ({signature.simulator}) is given by {_common.flags(signature.input_names)}"
+                         f" (or --input NAME=VALUE), got {_common.flags(given)}")
+    structure = signature.check_inputs(given)
     if not args.out.parent.is_dir():
         raise ValueError(f"--out {args.out}: directory {args.out.parent} does not exist")
     unit_record, dt = load_record(args.record)
     ground = unit_record * args.pga  # records are at 1 g
-    [(_, displacement, status, reason)] = simulator.simulate_iter(
+    [(_, responses, status, reason)] = simulator.simulate_iter(
         ground[None], dt, **{k: np.array([v]) for k, v in structure.items()}, **cases.simulator_options(args.case))
     if status not in ("ok", "collapsed"):
         print(f"mcgru simulate: the analysis ended {status!r}: {reason}; no response written", file=sys.stderr)
@@ -135,9 +125,11 @@ def run_simulate(args: argparse.Namespace) -> int:
     if status == "collapsed":
         print(f"mcgru simulate: the structure collapsed ({reason}); the history is written up to there, "
               f"NaN after", file=sys.stderr)
-    table = np.column_stack([np.arange(len(ground)) * dt, ground, displacement])
+    responses = simulator.as_responses(responses, status, len(ground))  # [T, R]
+    table = np.column_stack([np.arange(len(ground)) * dt, ground, responses])
     np.savetxt(args.out, table, delimiter=",", fmt="%.10g", comments="",
-               header="time_s,ground_acceleration_m_s2,displacement_m")
-    print(f"wrote {args.out} ({len(ground)} steps at dt = {dt} s, peak |displacement| "
-          f"{np.nanmax(np.abs(displacement)):.4g} m)")
+               header=",".join(["time_s", "ground_acceleration_m_s2", *response_columns(signature)]))
+    peaks = ", ".join(f"{r.name} {np.nanmax(np.abs(responses[:, i])):.4g} {r.unit}"
+                      for i, r in enumerate(signature.responses))
+    print(f"wrote {args.out} ({len(ground)} steps at dt = {dt} s, peak |response|: {peaks})")
     return 0

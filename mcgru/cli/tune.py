@@ -17,9 +17,11 @@ def register(subparsers) -> None:
         "join with the same --storage (postgresql://...) and --study; --trials and --timeout "
         "count the whole study, all of them together.",
     )
-    parser.add_argument("case", help="linear | bouc_wen | column")
+    from mcgru.data.cases import CASES, PRESETS
+
+    parser.add_argument("case", choices=CASES)
     parser.add_argument("--model", required=True, help="mcgru | gru | lstm | gru_static | lstm_static")
-    parser.add_argument("--preset", default="paper", help="data size and epochs: paper | quick | smoke")
+    parser.add_argument("--preset", default="paper", help=f"data size and epochs: {' | '.join(PRESETS)}")
     parser.add_argument(
         "--trials", type=int,
         help="the study's total number of trials, all states, over every process and machine "

@@ -1,11 +1,13 @@
 """Case definitions: `configs/cases/<case>.yaml` read, validated and resolved into a `DatasetSpec`.
 
-A case names its simulator and parameters, its PGAs (g), where its structures come from
-(`configs/structures/<source>.yaml`, one table per split, and optionally the ``section`` settings
-of the simulator's model), its named fixed structures, its presets and, for structures with a
-height, the ``truncation_drift`` that ends every history's valid part. A preset picks, per split, the structures (``all`` or a list of table row numbers
-``no``) and the records (``all`` or the first n components of the record split of
-`mcgru.groundmotions.load_split`), and may override ``pga_g`` and ``chunk_size``.
+A case names its simulator (a built-in, a registered one or an import path, `mcgru.simulate.get`)
+and its parameters, its PGAs (g), where its structures come from (`configs/structures/<source>.yaml`,
+one table per split, and optionally the ``section`` settings of the simulator's model), its named
+fixed structures, its presets and, for a simulator that declares a drift, the ``truncation_drift``
+that ends every history's valid part. A preset picks, per split, the structures (``all`` or a
+list of table row numbers ``no``) and the records (``all`` or the first n components of the
+record split of `mcgru.groundmotions.load_split`), and may override ``pga_g`` and ``chunk_size``.
+The shipped cases and the users' own (`mcgru.resources.user_config_dirs`) are read alike.
 
 `resolve` turns (case, preset, ground-motion set, fixed structure) into the exact list of
 structures, records and PGAs per split that a dataset holds. Two variants change the splits:
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from pathlib import Path
 
 import yaml
@@ -31,9 +34,15 @@ import yaml
 from mcgru import resources, simulate
 
 def _case_names() -> tuple[str, ...]:
-    """The cases: one config file each in `configs/cases/`, in the paper's order (``paper_case``)."""
-    files = resources.config_path("cases").glob("*.yaml")
-    return tuple(path.stem for path in sorted(files, key=lambda p: (yaml.safe_load(p.read_text()) or {}).get("paper_case", 99)))
+    """The cases: one config file each in `configs/cases/` (shipped and the users'), the paper's
+    in its order (``paper_case``), then the others by name."""
+    def order(path: Path):
+        try:  # a broken file is listed all the same: `load_case` says what is wrong with it
+            return (yaml.safe_load(path.read_text()) or {}).get("paper_case", math.inf), path.stem
+        except (yaml.YAMLError, AttributeError):
+            return math.inf, path.stem
+
+    return tuple(path.stem for path in sorted(resources.config_files("cases"), key=order))
 
 
 CASES = _case_names()
@@ -134,6 +143,19 @@ def structure_section(source: str) -> dict | None:
     return section
 
 
+def simulator_name(case: str) -> str:
+    """How the case names its simulator (``simulator.name``: a name or an import path)."""
+    return load_case(case)["simulator"]["name"]
+
+
+def signature(case: str) -> simulate.Signature:
+    """The `mcgru.simulate.Signature` of the case's simulator, named as the case names it, with
+    the model options of the case (what its features were derived with)."""
+    simulator = simulate.get(simulator_name(case))
+    options = {k: v for k, v in simulator_options(case).items() if k in simulator.model_options}
+    return dataclasses.replace(simulator.signature(options), simulator=simulator_name(case))
+
+
 def simulator_options(case: str) -> dict:
     """Keyword arguments of the case's simulator: ``simulator.params`` of the case and the
     ``section`` of its structure source (when it has one)."""
@@ -148,13 +170,14 @@ def load_case(case: str) -> dict:
 
     Returns the YAML as a dict with keys simulator {name, params}, pga_g, structures {source,
     tables {split: table}}, fixed_structures {name: structure id "table/no"}, chunk_size,
-    presets {preset: {structures {split: selection}, records {split: selection}, pga_g?}} and
-    optionally truncation_drift (a drift ratio; structures with a height only).
+    presets {preset: {structures {split: selection}, records {split: selection}, pga_g?}} (some
+    of `PRESETS`) and optionally paper_case and truncation_drift (a drift ratio; simulators that
+    declare a drift only).
     """
     path = case_config_path(case)
     config = yaml.safe_load(path.read_text()) or {}
-    required = ("paper_case", "simulator", "pga_g", "structures", "fixed_structures", "chunk_size", "presets")
-    optional = ("truncation_drift",)
+    required = ("simulator", "pga_g", "structures", "fixed_structures", "chunk_size", "presets")
+    optional = ("paper_case", "truncation_drift")
     for key in required:
         if key not in config:
             _fail(path, key, "missing")
@@ -162,8 +185,10 @@ def load_case(case: str) -> dict:
     if unknown:
         _fail(path, ", ".join(sorted(unknown)), f"unknown keys; valid: {', '.join(required + optional)}")
     simulator = config["simulator"]
-    if not isinstance(simulator, dict) or simulator.get("name") not in simulate.REGISTRY:
-        _fail(path, "simulator.name", f"must be one of {', '.join(simulate.REGISTRY)}")
+    if not isinstance(simulator, dict) or not (
+            simulator.get("name") in simulate.names() or simulate.is_import_path(simulator.get("name"))):
+        _fail(path, "simulator.name", f"{(simulator or {}).get('name')!r} must be one of "
+              f"{', '.join(simulate.names())} or an import path package.module:NAME")
     if not isinstance(simulator.get("params", {}), dict):
         _fail(path, "simulator.params", "must be a mapping of keyword arguments")
     _check_pgas(path, "pga_g", config["pga_g"])
@@ -181,8 +206,8 @@ def load_case(case: str) -> dict:
         collapse = (simulator.get("params") or {}).get("collapse_drift", drift)
         if isinstance(drift, bool) or not isinstance(drift, (int, float)) or not 0 < drift <= collapse:
             _fail(path, "truncation_drift", f"must be a drift ratio in (0, collapse_drift = {collapse}], got {drift!r}")
-        if "height" not in simulate.get(simulator["name"]).input_names:
-            _fail(path, "truncation_drift", f"needs structures with a height; {simulator['name']} has none")
+        if simulate.get(simulator["name"]).drift is None:
+            _fail(path, "truncation_drift", f"needs a simulator that declares a drift; {simulator['name']} does not")
 
     for name, structure_id in (config["fixed_structures"] or {}).items():
         table, _, no = str(structure_id).partition("/")
@@ -190,8 +215,8 @@ def load_case(case: str) -> dict:
             _fail(path, f"fixed_structures.{name}", f"{structure_id!r} is not a structure 'table/no' of {source}")
 
     presets = config["presets"]
-    if set(presets) != set(PRESETS):
-        _fail(path, "presets", f"must define exactly {', '.join(PRESETS)}, got {', '.join(presets)}")
+    if not isinstance(presets, dict) or not presets or set(presets) - set(PRESETS):
+        _fail(path, "presets", f"must define some of {', '.join(PRESETS)}, got {presets!r}")
     for preset, entry in presets.items():
         for part in ("structures", "records"):
             if not isinstance(entry.get(part), dict) or set(entry[part]) != set(SPLITS):
@@ -214,6 +239,7 @@ def check_request(case: str, preset: str, ground_motion_set: str = "farfield", f
     """Validate the names of a dataset request (cheap: YAML only); ValueError lists valid choices."""
     check_choice("case", case, CASES)
     check_choice("preset", preset, PRESETS)
+    check_choice(f"preset of case {case}", preset, tuple(load_case(case)["presets"]))
     check_choice("ground-motion set", ground_motion_set, GROUND_MOTION_SETS)
     if fixed_structure is not None:
         names = fixed_structure_names(case)
@@ -244,15 +270,15 @@ def variant_name(ground_motion_set: str = "farfield", fixed_structure: str | Non
 class DatasetSpec:
     """Everything that generates one dataset, resolved from a case config.
 
-    structures: one dict per structure, ``id`` ("table1/3") plus ``mass`` (kg) and
-        ``stiffness`` (N/m) for SDOF cases or ``height`` (m) and ``axial_ratio`` for the column.
+    structures: one dict per structure, ``id`` ("table1/3") plus the simulator's inputs by name
+        (SDOF cases: ``mass`` kg, ``stiffness`` N/m; the column: ``height`` m, ``axial_ratio``).
     records: ground-motion ids ("farfield/12a") of every split, in split order.
     splits: {split: {"structures": indices into structures, "records": indices into records}};
         a split's samples are all (structure, record, PGA) of those lists.
     pga_g: PGAs (g); dt (s) and n_steps of the records; chunk_size: analyses per saved chunk
         (how a build is cut for resuming; not part of what generates the data).
-    truncation_drift: |drift| (of the structure's height) past which a history's valid part
-        ends, or None (SDOF cases: every step valid).
+    truncation_drift: |drift| (the simulator's drift response / its length input) past which a
+        history's valid part ends, or None (SDOF cases: every step valid).
     """
 
     case: str
@@ -303,10 +329,19 @@ def _select(items: list, selection, key=None) -> list:
     return [by_key[k] for k in selection]
 
 
-def _structure_entry(source_table: str, row: dict, simulator: str) -> dict:
-    """``id`` ("table/no") and the simulator's structure inputs, read from their table columns."""
-    inputs = simulate.get(simulator).structure_inputs
-    return {"id": f"{source_table}/{row['no']}", **{i.name: float(row[i.table_column]) for i in inputs}}
+def _structure_entry(source_table: str, row: dict, simulator: str, path: Path) -> dict:
+    """``id`` ("table/no") and the simulator's inputs, read from their table columns and checked
+    against their bounds (ValueError naming the file, the row and the input)."""
+    entry = {"id": f"{source_table}/{row['no']}"}
+    for item in simulate.get(simulator).inputs:
+        if item.table_column not in row:
+            _fail(path, f"{source_table} row {row['no']}", f"has no column {item.table_column!r} "
+                  f"(input {item.name}, {item.unit}); it has {', '.join(k for k in row if k != 'no')}")
+        try:
+            entry[item.name] = item.check(row[item.table_column])
+        except (TypeError, ValueError) as err:
+            _fail(path, f"{source_table} row {row['no']}", str(err))
+    return entry
 
 
 def resolve(
@@ -321,14 +356,15 @@ def resolve(
     simulator = config["simulator"]["name"]
     source = config["structures"]["source"]
     tables = load_structure_tables(source)
+    path = structure_config_path(source)
 
     def structure_rows(split):
         if fixed_structure is not None:
             table, _, no = config["fixed_structures"][fixed_structure].partition("/")
-            return [_structure_entry(table, r, simulator) for r in tables[table] if r["no"] == int(no)]
+            return [_structure_entry(table, r, simulator, path) for r in tables[table] if r["no"] == int(no)]
         table = config["structures"]["tables"][split]
         rows = _select(list(tables[table]), entry["structures"][split], key=lambda r: r["no"])
-        return [_structure_entry(table, r, simulator) for r in rows]
+        return [_structure_entry(table, r, simulator, path) for r in rows]
 
     if ground_motion_set == "farfield":
         split_ids = groundmotions.load_split("farfield")

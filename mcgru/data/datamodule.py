@@ -1,8 +1,9 @@
 """The one LightningDataModule of every case: batches of (ground motion, structure) -> response.
 
 A sample is an index triple (structure, record, PGA) into arrays held once per split file:
-the unit-PGA records [n_gm, T] and the structures [n_s, 2]; only the responses [N, T] are per
-sample (each is distinct). A ground motion is scaled to its PGA when a sample is read.
+the unit-PGA records [n_gm, T] and the structures' features [n_s, F]; only the responses
+[N, T, R] are per sample (each is distinct). F, R and their names and units are the simulator's
+(`signature`, read from the dataset). A ground motion is scaled to its PGA when a sample is read.
 Every analysis with a valid history is a sample: "ok" ones and, for the column, "collapsed"
 ones, each valid up to its ``valid_steps`` (the first step past the case's truncation drift,
 see `mcgru.data.cache`). "failed" and "timeout" analyses are left out, with a logged count;
@@ -10,13 +11,13 @@ see `mcgru.data.cache`). "failed" and "timeout" analyses are left out, with a lo
 
 Batch (default collate of `CaseDataset` items), normalised by `Scalers` fitted on the
 training split only (on the valid steps):
-``ground_motion`` [B, T, 1], ``structure`` [B, 2] (mass, stiffness), ``response`` [B, T, 1]
-float32 (0 on invalid steps); ``mask`` [B, T, 1] bool, True on the valid steps (all True for
-SDOF cases); ``structure_id`` [B] and ``record_id`` [B] long (the ``structure_id`` /
+``ground_motion`` [B, T, 1], ``structure`` [B, F] (the features), ``response`` [B, T, R]
+float32 (0 on invalid steps); ``mask`` [B, T, 1] bool, True on the valid steps of every
+response (all True for SDOF cases); ``structure_id`` [B] and ``record_id`` [B] long (the ``structure_id`` /
 ``record_id`` keys of `structure_table` / `record_table` of the batch's split); ``pga`` [B]
 float32 in g; ``status`` [B] long, the code of the analysis' outcome in
-`mcgru.data.cache.STATUS`; ``truncation_displacement`` [B] float32, the |displacement| (m) past
-which a history is truncated (truncation drift x height; inf for SDOF cases).
+`mcgru.data.cache.STATUS`; ``truncation_displacement`` [B] float32, the |drift response| past
+which a history is truncated (truncation drift x the drift's length input; inf without one).
 """
 
 from __future__ import annotations
@@ -30,8 +31,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from mcgru import simulate
 from mcgru.data import cases
-from mcgru.data.cache import KEPT_STATUS, STATUS, build_dataset, frequency_hz
+from mcgru.data.cache import KEPT_STATUS, STATUS, build_dataset
 from mcgru.data.cases import SPLITS
 from mcgru.config import DataConfig, section
 from mcgru.data.scaling import Scalers
@@ -44,13 +46,13 @@ class CaseDataset(Dataset):
 
     Args:
         records: [n_gm, T] float32 ground motions at PGA 1 g, divided by the ground-motion scale.
-        structures: [n_s, 2] float32 normalised (mass, stiffness).
+        structures: [n_s, F] float32 normalised features.
         pga_g: [n_pga] PGAs (g).
         cells: [N, 3] index triples.
-        responses: [N, T] float32 normalised displacement of each triple, 0 after its valid steps.
-        valid_steps: [N] number of valid leading steps of each response.
+        responses: [N, T, R] float32 normalised responses of each triple, 0 after its valid steps.
+        valid_steps: [N] number of valid leading steps of each sample.
         status: [N] outcome codes (`mcgru.data.cache.STATUS`).
-        truncation_displacement: [n_s] float32 truncation drift x height (m), inf where none.
+        truncation_displacement: [n_s] float32 truncation drift x length, inf where none.
     """
 
     def __init__(self, records, structures, pga_g, cells, responses, valid_steps, status,
@@ -69,8 +71,8 @@ class CaseDataset(Dataset):
         pga = self.pga_g[p]
         return {
             "ground_motion": torch.from_numpy(self.records[r] * pga)[:, None],  # [T, 1]
-            "structure": torch.from_numpy(self.structures[s]),  # [2]
-            "response": torch.from_numpy(self.responses[index])[:, None],  # [T, 1]
+            "structure": torch.from_numpy(self.structures[s]),  # [F]
+            "response": torch.from_numpy(self.responses[index]),  # [T, R]
             "mask": (self._steps < int(self.valid_steps[index]))[:, None],  # [T, 1]
             "status": torch.tensor(int(self.status[index]), dtype=torch.long),
             "structure_id": torch.tensor(s, dtype=torch.long),
@@ -90,9 +92,10 @@ def _read_split(path, split: str) -> dict:
             "records": f["ground_motions"][...],
             "record_ids": list(f["record_ids"].asstr()[...]),
             "record_metadata": json.loads(f.attrs["record_metadata"]),
+            "signature": simulate.Signature.from_dict(json.loads(f.attrs["signature"])),
             "structures": f["structures"][...],
             "structure_ids": list(f["structure_ids"].asstr()[...]),
-            "properties": {name: d[...] for name, d in f["structure_properties"].items()},
+            "inputs": {name: d[...] for name, d in f["inputs"].items()},
             "pga_g": f["pga_g"][...],
             "cells": f[split]["cells"][...][ok],
             "responses": f[split]["responses"][...][ok],
@@ -106,11 +109,12 @@ def _read_split(path, split: str) -> dict:
 
 
 def _truncation_displacement(split: dict) -> np.ndarray:
-    """[n_s] float32: truncation drift x height (m) per structure, inf when the case has none."""
+    """[n_s] float32: truncation drift x the drift's length input per structure (the |drift
+    response| past which a history is cut), inf when the case has none."""
     n_structures = len(split["structures"])
     if split["truncation_drift"] is None:
         return np.full(n_structures, np.inf, dtype=np.float32)
-    return (split["truncation_drift"] * split["properties"]["height"]).astype(np.float32)
+    return (split["truncation_drift"] * split["inputs"][split["signature"].drift.length]).astype(np.float32)
 
 
 class CaseDataModule(pl.LightningDataModule):
@@ -119,7 +123,8 @@ class CaseDataModule(pl.LightningDataModule):
     Args:
         case: one of `mcgru.data.CASES`.
         data: the `data` section (`mcgru.config.DataConfig`: preset, batch_size, num_workers,
-            data_dir, ground_motion_set, fixed_structure, structure_scaling, ...); keyword
+            data_dir, ground_motion_set, fixed_structure, structure_scaling (None: each feature
+            as the simulator declares it), ...); keyword
             ``fields`` replace its fields (``CaseDataModule("linear", preset="smoke")``).
             ``ground_motion_set`` other than "farfield" makes the test split the case's test
             structures x all records of that set (train/val stay far-field); ``fixed_structure``
@@ -174,8 +179,9 @@ class CaseDataModule(pl.LightningDataModule):
             self.fitted_scalers = self._given_scalers
         else:
             peaks = np.max(np.abs(train["records"]), axis=1)[train["cells"][:, 1]] * train["pga_g"][train["cells"][:, 2]]
+            scalings = [self.data.structure_scaling or f.scaling for f in train["signature"].features]
             self.fitted_scalers = Scalers.fit(peaks, train["structures"][np.unique(train["cells"][:, 0])],
-                                              train["responses"], structure_log=self.data.structure_scaling == "log")
+                                              train["responses"], structure_log=[s == "log" for s in scalings])
         sc = self.fitted_scalers
         for split, data in self._splits.items():
             self._datasets[split] = CaseDataset(
@@ -189,12 +195,25 @@ class CaseDataModule(pl.LightningDataModule):
                 truncation_displacement=_truncation_displacement(data),
             )  # the physical responses are dropped: one copy per sample in memory
 
-    def train_ranges(self) -> dict[str, list[float]]:
-        """[min, max] of mass (kg), stiffness (N/m) and PGA (g) of the training split."""
-        structures = self.structure_table("train")
-        pgas = [pga for record in self.record_table("train") for pga in record["pga_g"]]
-        return {key: [min(s[key] for s in structures), max(s[key] for s in structures)]
-                for key in ("mass", "stiffness")} | {"pga": [min(pgas), max(pgas)]}
+    def train_ranges(self) -> dict:
+        """[min, max] of the training split: {"inputs": {name: [min, max]}, "features": {name:
+        [min, max]}, "pga": [min, max] (g)}, in the units of the `signature`."""
+        data = self._split_data("train")
+        used = np.unique(data["cells"][:, 0])
+        pgas = data["pga_g"][np.unique(data["cells"][:, 2])]
+
+        def span(values):
+            return [float(np.min(values[used])), float(np.max(values[used]))]
+
+        return {"inputs": {name: span(data["inputs"][name]) for name in self.signature.input_names},
+                "features": {name: span(data["structures"][:, i]) for i, name in enumerate(self.signature.feature_names)},
+                "pga": [float(np.min(pgas)), float(np.max(pgas))]}
+
+    @property
+    def signature(self) -> simulate.Signature:
+        """What the dataset's simulator takes and gives (`mcgru.simulate.Signature`)."""
+        self._require_setup()
+        return self._splits["train"]["signature"]
 
     @property
     def scalers(self) -> dict[str, torch.Tensor]:
@@ -214,7 +233,7 @@ class CaseDataModule(pl.LightningDataModule):
 
     @property
     def truncation_drift(self) -> float | None:
-        """|drift| past which a history's valid part ends (column), None for SDOF cases."""
+        """|drift| past which a history's valid part ends (column), None without one."""
         self._require_setup()
         return self._splits["test"]["truncation_drift"]
 
@@ -251,15 +270,17 @@ class CaseDataModule(pl.LightningDataModule):
         return self._loader("test", shuffle=False)
 
     def structure_table(self, split: str) -> list[dict]:
-        """Structures of ``split``: structure_id, name, mass (kg), stiffness (N/m), frequency
-        (Hz, sqrt(k/m)/2 pi) and case-specific inputs (column: height m, axial_ratio)."""
+        """Structures of ``split``: structure_id, name, label (its inputs with their units), the
+        simulator's inputs and the network's features by name (an input and a feature of one
+        name are one quantity)."""
         data = self._split_data(split)
+        signature = data["signature"]
         rows = []
         for s in dict.fromkeys(data["cells"][:, 0].tolist()):
-            mass, stiffness = (float(v) for v in data["structures"][s])
-            rows.append({"structure_id": s, "name": data["structure_ids"][s], "mass": mass, "stiffness": stiffness,
-                         "frequency": float(frequency_hz(mass, stiffness)),
-                         **{k: float(v[s]) for k, v in data["properties"].items()}})
+            inputs = {name: float(values[s]) for name, values in data["inputs"].items()}
+            rows.append({"structure_id": s, "name": data["structure_ids"][s], "label": signature.label(inputs),
+                         **inputs, **{name: float(data["structures"][s, i])
+                                      for i, name in enumerate(signature.feature_names)}})
         return rows
 
     def record_table(self, split: str) -> list[dict]:

@@ -61,7 +61,7 @@ def check_inputs(ground_motion: torch.Tensor, structure: torch.Tensor, input_siz
                          f"got {list(ground_motion.shape)}")
     if structure.shape != (ground_motion.shape[0], structure_size):
         raise ValueError(f"structure must be [batch = {ground_motion.shape[0]}, {structure_size}] "
-                         f"(mass, stiffness), got {list(structure.shape)}")
+                         f"(the structure features), got {list(structure.shape)}")
 
 
 def check_network(*, dropout: float, **sizes: int) -> None:

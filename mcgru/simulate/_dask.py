@@ -1,9 +1,9 @@
-"""Analyses as tasks on a Dask distributed cluster: the executor behind ``scheduler=`` of the
-simulators that run one analysis per process (`mcgru.simulate.column`).
+"""Analyses as tasks on a Dask distributed cluster: the executor behind ``scheduler=`` of
+`mcgru.simulate.runner.run` (the simulators that run one analysis per process, e.g. the column).
 
-Same contract as the local pool (`mcgru.simulate.column._iterate`): an iterator of (row,
-displacement [T], status, reason), exactly once per row, in completion order, so the dataset
-build saves its parts (and resumes) exactly as it does with the local pool.
+Same contract as the local pool of `mcgru.simulate.runner`: an iterator of (row, responses,
+status, reason), exactly once per row, in completion order, so the dataset build saves its parts
+(and resumes) exactly as it does with the local pool.
 
 * One task per analysis, run by `_task` in a Dask worker process. OpenSees keeps one model per
   process, so a process runs one analysis at a time (a process-wide lock: a worker started
@@ -29,7 +29,7 @@ import logging
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -51,7 +51,7 @@ def _task(run: Callable, init: Callable | None, token: str, index: int, args: tu
         _configured = True
         worker = get_worker()
         worker.log_event(STARTED_TOPIC, {"token": token, "index": index, "worker": worker.address})
-        return run(*args, options)
+        return run(*args, **options)
 
 
 def connect(scheduler):
@@ -69,26 +69,26 @@ def connect(scheduler):
         raise ValueError(f"cannot reach the Dask scheduler {scheduler!r}: {err}") from None
 
 
-def iterate(run: Callable, ag: np.ndarray, dt: float, heights: np.ndarray, ratios: np.ndarray,
+def iterate(run: Callable, ag: np.ndarray, dt: float, structures: Sequence[dict[str, float]],
             options: dict, scheduler, *, deadline_s: float, init: Callable | None = None,
             ) -> Iterator[tuple[int, np.ndarray, str, str]]:
-    """Submit ``run(ag[i], dt, heights[i], ratios[i], options)`` for every row to the cluster
-    of ``scheduler`` (an address or a `distributed.Client`); yield (row, displacement, status,
-    reason) as the tasks finish. ``init()`` runs once in each worker process before its first
-    analysis. The client is connected here (ValueError if it cannot be), so a bad address
+    """Submit ``run(ag[i], dt, structures[i], **options)`` for every row to the
+    cluster of ``scheduler`` (an address or a `distributed.Client`); yield (row, responses,
+    status, reason) as the tasks finish. ``init()`` runs once in each worker process before its
+    first analysis. The client is connected here (ValueError if it cannot be), so a bad address
     fails before any work."""
     client, opened = connect(scheduler)
-    return _results(client, opened, run, init, ag, dt, heights, ratios, options, deadline_s)
+    return _results(client, opened, run, init, ag, dt, structures, options, deadline_s)
 
 
-def _results(client, opened, run, init, ag, dt, heights, ratios, options, deadline_s):
+def _results(client, opened, run, init, ag, dt, structures, options, deadline_s):
     from distributed import as_completed
     from distributed.scheduler import KilledWorker
 
     token = uuid.uuid4().hex[:12]
     futures = {
         client.submit(_task, run, init, token, index,
-                      (ag[index], dt, float(heights[index]), float(ratios[index])), options,
+                      (ag[index], dt, structures[index]), options,
                       key=f"mcgru-analysis-{token}-{index}", pure=False): index
         for index in range(ag.shape[0])
     }
@@ -105,8 +105,8 @@ def _results(client, opened, run, init, ag, dt, heights, ratios, options, deadli
                     continue
                 done.add(index)
                 if future.status == "finished":
-                    displacement, status, reason = future.result()
-                    yield index, displacement, status, reason
+                    responses, status, reason = future.result()
+                    yield index, responses, status, reason
                 else:
                     error = future.exception() if future.status == "error" else None
                     if not isinstance(error, KilledWorker):

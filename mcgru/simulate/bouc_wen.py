@@ -28,9 +28,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from mcgru.simulate import Simulator, in_batches, mass_and_stiffness
+from mcgru.simulate import Simulator, in_batches
 from mcgru.simulate._inputs import check_batch
-from mcgru.simulate.linear import SDOF_EXAMPLES, SDOF_INPUTS
+from mcgru.simulate.linear import SDOF_EXAMPLES, SDOF_FEATURES, SDOF_INPUTS, SDOF_RESPONSES, sdof_features
 
 KN = 1000.0
 """Newtons per kN: the restoring force f and the stiffness inside eq. (12) are in kN, kN/m."""
@@ -130,7 +130,7 @@ def simulate_iter(ground_acceleration, dt, mass, stiffness, **options):
 
 
 SIMULATOR = Simulator(
-    name="bouc_wen", structure_inputs=SDOF_INPUTS,
-    simulate_iter=simulate_iter, properties=mass_and_stiffness,
-    model_options=(), sources=("mcgru.simulate.bouc_wen", "mcgru.simulate._inputs"),
+    name="bouc_wen", inputs=SDOF_INPUTS, features=SDOF_FEATURES, responses=SDOF_RESPONSES,
+    simulate_iter=simulate_iter, derive=sdof_features,
+    sources=("mcgru.simulate.bouc_wen", "mcgru.simulate._inputs"),
     examples=SDOF_EXAMPLES, example_pga_g=0.5, batched=True)

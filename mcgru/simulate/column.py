@@ -4,16 +4,17 @@ The model (fibre section, Mander-confined core, Steel02 bars, one force-based el
 gravity first, 5 % Rayleigh damping) is described in `mcgru.simulate._column_model` and
 docs/column.md. This module is the public, batch interface:
 
-* `properties(height, axial_ratio)` -> (mass kg, initial lateral stiffness N/m, frequency Hz);
+* `properties(height, axial_ratio)` -> (mass kg, initial lateral stiffness N/m, frequency Hz),
+  and `features` of many columns -> [n, 2] (mass, stiffness): what the network is fed;
 * `simulate(ground_acceleration [n, T], dt, height [n], axial_ratio [n])` -> `ColumnResult`;
 * `simulate_iter(...)` yields each analysis as it completes (for resumable dataset builds);
 * `cyclic_pushover(height, axial_ratio)` -> (drift ratio [N], base shear N [N]).
 
-OpenSees keeps one global model per process, so analyses run in worker processes
-(``ProcessPoolExecutor``, "spawn" context: a calling script needs ``if __name__ == "__main__":``),
-one analysis per task, each with a wall-clock limit; or, with ``scheduler=``, as tasks on the
-worker processes of a Dask distributed cluster (`mcgru.simulate._dask`), one analysis at a time
-per worker process.
+OpenSees keeps one global model per process, so analyses run in worker processes through
+`mcgru.simulate.runner` (a local pool, "spawn" context: a calling script needs
+``if __name__ == "__main__":``; or, with ``scheduler=``, the worker processes of a Dask
+distributed cluster), one analysis per task, each with a wall-clock limit and the runner's
+watchdog.
 OpenSees is imported only in those workers (and by `properties` / `cyclic_pushover`, which build
 one model in the calling process): ``import mcgru`` never loads it.
 
@@ -31,19 +32,15 @@ database's confinement) and ``geometric_transformation`` ("pdelta", the default,
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import dataclasses
 import functools
 import math
-import multiprocessing
 import os
-import signal
-import time
 from collections.abc import Iterator
 
 import numpy as np
 
-from mcgru.simulate import Simulator, StructureInput
+from mcgru.simulate import Drift, Feature, Input, Response, Simulator, runner
 from mcgru.simulate import _column_model as model
 from mcgru.simulate._inputs import check_batch
 
@@ -56,11 +53,8 @@ COLLAPSE_DRIFT = 0.10
 """Default collapse limit: |top displacement| / height."""
 
 TIME_LIMIT_S = 60.0
-"""Default wall-clock limit per analysis, s."""
-
-WATCHDOG_GRACE_S = 30.0
-"""A worker still busy with one analysis this long after its time limit is killed (a hang inside
-OpenSees that the per-step clock check cannot see); the analysis is reported as "timeout"."""
+"""Default wall-clock limit per analysis, s (the runner's watchdog acts
+`mcgru.simulate.runner.WATCHDOG_GRACE_S` after it)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,32 +124,19 @@ def cyclic_pushover(height: float = 1.6, axial_ratio: float = 0.38, *, section=N
                                  geometric_transformation=geometric_transformation, **cycles)
 
 
-# --- worker side -------------------------------------------------------------------------------
-
-_started = None  # per worker: SimpleQueue announcing (pid, index, monotonic start time)
-
-
-def _init_worker(started) -> None:
-    global _started
-    _started = started
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is handled by the parent
-    _quiet()
-
+# --- worker side (mcgru.simulate.runner) ------------------------------------------------------
 
 def _quiet() -> None:
-    """OpenSees' warnings (one per failed Newton attempt) would bury the progress bar; the
-    status and reason of each analysis say what happened."""
+    """Each worker's setup: import OpenSees and silence its warnings (one per failed Newton
+    attempt would bury the progress bar; the status and reason of each analysis say what
+    happened)."""
     model.import_opensees().logFile(os.devnull, "-noEcho")
 
 
-def _run_one(index: int, ag: np.ndarray, dt: float, height: float, axial_ratio: float, options: dict):
-    _started.put((os.getpid(), index, time.monotonic()))
-    return (index, *_analysis(ag, dt, height, axial_ratio, options))
-
-
-def _analysis(ag: np.ndarray, dt: float, height: float, axial_ratio: float, options: dict):
+def _analysis(ag: np.ndarray, dt: float, structure: dict, **options):
     """One analysis in this (worker) process -> (displacement [T] m, status, reason)."""
-    return model.transient(model.import_opensees(), ag, dt, height, axial_ratio, **options)
+    return model.transient(model.import_opensees(), ag, dt, structure["height"], structure["axial_ratio"],
+                           **options)
 
 
 # --- parent side -------------------------------------------------------------------------------
@@ -198,8 +179,8 @@ def simulate_iter(
 
     Args: as `simulate`, and ``scheduler``: None (a local pool of ``workers`` processes), or a
         Dask distributed scheduler's address (``tcp://host:8786``) or a `distributed.Client`:
-        one task per analysis on that cluster's workers (`mcgru.simulate._dask`; ``workers`` is
-        then unused), with the same statuses and time limits.
+        one task per analysis on that cluster's workers (`mcgru.simulate.runner`; ``workers``
+        is then unused), with the same statuses and time limits.
 
     Returns:
         An iterator of (row index, displacement [T] m, status, reason), exactly once per row.
@@ -208,80 +189,8 @@ def simulate_iter(
     ag, dt, heights, ratios, options = _check_inputs(
         ground_acceleration, dt, height, axial_ratio, time_limit_s, collapse_drift, tolerance, workers,
         section, geometric_transformation)
-    if scheduler is not None:
-        from mcgru.simulate import _dask
-
-        return _dask.iterate(_analysis, ag, dt, heights, ratios, options, scheduler,
-                             deadline_s=options["time_limit_s"] + WATCHDOG_GRACE_S, init=_quiet)
-    n_workers = min(int(workers or os.cpu_count() or 1), ag.shape[0])
-    return _iterate(ag, dt, heights, ratios, n_workers, options)
-
-
-def _iterate(ag, dt, heights, ratios, n_workers, options):
-    """Pool rounds: a round ends when all its analyses are done or a worker process dies."""
-    deadline_s = options["time_limit_s"] + WATCHDOG_GRACE_S
-    context = multiprocessing.get_context("spawn")
-    pending = set(range(ag.shape[0]))
-    in_flight_at_break: dict[int, int] = {}  # index -> pool breaks it was running during
-    while pending:
-        n_pending_at_start = len(pending)
-        started = context.SimpleQueue()
-        pool = cf.ProcessPoolExecutor(n_workers, mp_context=context, initializer=_init_worker,
-                                      initargs=(started,))
-        futures = [pool.submit(_run_one, i, ag[i], dt, heights[i], ratios[i], options)
-                   for i in sorted(pending)]
-        running: dict[int, tuple[int, float]] = {}  # index -> (worker pid, start time)
-        killed: set[int] = set()
-        broken = False
-        try:
-            not_done = set(futures)
-            while not_done and not broken:
-                done, not_done = cf.wait(not_done, timeout=1.0, return_when=cf.FIRST_COMPLETED)
-                while not started.empty():
-                    pid, index, t0 = started.get()
-                    running[index] = (pid, t0)
-                for future in done:
-                    try:
-                        index, displacement, status, reason = future.result()
-                    except cf.process.BrokenProcessPool:
-                        broken = True
-                        continue
-                    pending.discard(index)
-                    running.pop(index, None)
-                    yield index, displacement, status, reason
-                now = time.monotonic()
-                for index, (pid, t0) in running.items():
-                    if index not in killed and now - t0 > deadline_s:
-                        killed.add(index)
-                        os.kill(pid, signal.SIGKILL)
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
-        while not started.empty():
-            pid, index, t0 = started.get()
-            running[index] = (pid, t0)
-        started.close()
-        if not broken:
-            continue
-        if not running and len(pending) == n_pending_at_start:
-            raise RuntimeError(
-                "the column worker processes died before starting any analysis: either OpenSees "
-                "cannot be imported (try `python -c 'from mcgru.simulate._column_model import "
-                "import_opensees; import_opensees()'`), or the calling script lacks an "
-                "`if __name__ == \"__main__\":` guard (spawn start method) or comes through stdin"
-            )
-        # A dead worker takes the whole pool down: analyses the watchdog killed are "timeout";
-        # others that were running are retried once (the dead worker may have been a neighbour's),
-        # and "failed" if a pool dies while they run a second time; queued ones simply rerun.
-        for index in sorted(set(running) & pending):
-            in_flight_at_break[index] = in_flight_at_break.get(index, 0) + 1
-            if index in killed:
-                status, reason = "timeout", f"killed: still running {deadline_s:g} s after its start"
-            elif in_flight_at_break[index] >= 2:
-                status, reason = "failed", "a worker process died twice while this analysis ran"
-            else:
-                continue
-            pending.discard(index)
-            yield index, np.full(ag.shape[1], np.nan), status, reason
+    return runner.run(_analysis, ag, dt, {"height": heights, "axial_ratio": ratios}, options,
+                      time_limit_s=options["time_limit_s"], workers=workers, scheduler=scheduler, init=_quiet)
 
 
 def simulate(
@@ -345,8 +254,8 @@ def simulate(
     return ColumnResult(displacement, status.astype(str), reason.astype(str))
 
 
-def structure_properties(height, axial_ratio, *, section=None, geometric_transformation: str = "pdelta") -> np.ndarray:
-    """`properties` of every column [n]: (mass kg, initial lateral stiffness N/m) [n, 2]."""
+def features(height, axial_ratio, *, section=None, geometric_transformation: str = "pdelta") -> np.ndarray:
+    """The network's features of every column [n]: (mass kg, initial lateral stiffness N/m) [n, 2]."""
     rows = [properties(h, n, section=section, geometric_transformation=geometric_transformation)[:2]
             for h, n in zip(np.atleast_1d(height), np.atleast_1d(axial_ratio))]
     return np.array(rows, dtype=np.float64).reshape(-1, 2)
@@ -354,9 +263,14 @@ def structure_properties(height, axial_ratio, *, section=None, geometric_transfo
 
 SIMULATOR = Simulator(
     name="column",
-    structure_inputs=(StructureInput("height", "height_m", "m"),
-                      StructureInput("axial_ratio", "axial_ratio", "P / (f'c A_g)")),
-    simulate_iter=simulate_iter, properties=structure_properties, model_options=MODEL_OPTIONS,
+    inputs=(Input("height", "m", column="height_m"),
+            Input("axial_ratio", "1", bounds=(0.0, 1.0))),  # n = P / (f'c A_g)
+    # eq. 4's mass and stiffness, log-scaled: they span a factor of 6 and 25 across the columns
+    # (k ∝ 1/H³), and a linear map would put the flexible columns, which respond most, near -1
+    features=(Feature("mass", "kg", "log"), Feature("stiffness", "N/m", "log")),
+    responses=(Response("displacement", "m"),),  # of the top, relative to the base
+    drift=Drift("displacement", "height"),
+    simulate_iter=simulate_iter, derive=features, model_options=MODEL_OPTIONS,
     sources=("mcgru.simulate.column", "mcgru.simulate._column_model", "mcgru.simulate._inputs"),
     distributed=True,
     examples={"height": (1.6, 2.1), "axial_ratio": (0.38, 0.15)},  # Table 10's test columns 1 and 3

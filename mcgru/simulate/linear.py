@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import expm
 
-from mcgru.simulate import Simulator, StructureInput, in_batches, mass_and_stiffness
+from mcgru.simulate import Feature, Input, Response, Simulator, in_batches
 from mcgru.simulate._inputs import check_batch
 
 
@@ -88,14 +88,26 @@ def simulate_iter(ground_acceleration, dt, mass, stiffness, **options):
     return in_batches(simulate, ground_acceleration, dt, {"mass": mass, "stiffness": stiffness}, options)
 
 
-SDOF_INPUTS = (StructureInput("mass", "mass", "kg"), StructureInput("stiffness", "stiffness", "N/m"))
-"""Per-structure inputs of the SDOF oscillators (columns of configs/structures/sdof.yaml)."""
+SDOF_INPUTS = (Input("mass", "kg"), Input("stiffness", "N/m"))
+"""Per-structure inputs of the SDOF oscillators (columns of configs/structures/sdof.yaml), > 0."""
+
+SDOF_FEATURES = (Feature("mass", "kg"), Feature("stiffness", "N/m"))
+"""What the network is fed about an oscillator (eq. 4): its inputs, min-max scaled."""
+
+SDOF_RESPONSES = (Response("displacement", "m"),)
+"""The relative displacement of the mass."""
+
+
+def sdof_features(mass, stiffness) -> np.ndarray:
+    """The features of oscillators given by their mass [n] and stiffness [n]: [n, 2]."""
+    return np.stack([np.asarray(mass, np.float64), np.asarray(stiffness, np.float64)], axis=-1).reshape(-1, 2)
+
 
 SDOF_EXAMPLES = {"mass": (80.0, 300.0, 160.0, 220.0), "stiffness": (20e3, 100e3, 60e3, 90e3)}
 """Structures of Table 2's range (the validation / test structures of cases 1-2), for benchmarks."""
 
 SIMULATOR = Simulator(
-    name="linear", structure_inputs=SDOF_INPUTS,
-    simulate_iter=simulate_iter, properties=mass_and_stiffness,
-    model_options=(), sources=("mcgru.simulate.linear", "mcgru.simulate._inputs"),
+    name="linear", inputs=SDOF_INPUTS, features=SDOF_FEATURES, responses=SDOF_RESPONSES,
+    simulate_iter=simulate_iter, derive=sdof_features,
+    sources=("mcgru.simulate.linear", "mcgru.simulate._inputs"),
     examples=SDOF_EXAMPLES, example_pga_g=0.5, batched=True)

@@ -19,8 +19,8 @@ from mcgru.data.cache.build import build_dataset, find_dataset, find_or_build
 from mcgru.data.cache.layout import (CONTENT_DIGEST_ATTR, FORMAT_VERSION, KEPT_STATUS, STATUS, content_digest,
                                      valid_steps, verify)
 from mcgru.data.cache.paths import DATA_DIR_ENV, resolve_data_dir
-from mcgru.data.cache.summary import OUTCOMES, format_summary, frequency_hz, load_summary, outcomes, summarize
+from mcgru.data.cache.summary import OUTCOMES, format_summary, load_summary, outcomes, summarize
 
 __all__ = ["build_dataset", "find_dataset", "find_or_build", "verify", "content_digest", "valid_steps",
            "CONTENT_DIGEST_ATTR", "FORMAT_VERSION", "KEPT_STATUS", "STATUS", "DATA_DIR_ENV", "resolve_data_dir",
-           "OUTCOMES", "format_summary", "frequency_hz", "load_summary", "outcomes", "summarize"]
+           "OUTCOMES", "format_summary", "load_summary", "outcomes", "summarize"]

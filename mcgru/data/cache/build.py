@@ -13,7 +13,9 @@ independent analysis, so the result equals an uninterrupted build (bit for bit f
 simulators; the column's OpenSees results depend in their last bits on what the worker process
 analysed before, in the local pool as on a Dask cluster: README "Beyond one machine"). The HDF5 file is
 written to ``<file>.tmp`` and renamed when complete, so a final name never holds a partial file.
-No branch on a case here: each simulator meets the contract of `mcgru.simulate.Simulator`.
+No branch on a case here: each simulator meets the contract of `mcgru.simulate.Simulator`, and
+what it takes and gives (features, responses, drift) comes from its declaration. A dataset of an
+older format is not read: its request is built anew, saying so.
 """
 
 from __future__ import annotations
@@ -40,9 +42,6 @@ logger = logging.getLogger("mcgru.data.cache")
 SCHEDULER_ENV = "MCGRU_SCHEDULER"
 """Environment variable naming the Dask scheduler of builds not given one (any command that
 builds a dataset: data, train, tune, compare)."""
-NETWORK_INPUTS = ("mass", "stiffness")
-"""What the networks are fed about a structure (`/structures`); a simulator's other structure
-inputs are stored as ``/structure_properties``."""
 
 
 def find_dataset(
@@ -142,18 +141,19 @@ def _build(case, preset, directory, ground_motion_set, fixed_structure, progress
     if stale is not None:
         logger.warning("taking over the build of %s from %s, which stopped without finishing; "
                        "resuming from its saved parts", path.name, locking.describe(stale))
+    _announce_older_formats(directory, stem(case, preset, spec.variant))
 
-    structures, properties = _structure_inputs(spec)
+    features, inputs = _structure_inputs(spec)
     cells = _cells(spec)
     responses, status, reason = _simulate_resumable(
-        spec, records, properties, cells, sidecar(path, ".parts"), progress, on_chunk, scheduler
+        spec, records, inputs, cells, sidecar(path, ".parts"), progress, on_chunk, scheduler
     )
     tmp = sidecar(path, ".tmp")
     with h5py.File(tmp, "w") as f:
-        stored = {k: v for k, v in properties.items() if k not in NETWORK_INPUTS}
-        write(f, spec, records, metadata, structures, stored, cells, responses, status, reason)
+        write(f, spec, records, metadata, features, inputs, cells, responses, status, reason)
         f.attrs.update(hash=digest, inputs=inputs_json, format=FORMAT_VERSION, case=case, preset=preset,
-                       variant=spec.variant, dt=spec.dt, n_steps=spec.n_steps)
+                       variant=spec.variant, dt=spec.dt, n_steps=spec.n_steps,
+                       signature=json.dumps(cases.signature(case).to_dict()))
         if spec.truncation_drift is not None:
             f.attrs["truncation_drift"] = spec.truncation_drift
         f.attrs["complete"] = True
@@ -179,15 +179,26 @@ def _load_records(spec: DatasetSpec) -> tuple[np.ndarray, list[dict]]:
     return np.ascontiguousarray(records, dtype=np.float64), [metadata[r] for r in spec.records]
 
 
+def _announce_older_formats(directory: Path, name: str) -> None:
+    """Say which datasets of this request are of an older format (they are not read any more)."""
+    for old in sorted(directory.glob(f"{name}-*.h5")):
+        try:
+            with h5py.File(old, "r") as f:
+                version = f.attrs.get("format")
+        except OSError:
+            continue
+        if version != FORMAT_VERSION:
+            logger.warning("dataset %s has the format %s of an older mcgru (now %s): building it anew; "
+                           "the old file is not used any more (delete it)", old, version, FORMAT_VERSION)
+
+
 def _structure_inputs(spec: DatasetSpec) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """(mass kg, stiffness N/m) [n_s, 2] from the simulator's ``properties``, and the simulator's
-    structure inputs {name: [n_s]} (all of them: the simulation needs them)."""
+    """The network's features [n_s, F] from the simulator's ``derive``, and the simulator's
+    inputs {name: [n_s]} (all of them: the simulation needs them)."""
     simulator = spec.simulator_contract()
     inputs = {name: np.array([s[name] for s in spec.structures], dtype=np.float64)
               for name in simulator.input_names}
-    options = {k: v for k, v in spec.simulator_params.items() if k in simulator.model_options}
-    structures = simulator.properties(**inputs, **options) if spec.structures else np.zeros((0, 2))
-    return np.asarray(structures, dtype=np.float64).reshape(-1, 2), inputs
+    return simulator.features_of(inputs, spec.simulator_params), inputs
 
 
 def _cells(spec: DatasetSpec) -> dict[str, np.ndarray]:
@@ -200,33 +211,34 @@ def _cells(spec: DatasetSpec) -> dict[str, np.ndarray]:
     return out
 
 
-def _checked(spec, displacement, status, reason, heights):
-    """Simulated rows as stored: float32 displacement [n, T] (NaN after each row's valid steps),
+def _checked(spec, responses, status, reason, lengths, drift_index):
+    """Simulated rows as stored: float32 responses [n, T, R] (NaN after each row's valid steps),
     status and reason [n].
 
     "ok" rows must be finite and "collapsed" rows a finite prefix (else they become "failed");
-    both are then cut at the first step whose |displacement| passes ``truncation_drift`` x
-    ``heights`` [n] (m; unused when the case has no truncation drift). "failed" and "timeout"
-    rows are NaN.
+    both are then cut at the first step whose |drift| (response ``drift_index`` / ``lengths`` [n])
+    passes ``truncation_drift`` (unused when the case has no truncation drift). "failed" and
+    "timeout" rows are NaN.
     """
-    displacement = np.array(displacement, dtype=np.float32)
+    responses = np.array(responses, dtype=np.float32)
     status, reason = np.array(status, dtype=object), np.array(reason, dtype=object)
     unknown = set(status) - set(STATUS)
     if unknown:
         raise ValueError(f"simulator {spec.simulator} returned unknown statuses {sorted(unknown)}; valid: {STATUS}")
-    prefix = valid_steps(displacement)
-    complete = prefix == displacement.shape[1]
-    finite_after = np.array([np.isfinite(row[n:]).any() for row, n in zip(displacement, prefix)], dtype=bool)
+    prefix = valid_steps(responses)
+    complete = prefix == responses.shape[1]
+    finite_after = np.array([np.isfinite(row[n:]).any() for row, n in zip(responses, prefix)], dtype=bool)
     broken = ((status == "ok") & ~complete) | ((status == "collapsed") & ((prefix == 0) | finite_after))
-    status[broken], reason[broken] = "failed", "non-finite displacement"
+    status[broken], reason[broken] = "failed", "non-finite response"
     keep = np.isin(status, KEPT_STATUS)
     if spec.truncation_drift is not None:
-        beyond = np.abs(displacement) > spec.truncation_drift * np.asarray(heights, dtype=np.float64)[:, None]
-        first = np.where(beyond.any(axis=1), np.argmax(beyond, axis=1), displacement.shape[1])
+        beyond = (np.abs(responses[:, :, drift_index])
+                  > spec.truncation_drift * np.asarray(lengths, dtype=np.float64)[:, None])
+        first = np.where(beyond.any(axis=1), np.argmax(beyond, axis=1), responses.shape[1])
         prefix = np.minimum(prefix, first)
-    steps = np.arange(displacement.shape[1])
-    displacement[~keep[:, None] | (steps >= prefix[:, None])] = np.nan
-    return displacement, status.astype(str), reason.astype(str)
+    steps = np.arange(responses.shape[1])
+    responses[~keep[:, None] | (steps >= prefix[:, None])] = np.nan
+    return responses, status.astype(str), reason.astype(str)
 
 
 def _ground_motions(spec, records, cells):
@@ -235,12 +247,12 @@ def _ground_motions(spec, records, cells):
 
 
 def _load_parts(parts_dir: Path, n_rows: int) -> dict[int, tuple]:
-    """Saved analyses {row: (displacement [T], status, reason)}; unreadable parts are dropped."""
+    """Saved analyses {row: (responses [T, R], status, reason)}; unreadable parts are dropped."""
     saved = {}
     for part in sorted(parts_dir.glob("part-*.npz")):
         try:
             with np.load(part) as data:
-                rows, disp, status, reason = data["rows"], data["displacement"], data["status"], data["reason"]
+                rows, disp, status, reason = data["rows"], data["responses"], data["status"], data["reason"]
             if rows.min() < 0 or rows.max() >= n_rows or not len(rows) == len(disp) == len(status) == len(reason):
                 raise ValueError("rows outside the dataset")
         except (OSError, ValueError, KeyError) as err:
@@ -251,12 +263,12 @@ def _load_parts(parts_dir: Path, n_rows: int) -> dict[int, tuple]:
     return saved
 
 
-def _simulate_resumable(spec, records, properties, cells, parts_dir, progress, on_chunk, scheduler=None):
+def _simulate_resumable(spec, records, inputs, cells, parts_dir, progress, on_chunk, scheduler=None):
     """Simulate every triple, saving results in parts; reuse the parts of an interrupted run.
 
     The simulator's ``simulate_iter`` runs every missing analysis; each ``spec.chunk_size``
     completions (and, on any interruption, those already finished) are saved as a part.
-    Returns per split: responses [n, T] float32, status codes [n] int8, reasons [n].
+    Returns per split: responses [n, T, R] float32, status codes [n] int8, reasons [n].
     """
     from tqdm.auto import tqdm
 
@@ -271,15 +283,17 @@ def _simulate_resumable(spec, records, properties, cells, parts_dir, progress, o
     numbers = [int(p.stem.split("-")[1]) for p in parts_dir.glob("part-*.npz")]
     next_number = iter(range(max(numbers, default=-1) + 1, 10**9))
 
-    def save(rows, displacement, status, reason):
+    signature = spec.simulator_contract().signature()
+
+    def save(rows, responses, status, reason):
         rows = np.asarray(rows, dtype=np.int64)
-        heights = properties["height"][everything[rows, 0]] if "height" in properties else None
-        displacement, status, reason = _checked(spec, displacement, status, reason, heights)
+        lengths = None if signature.drift is None else inputs[signature.drift.length][everything[rows, 0]]
+        responses, status, reason = _checked(spec, responses, status, reason, lengths, signature.drift_index)
         part = parts_dir / f"part-{next(next_number):05d}.npz"
         tmp = part.with_name(part.stem + ".tmp.npz")
-        np.savez(tmp, rows=rows, displacement=displacement, status=status, reason=reason)
+        np.savez(tmp, rows=rows, responses=responses, status=status, reason=reason)
         os.replace(tmp, part)
-        saved.update({int(r): (displacement[i], status[i], reason[i]) for i, r in enumerate(rows)})
+        saved.update({int(r): (responses[i], status[i], reason[i]) for i, r in enumerate(rows)})
         bar.update(len(rows))
         if on_chunk is not None:
             on_chunk(len(saved), n)
@@ -287,22 +301,24 @@ def _simulate_resumable(spec, records, properties, cells, parts_dir, progress, o
     try:
         missing = np.array([r for r in range(n) if r not in saved], dtype=np.int64)
         if len(missing):
-            _simulate_missing(spec, records, properties, everything[missing], missing, save, scheduler)
+            _simulate_missing(spec, records, inputs, everything[missing], missing, save, scheduler)
     except BaseException:
         logger.warning("build of %s %s interrupted with %d of %d analyses saved in %s; run it again to resume",
                        spec.case, spec.preset, len(saved), n, parts_dir)
         raise
     finally:
         bar.close()
-    displacement = np.stack([saved[r][0] for r in range(n)]) if n else np.zeros((0, spec.n_steps), np.float32)
+    n_responses = len(spec.simulator_contract().responses)
+    responses = (np.stack([saved[r][0] for r in range(n)]) if n
+                 else np.zeros((0, spec.n_steps, n_responses), np.float32))
     codes = np.array([STATUS.index(saved[r][1]) for r in range(n)], dtype=np.int8)
     reason = np.array([saved[r][2] for r in range(n)], dtype=object)
-    return ({s: displacement[split_of == i] for i, s in enumerate(SPLITS)},
+    return ({s: responses[split_of == i] for i, s in enumerate(SPLITS)},
             {s: codes[split_of == i] for i, s in enumerate(SPLITS)},
             {s: reason[split_of == i] for i, s in enumerate(SPLITS)})
 
 
-def _simulate_missing(spec, records, properties, triples, rows, save, scheduler=None):
+def _simulate_missing(spec, records, inputs, triples, rows, save, scheduler=None):
     """Run the analyses of ``triples`` [m, 3] (dataset rows ``rows`` [m]) through the
     simulator's ``simulate_iter`` (on ``scheduler``'s cluster when the simulator can be
     distributed), saving every ``spec.chunk_size`` completions and, on any interruption, those
@@ -316,19 +332,19 @@ def _simulate_missing(spec, records, properties, triples, rows, save, scheduler=
     elif scheduler is not None:
         logger.info("%s is vectorised: it runs in this process, not on %s", simulator.name, scheduler)
     results = simulator.simulate_iter(
-        _ground_motions(spec, records, triples), spec.dt, **{k: v[s] for k, v in properties.items()},
+        _ground_motions(spec, records, triples), spec.dt, **{k: v[s] for k, v in inputs.items()},
         **spec.simulator_params, **where)
     buffer = []
 
     def flush():
         if buffer:
-            done, displacement, status, reason = zip(*buffer)
+            done, responses, status, reason = zip(*buffer)
             buffer.clear()
-            save(done, np.stack(displacement), status, reason)
+            save(done, np.stack(responses), status, reason)
 
     try:
-        for local, displacement, status, reason in results:
-            buffer.append((rows[local], displacement, status, reason))
+        for local, responses, status, reason in results:
+            buffer.append((rows[local], simulator.as_responses(responses, status, spec.n_steps), status, reason))
             if len(buffer) >= spec.chunk_size:
                 flush()
     finally:

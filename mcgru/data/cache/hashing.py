@@ -5,18 +5,21 @@
   the file layout); it names the file.
 * `input_key`: a cheap key of a request (names, the input files, package versions) kept in a
   sidecar, so an existing dataset is found without resolving it, preparing records or importing
-  a simulator. When any input file changes, the dataset is resolved in full once, which finds
-  the same file again if the digest did not change.
+  a built-in simulator (a simulator from outside mcgru is imported to find its source files).
+  When any input file changes, the dataset is resolved in full once, which finds the same file
+  again if the digest did not change.
 """
 
 from __future__ import annotations
 
 import hashlib
 import importlib.metadata
+import importlib.util
+from pathlib import Path
 
 import numpy as np
 
-from mcgru import resources
+from mcgru import resources, simulate
 from mcgru.data import cases
 from mcgru.data.cache.layout import FORMAT_VERSION, sha256_json
 from mcgru.data.cases import DatasetSpec
@@ -34,6 +37,7 @@ def input_key(case: str, preset: str, ground_motion_set: str, fixed_structure: s
         resources.PACKAGE_DIR / "groundmotions.py",
         resources.PACKAGE_DIR / "data" / "cases.py",
         *sorted((resources.PACKAGE_DIR / "simulate").glob("*.py")),
+        *_simulator_files(config["simulator"]["name"]),
     ]
     versions = {}
     for package in HASHED_PACKAGES:
@@ -51,6 +55,13 @@ def input_key(case: str, preset: str, ground_motion_set: str, fixed_structure: s
     )
     return key
 
+
+
+def _simulator_files(name: str) -> list[Path]:
+    """The source files of a simulator from outside mcgru (its `sources`); none for a built-in."""
+    if name in simulate.BUILT_IN:
+        return []
+    return [Path(importlib.util.find_spec(module).origin) for module in simulate.get(name).sources]
 
 
 def dataset_digest(spec: DatasetSpec, records: np.ndarray) -> tuple[str, str]:

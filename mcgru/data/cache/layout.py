@@ -4,22 +4,25 @@ File ``<data_dir>/<case>-<preset>[-<variant>]-<hash12>.h5``:
 
 * ``/ground_motions`` [n_gm, T] float64: unit-PGA records (m/s² at 1 g), each stored once;
   ``/record_ids`` [n_gm] str; attribute ``record_metadata`` (JSON list of dicts).
-* ``/structures`` [n_s, 2] float64: (mass kg, stiffness N/m); ``/structure_ids`` [n_s] str;
-  ``/structure_properties/<name>`` [n_s] for the simulator's other structure inputs (column:
-  height m, axial_ratio).
+* ``/structures`` [n_s, F] float64: the network's features of each structure (the simulator's
+  declared features, e.g. mass kg, stiffness N/m); ``/structure_ids`` [n_s] str;
+  ``/inputs/<name>`` [n_s] float64: the simulator's inputs of each structure (e.g. height m,
+  axial_ratio).
 * ``/pga_g`` [n_pga]: PGAs in g.
 * per split ``/<split>/cells`` [n, 3] int32 index triples (structure, record, PGA) into the
-  arrays above; ``/<split>/responses`` [n, T] float32 displacement (m) of each triple,
-  computed once (splits share no record, so no triple is in two splits); ``/<split>/status``
-  [n] int8 codes into `STATUS`, ``/<split>/reason`` [n] str (why an analysis is not "ok") and
-  ``/<split>/valid_steps`` [n] int32: a response is valid on steps ``t < valid_steps`` and NaN
-  after, never zero-filled. "ok" and "collapsed" analyses keep their history up to the first
-  step whose |drift| passes the case's ``truncation_drift`` (all T steps for SDOF cases and for
-  analyses that stay below it); "failed" and "timeout" ones have no trustworthy prefix
-  (valid_steps 0).
+  arrays above; ``/<split>/responses`` [n, T, R] float32: the R responses of each triple, in
+  their units, computed once (splits share no record, so no triple is in two splits);
+  ``/<split>/status`` [n] int8 codes into `STATUS`, ``/<split>/reason`` [n] str (why an analysis
+  is not "ok") and ``/<split>/valid_steps`` [n] int32: every response is valid on steps
+  ``t < valid_steps`` and NaN after, never zero-filled. "ok" and "collapsed" analyses keep their
+  history up to the first step whose |drift| passes the case's ``truncation_drift`` (all T steps
+  for SDOF cases and for analyses that stay below it); "failed" and "timeout" ones have no
+  trustworthy prefix (valid_steps 0).
 * attributes: ``hash`` (sha256 hex), ``inputs`` (the canonical JSON that was hashed),
-  ``format``, ``case``, ``preset``, ``variant``, ``dt``, ``n_steps``, ``complete`` (True),
-  where the case has one ``truncation_drift``, and last `CONTENT_DIGEST_ATTR`.
+  ``signature`` (JSON, `mcgru.simulate.Signature.to_dict`: the names, units and scalings of the
+  inputs, features and responses, the drift), ``format``, ``case``, ``preset``, ``variant``,
+  ``dt``, ``n_steps``, ``complete`` (True), where the case has one ``truncation_drift``, and last
+  `CONTENT_DIGEST_ATTR`.
 
 Every numeric dataset carries an HDF5 fletcher32 checksum, and ``content_sha256`` is a sha256
 over every group, dataset (numbers and strings) and attribute of the file, walking the HDF5 tree
@@ -39,9 +42,10 @@ import numpy as np
 from mcgru import simulate
 from mcgru.data.cases import SPLITS
 
-FORMAT_VERSION = "2"
+FORMAT_VERSION = "3"
 """Version of the file layout above and of the order of the samples; enters the hash (bump it when
-either changes)."""
+either changes). 3: the simulator's declared features [n_s, F] and responses [n, T, R], their
+names and units (``signature``), the inputs under ``/inputs``."""
 
 STATUS = simulate.STATUSES
 """Analysis outcomes, stored as int8 codes (index into this tuple)."""
@@ -133,6 +137,8 @@ def verify(path: Path) -> str | None:
         with h5py.File(path, "r") as f:
             if not f.attrs.get("complete", False):
                 return "it is not marked complete"
+            if f.attrs.get("format") != FORMAT_VERSION:  # before reading it in the current layout
+                return f"it has the dataset format {f.attrs.get('format')}, not {FORMAT_VERSION}"
             stored = f.attrs.get(CONTENT_DIGEST_ATTR)
             if stored is None:
                 return "it has no content checksum (written by an older mcgru)"
@@ -141,16 +147,18 @@ def verify(path: Path) -> str | None:
             digest, _ = sha256_json(json.loads(f.attrs["inputs"]))
             if digest != f.attrs["hash"] or not path.stem.endswith(digest[:12]):
                 return "its hash does not match its contents or its name"
+            signature = simulate.Signature.from_dict(json.loads(f.attrs["signature"]))
             n_gm, n_steps = f["ground_motions"].shape
             n_s, n_pga = f["structures"].shape[0], f["pga_g"].shape[0]
-            if n_steps != int(f.attrs["n_steps"]) or f["structures"].shape[1] != 2:
+            if (n_steps != int(f.attrs["n_steps"]) or f["structures"].shape[1] != len(signature.features)
+                    or set(f["inputs"]) != set(signature.input_names)):
                 return "its arrays have the wrong shapes"
             for name in ("ground_motions", "structures", "pga_g"):
                 f[name][...]
             for split in SPLITS:
                 cells = f[split]["cells"][...]
                 n = cells.shape[0]
-                if (f[split]["responses"].shape != (n, n_steps) or f[split]["status"].shape != (n,)
+                if (f[split]["responses"].shape != (n, n_steps, len(signature.responses)) or f[split]["status"].shape != (n,)
                         or f[split]["reason"].shape != (n,) or f[split]["valid_steps"].shape != (n,)):
                     return f"its {split} arrays have inconsistent shapes"
                 if n and (cells.min() < 0 or cells[:, 0].max() >= n_s or cells[:, 1].max() >= n_gm
@@ -166,12 +174,13 @@ def verify(path: Path) -> str | None:
 
 
 def valid_steps(responses: np.ndarray) -> np.ndarray:
-    """[n] int32: the number of leading finite steps of each response row [n, T]."""
-    finite = np.isfinite(responses)
+    """[n] int32: the number of leading steps of each row of responses [n, T, R] at which every
+    response is finite."""
+    finite = np.isfinite(responses).all(axis=2)
     return np.where(finite.all(axis=1), responses.shape[1], np.argmin(finite, axis=1)).astype(np.int32)
 
 
-def write(f, spec, records, metadata, structures, properties, cells, responses, status, reason):
+def write(f, spec, records, metadata, structures, inputs, cells, responses, status, reason):
     checked = {"fletcher32": True}
     text = h5py.string_dtype()
     f.create_dataset("ground_motions", data=records, **checked)
@@ -179,16 +188,17 @@ def write(f, spec, records, metadata, structures, properties, cells, responses, 
     f.attrs["record_metadata"] = json.dumps(metadata)
     f.create_dataset("structures", data=structures, **checked)
     f.create_dataset("structure_ids", data=np.array([s["id"] for s in spec.structures], dtype=object), dtype=text)
-    group = f.create_group("structure_properties")
-    for name, values in properties.items():
+    group = f.create_group("inputs")
+    for name, values in inputs.items():
         group.create_dataset(name, data=values, **checked)
     f.create_dataset("pga_g", data=np.asarray(spec.pga_g, dtype=np.float64), **checked)
     for split in SPLITS:
         g = f.create_group(split)
         n = len(cells[split])
         g.create_dataset("cells", data=cells[split], **checked)
-        g.create_dataset("responses", data=responses[split], chunks=(max(1, min(n, 64)), spec.n_steps),
-                         maxshape=(None, spec.n_steps), **checked)  # maxshape: a split may be empty
+        n_responses = responses[split].shape[2]
+        g.create_dataset("responses", data=responses[split], chunks=(max(1, min(n, 64)), spec.n_steps, n_responses),
+                         maxshape=(None, spec.n_steps, n_responses), **checked)  # maxshape: a split may be empty
         g.create_dataset("status", data=status[split], **checked)
         g.create_dataset("reason", data=np.asarray(reason[split], dtype=object), dtype=text)
         g.create_dataset("valid_steps", data=valid_steps(responses[split]), **checked)

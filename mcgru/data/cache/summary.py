@@ -1,5 +1,5 @@
 """What a dataset holds, per split and structure: `summarize` (the ``.summary.json`` sidecar) and
-`format_summary` (the table `mcgru data` prints)."""
+`format_summary` (the table `mcgru data` prints), in the simulator's own names and units."""
 
 from __future__ import annotations
 
@@ -9,17 +9,14 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from mcgru import simulate
 from mcgru.data.cache.layout import STATUS
 from mcgru.data.cache.paths import sidecar, write_atomic
 from mcgru.data.cases import SPLITS
+from mcgru.units import with_unit
 
 RESIDUAL_WINDOW_S = 1.0
 """The residual displacement is the mean of the last second of a response, absolute."""
-
-
-def frequency_hz(mass, stiffness):
-    """Natural frequency sqrt(k/m) / 2 pi (Hz) of mass (kg) and stiffness (N/m)."""
-    return np.sqrt(np.asarray(stiffness) / np.asarray(mass)) / (2 * np.pi)
 
 
 def _range(values) -> list[float] | None:
@@ -40,42 +37,47 @@ def outcomes(status: np.ndarray, valid: np.ndarray, n_steps: int) -> np.ndarray:
 
 def summarize(path: Path) -> dict:
     """Summary of a dataset: per split the samples (analyses), kept (with a valid history) and
-    excluded (failed / timeout), and per (split, structure) the inputs, number of analyses,
-    counts per `OUTCOMES`, the range of peak |displacement| (m) over the kept histories' valid
-    steps and of residual displacement (m, |mean of the last `RESIDUAL_WINDOW_S`|) over the
-    complete "ok" ones; with a height (column) also as drift, % of height.
+    excluded (failed / timeout), and per (split, structure) its inputs and features, the number
+    of analyses, counts per `OUTCOMES`, and per response the range of peak |response| over the
+    kept histories' valid steps and of residual (|mean of the last `RESIDUAL_WINDOW_S`|) over the
+    complete "ok" ones (``peak``, ``residual``: {response: [min, max]} in its unit); where the
+    simulator declares a drift also as drift, % of its length (``peak_drift_pct``,
+    ``residual_drift_pct``).
     """
     with h5py.File(path, "r") as f:
-        structures = f["structures"][...]
+        signature = simulate.Signature.from_dict(json.loads(f.attrs["signature"]))
+        features = f["structures"][...]
         ids = f["structure_ids"].asstr()[...]
-        props = {name: d[...] for name, d in f["structure_properties"].items()}
+        inputs = {name: f["inputs"][name][...] for name in signature.input_names}
         n_steps = int(f.attrs["n_steps"])
         window = max(1, round(RESIDUAL_WINDOW_S / float(f.attrs["dt"])))
         summary = {"file": str(path), "case": f.attrs["case"], "preset": f.attrs["preset"],
-                   "variant": f.attrs["variant"], "hash": f.attrs["hash"], "splits": {}, "structures": []}
+                   "variant": f.attrs["variant"], "hash": f.attrs["hash"], "signature": signature.to_dict(),
+                   "splits": {}, "structures": []}
         for split in SPLITS:
             cells, status = f[split]["cells"][...], f[split]["status"][...]
-            responses, valid = f[split]["responses"][...], f[split]["valid_steps"][...]
+            responses, valid = f[split]["responses"][...], f[split]["valid_steps"][...]  # [n, T, R]
             outcome = outcomes(status, valid, n_steps)
             kept = np.isin(outcome, ("ok", "truncated", "collapsed"))
             summary["splits"][split] = {"samples": int(len(cells)), "kept": int(kept.sum()),
                                         "excluded": int((~kept).sum())}
             for s in dict.fromkeys(cells[:, 0].tolist()):
                 rows = cells[:, 0] == s
-                peak = np.nanmax(np.abs(responses[rows & kept]), axis=1) if (rows & kept).any() else np.zeros(0)
-                complete = rows & (outcome == "ok")
-                residual = np.abs(np.mean(responses[complete][:, -window:], axis=1))
-                mass, stiffness = structures[s]
-                entry = {"structure": str(ids[s]), "split": split, "mass_kg": float(mass),
-                         "stiffness_N_per_m": float(stiffness), "frequency_Hz": float(frequency_hz(mass, stiffness)),
-                         **{name: float(values[s]) for name, values in props.items()},
+                peak = (np.nanmax(np.abs(responses[rows & kept]), axis=1) if (rows & kept).any()
+                        else np.zeros((0, len(signature.responses))))  # [n_kept, R]
+                residual = np.abs(np.mean(responses[rows & (outcome == "ok")][:, -window:], axis=1))
+                entry = {"structure": str(ids[s]), "split": split,
+                         "inputs": {name: float(values[s]) for name, values in inputs.items()},
+                         "features": {name: float(features[s, i]) for i, name in enumerate(signature.feature_names)},
                          "analyses": int(rows.sum()),
                          **{name: int(np.sum(rows & (outcome == name))) for name in OUTCOMES},
-                         "peak_displacement_m": _range(peak), "residual_displacement_m": _range(residual)}
-                if "height" in props:
-                    height = props["height"][s]
-                    entry["peak_drift_pct"] = _range(100 * peak / height)
-                    entry["residual_drift_pct"] = _range(100 * residual / height)
+                         "peak": {name: _range(peak[:, r]) for r, name in enumerate(signature.response_names)},
+                         "residual": {name: _range(residual[:, r])
+                                      for r, name in enumerate(signature.response_names)}}
+                if signature.drift is not None:
+                    length, d = inputs[signature.drift.length][s], signature.drift_index
+                    entry["peak_drift_pct"] = _range(100 * peak[:, d] / length)
+                    entry["residual_drift_pct"] = _range(100 * residual[:, d] / length)
                 summary["structures"].append(entry)
     return summary
 
@@ -92,23 +94,34 @@ def load_summary(path: Path) -> dict:
 
 
 def format_summary(summary: dict) -> str:
-    """A plain-text table of `summarize`'s output (what `mcgru data` prints)."""
-    def fmt_range(r, scale=1.0, digits=3):
-        return "-" if r is None else f"{r[0] * scale:.{digits}g}..{r[1] * scale:.{digits}g}"
+    """A plain-text table of `summarize`'s output (what `mcgru data` prints): per structure its
+    inputs, the outcome counts, and the peak and residual of every response (as drift, %, for
+    the drift response when the simulator declares one)."""
+    def fmt_range(r, digits=3):
+        return "-" if r is None else f"{r[0]:.{digits}g}..{r[1]:.{digits}g}"
 
-    drift = any("peak_drift_pct" in s for s in summary["structures"])
-    header = (f"{'split':5} {'structure':12} {'mass kg':>9} {'k N/m':>9} {'f Hz':>6} {'n':>5} {'ok':>5} "
-              f"{'trunc':>5} {'coll':>4} {'fail':>4} {'tout':>4}  ")
-    header += "peak drift %       residual drift %" if drift else "peak |x| m         residual |x| m"
-    lines = [header]
+    signature = simulate.Signature.from_dict(summary["signature"])
+    drift = signature.drift.response if signature.drift is not None else None
+    columns = [with_unit(i.name, i.unit) for i in signature.inputs]
+    ranges = [label for r in signature.responses if r.name != drift
+              for label in (with_unit(f"peak {r.name}", r.unit), with_unit(f"residual {r.name}", r.unit))]
+    ranges += ["peak drift %", "residual drift %"] if drift else []
+    widths = [max(9, len(c)) for c in columns]
+    range_widths = [max(18, len(label)) for label in ranges]
+    header = (f"{'split':5} {'structure':12} " + " ".join(f"{c:>{w}}" for c, w in zip(columns, widths))
+              + f" {'n':>5} {'ok':>5} {'trunc':>5} {'coll':>4} {'fail':>4} {'tout':>4}  "
+              + " ".join(f"{label:{w}}" for label, w in zip(ranges, range_widths)))
+    lines = [header.rstrip()]
     for s in summary["structures"]:
-        peak = s["peak_drift_pct"] if drift else s["peak_displacement_m"]
-        residual = s["residual_drift_pct"] if drift else s["residual_displacement_m"]
-        lines.append(
-            f"{s['split']:5} {s['structure']:12} {s['mass_kg']:9.4g} {s['stiffness_N_per_m']:9.4g} "
-            f"{s['frequency_Hz']:6.3g} {s['analyses']:5d} {s['ok']:5d} {s['truncated']:5d} {s['collapsed']:4d} "
-            f"{s['failed']:4d} {s['timeout']:4d}  {fmt_range(peak):18} {fmt_range(residual)}"
-        )
+        values = [s[kind][r.name] for r in signature.responses if r.name != drift for kind in ("peak", "residual")]
+        if drift:
+            values += [s["peak_drift_pct"], s["residual_drift_pct"]]
+        lines.append((
+            f"{s['split']:5} {s['structure']:12} "
+            + " ".join(f"{s['inputs'][i.name]:>{w}.4g}" for i, w in zip(signature.inputs, widths))
+            + f" {s['analyses']:5d} {s['ok']:5d} {s['truncated']:5d} {s['collapsed']:4d} "
+            f"{s['failed']:4d} {s['timeout']:4d}  "
+            + " ".join(f"{fmt_range(v):{w}}" for v, w in zip(values, range_widths))).rstrip())
     counts = ", ".join(f"{k} {v['samples']} ({v['excluded']} excluded)" for k, v in summary["splits"].items())
     lines.append(f"samples: {counts}")
     return "\n".join(lines)

@@ -1,0 +1,108 @@
+"""The simulator contract: declarations checked when a simulator is made, simulators found by name,
+entry point or import path (one line when not), and the one runner of analyses in processes.
+
+A whole simulator from outside mcgru, installed as a package and used by every command, is
+tests/test_install.py's."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import math
+import re
+
+import numpy as np
+import pytest
+
+from mcgru import simulate
+from mcgru.simulate import Drift, Feature, Input, Response, Signature, runner
+from mcgru.simulate.linear import SIMULATOR as LINEAR
+
+
+def _signature(**changes) -> Signature:
+    fields = dict(simulator="toy", inputs=(Input("span", "m"), Input("load", "N", bounds=(-1.0, 1.0))),
+                  features=(Feature("span", "m"),), responses=(Response("sway", "m"),), drift=Drift("sway", "span"))
+    return Signature(**{**fields, **changes})
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"inputs": (Input("span", "m"), Input("span", "m"))}, "inputs ['span', 'span'] name one twice"),
+    ({"responses": ()}, "declares no responses"),
+    ({"drift": Drift("roof", "span")}, "drift response 'roof' is not one of its responses sway"),
+    ({"drift": Drift("sway", "height")}, "drift length 'height' is not one of its inputs span, load"),
+    ({"features": (Feature("span", "mm"),)}, "input and feature span differ in unit (m vs mm)"),
+])
+def test_a_declaration_that_contradicts_itself_is_refused_naming_it(changes, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        _signature(**changes)
+
+
+def test_quantities_check_their_names_scaling_and_bounds():
+    with pytest.raises(ValueError, match="must be a Python identifier"):
+        Input("storey height", "m")
+    with pytest.raises(ValueError, match="scaling 'sqrt' is not valid; valid: linear, log"):
+        Feature("mass", "kg", "sqrt")
+    signature = _signature()
+    assert signature.check_inputs({"span": 3, "load": -0.5}) == {"span": 3.0, "load": -0.5}
+    with pytest.raises(ValueError, match="load = 2.0 N: must lie in \\(-1, 1\\)"):
+        signature.check_inputs({"span": 3, "load": 2})
+    with pytest.raises(ValueError, match="takes the inputs span, load: missing load; unknown mass"):
+        signature.check_inputs({"span": 3, "mass": 2})
+    assert signature.label({"span": 3.0, "load": 2e4}) == "span 3 m, load 20 kN"
+    assert Signature.from_dict(signature.to_dict()) == signature and signature.headline == 0
+    assert math.isinf(signature.to_dict()["inputs"][0]["bounds"][1])
+
+
+def test_the_paper_cases_declare_what_eq_4_feeds_the_network():
+    column = simulate.get("column")
+    assert [f.name for f in column.features] == [f.name for f in LINEAR.features] == ["mass", "stiffness"]
+    assert [f.scaling for f in column.features] == ["log", "log"] and LINEAR.features[0].scaling == "linear"
+    assert column.drift == Drift("displacement", "height") and LINEAR.drift is None
+    assert column.input_names == ("height", "axial_ratio") and column.inputs[0].table_column == "height_m"
+
+
+@pytest.mark.parametrize("name, message", [
+    ("frame", "unknown simulator 'frame'; valid choices: linear, bouc_wen, column"),
+    ("no_such_package.frames:SIMULATOR", "simulator 'no_such_package.frames:SIMULATOR' cannot be loaded: "
+     "ModuleNotFoundError: No module named 'no_such_package'"),
+    ("mcgru.simulate.linear:NOTHING", "cannot be loaded: AttributeError"),
+    ("mcgru.simulate.linear:SDOF_INPUTS", "is a tuple, not an mcgru.simulate.Simulator"),
+])
+def test_a_simulator_that_does_not_resolve_is_refused_in_one_line(name, message):
+    with pytest.raises(ValueError) as raised:
+        simulate.get(name)
+    assert message in str(raised.value) and "\n" not in str(raised.value)
+
+
+def test_simulators_are_found_by_import_path_and_entry_point(monkeypatch):
+    assert simulate.get("mcgru.simulate.linear:SIMULATOR") is LINEAR
+    assert simulate.is_import_path("my_package.frames:SIMULATOR") and not simulate.is_import_path("frames")
+    point = importlib.metadata.EntryPoint(name="frames", value="mcgru.simulate.bouc_wen:SIMULATOR",
+                                          group=simulate.ENTRY_POINT_GROUP)
+    monkeypatch.setattr(simulate, "entry_points", lambda: {"frames": point})
+    assert simulate.get("frames") is simulate.get("bouc_wen")
+    assert simulate.names() == ("linear", "bouc_wen", "column", "frames")
+
+
+def test_derive_must_give_one_row_of_every_feature():
+    import dataclasses
+
+    broken = dataclasses.replace(LINEAR, derive=lambda mass, stiffness: np.ones((len(mass), 3)))
+    with pytest.raises(ValueError, match=r"derive returned shape \(2, 3\), not \[2, 2\] \(mass, stiffness\)"):
+        broken.features_of({"mass": np.ones(2), "stiffness": np.ones(2)}, {})
+    assert LINEAR.as_responses(np.zeros(5), "ok", 5).shape == (5, 1)
+    with pytest.raises(ValueError, match=r"gave responses of shape \(5, 2\) for one analysis, not \[5, 1\]"):
+        LINEAR.as_responses(np.zeros((5, 2)), "ok", 5)
+
+
+def sway(ground_acceleration, dt, structure, *, scale):
+    """A toy analysis for the runner: two responses of a structure given as a mapping."""
+    return np.stack([ground_acceleration * structure["span"] * scale, ground_acceleration], axis=1), "ok", ""
+
+
+def test_the_runner_takes_any_analysis_and_a_structure_as_a_mapping():
+    ag = np.arange(12.0).reshape(3, 4)
+    results = {row: (x, status) for row, x, status, _ in runner.run(
+        sway, ag, 0.02, {"span": np.array([1.0, 2.0, 3.0])}, {"scale": 10.0}, time_limit_s=60, workers=2)}
+    assert sorted(results) == [0, 1, 2] and {status for _, status in results.values()} == {"ok"}
+    for row, (x, _) in results.items():
+        np.testing.assert_array_equal(x, np.stack([ag[row] * (row + 1) * 10, ag[row]], axis=1))
