@@ -49,36 +49,45 @@ class Interrupted(KeyboardInterrupt):
 
 
 class StopOnSignal(pl.Callback):
-    """SIGTERM stops every rank of a fit at the same step, also when several ranks get it.
+    """SIGTERM or Ctrl-C (SIGINT) stops every rank of a fit at the same step, also when several
+    ranks get it.
 
     Lightning's own SIGTERM handler broadcasts from rank 0 inside the signal handler; when more
     than one rank is signalled (`pkill`, a scheduler signalling every task, Lightning's own
     forwarding to its children) the broadcasts no longer pair up and the ranks hang (seen here
-    with 2 gloo processes; Lightning issue 20806 describes the race). For the training epochs
-    this handler replaces it: it only notes the signal; after each training batch the ranks
-    reduce the note (one all-reduce of a flag, as `StopOnNonFiniteLoss` does) and, if any rank
-    was signalled, every rank raises `SIGTERMException` in that step, which `train` turns into
-    a KILLED run and exit code 143.
+    with 2 gloo processes; Lightning issue 20806 describes the race). Ctrl-C raised
+    KeyboardInterrupt wherever the process was, also inside an MLflow write to SQLite, whose
+    interrupted transaction kept the database locked, so marking the run failed ("database is
+    locked") and the command exited 1. For the training epochs this handler replaces both: it
+    only notes the signal; after each training batch the ranks reduce the note (one all-reduce
+    of a flag, as `StopOnNonFiniteLoss` does) and, if any rank was signalled, every rank raises
+    in that step (`SIGTERMException`, or KeyboardInterrupt for Ctrl-C), which `train` turns into
+    a KILLED run and exit code 143 or 130. A second Ctrl-C interrupts at once.
     """
 
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
     def __init__(self):
-        self.signalled, self._previous = False, None
+        self.signalled: int | None = None  # the signal noted, None before any
+        self._previous: dict[int, object] = {}
 
     def _note(self, signum, frame) -> None:
-        self.signalled = True
+        if signum == signal.SIGINT and self.signalled == signal.SIGINT:
+            raise KeyboardInterrupt  # Ctrl-C twice: do not wait for the step to end
+        self.signalled = signum
 
     def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         # after Lightning has installed its handlers (it restores the original ones at teardown)
-        self._previous = signal.signal(signal.SIGTERM, self._note)
+        self._previous = {signum: signal.signal(signum, self._note) for signum in self.SIGNALS}
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module, outputs, batch, batch_idx) -> None:
-        if trainer.strategy.reduce_boolean_decision(self.signalled, all=False):
-            raise SIGTERMException
+        if trainer.strategy.reduce_boolean_decision(self.signalled is not None, all=False):
+            raise KeyboardInterrupt if self.signalled == signal.SIGINT else SIGTERMException
 
     def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGTERM, self._previous)
-            self._previous = None
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
+        self._previous = {}
 
 
 def _signal_of(err: BaseException) -> int | None:
