@@ -12,13 +12,16 @@ WORKERS ?= 2
 TUNE_PRESET = $(if $(filter command line environment,$(origin PRESET)),$(PRESET),quick)
 DEVICES ?=
 STRATEGY ?=
+# make train TUNED=1: the tuned config of the study on PRESET; TUNED=quick: of the study on quick
 TUNED   ?=
 SET     ?=
 RUNS    ?=
 VENV    ?= .venv
+# the home's store folder, <MCGRU_HOME or the project root>/mlruns (mcgru.home), whatever folder make runs in
+STORE_DIR = $(shell $(PY) -c 'from mcgru import home; print(home.store_folder())')
 # make server: the shared MLflow tracking server (README "Beyond one machine")
-SERVER_STORE     ?= sqlite:///mlruns/mlflow.db
-SERVER_ARTIFACTS ?= ./mlruns/artifacts
+SERVER_STORE     ?= sqlite:///$(STORE_DIR)/mlflow.db
+SERVER_ARTIFACTS ?= $(STORE_DIR)/artifacts
 SERVER_HOST      ?= 127.0.0.1
 SERVER_PORT      ?= 5000
 SERVER_OPTS      ?=
@@ -33,7 +36,7 @@ STAMP := $(VENV)/.installed
 
 TRAIN_FLAGS = --model $(MODEL) --preset $(PRESET) \
 	$(if $(DEVICES),--devices $(DEVICES)) $(if $(STRATEGY),--strategy $(STRATEGY)) \
-	$(if $(TUNED),--tuned) $(foreach s,$(SET),--set $(s))
+	$(if $(TUNED),--tuned $(filter-out 1,$(TUNED))) $(foreach s,$(SET),--set $(s))
 
 .DEFAULT_GOAL := help
 .PHONY: help venv test test-slow data train compare tune ui server bench gpu-check clean

@@ -14,7 +14,8 @@ Layers, later ones win, each a partial YAML mapping: the schema's defaults <-
 ``presets: {<preset>: ...}`` section of `configs/train/<case>.yaml`) <- when the config trains on
 one fixed structure (`data.fixed_structure`, the GRU/LSTM baselines), that preset's
 ``fixed_structure:`` settings <- the user's own files (``--config FILE``) <-
-`configs/tuned/<case>-<model>.yaml` in the working directory (``--tuned``, written by the tuner)
+the tuned config `<home>/tuned/<case>-<model>-<preset>.yaml` (``--tuned``, written by `mcgru tune`,
+`mcgru.home`)
 <- ``key=value`` overrides (the value parsed as YAML). Unknown keys, wrong types and values out
 of range raise `ValueError` naming the key, the bad value and what is valid, before any work.
 """
@@ -33,7 +34,7 @@ from typing import Any, ClassVar, Literal, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationError, create_model, field_validator
 
-from mcgru import resources
+from mcgru import home, resources
 from mcgru.data.cases import CASES, GROUND_MOTION_SETS, PRESETS, fixed_structure_names
 from mcgru.simulate.signature import SCALINGS
 from mcgru.models import MODELS, build_model
@@ -140,11 +141,12 @@ def _registered(value: str, choices) -> str:
 
 
 class TrackingConfig(Section):
-    """`tracking`: where runs, artifacts and resumable checkpoints go (`mcgru.tracking.Store`)."""
+    """`tracking`: where runs, artifacts and resumable checkpoints go (`mcgru.tracking.Store`);
+    the defaults are the home's (`mcgru.home`), found when the config is made."""
 
-    tracking_uri: str = "sqlite:///mlruns/mlflow.db"  # or http://server:5000
+    tracking_uri: str = Field(default_factory=home.tracking_uri)  # $MLFLOW_TRACKING_URI, else sqlite:///<home>/mlruns/mlflow.db; or http://server:5000
     artifact_location: str | None = None  # None: <folder of the sqlite file>/artifacts
-    checkpoint_dir: str | None = None  # None: <folder of the sqlite file>/checkpoints
+    checkpoint_dir: str | None = None  # None: <folder of the sqlite file (a server: <home>/mlruns)>/checkpoints
     experiment: str = "mcgru"
 
 
@@ -172,7 +174,7 @@ class Config(Section):
     data: DataConfig = DataConfig()
     optim: OptimConfig = OptimConfig()
     trainer: TrainerConfig = TrainerConfig()
-    tracking: TrackingConfig = TrackingConfig()
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig)  # made per config: the home may differ
 
     @property
     def network_kwargs(self) -> dict:
@@ -297,14 +299,15 @@ def apply_overrides(config: Config | dict, overrides: Iterable[str]) -> Config:
 
 
 def load_config(case: str, model: str, preset: str = "paper", overrides: Iterable[str] = (),
-                tuned: bool = False, config_files: Iterable[str | Path] = ()) -> Config:
+                tuned: bool | str = False, config_files: Iterable[str | Path] = ()) -> Config:
     """The merged, validated training config of ``case`` x ``model`` at ``preset``.
 
     Args:
         case: one of `mcgru.data.CASES`. model: one of `mcgru.models.MODELS`.
         preset: one of `mcgru.data.PRESETS` (data size and training length).
         overrides: ``key=value`` strings applied last (``--set``).
-        tuned: apply `configs/tuned/<case>-<model>.yaml` of the working directory.
+        tuned: apply the tuned config `<home>/tuned/<case>-<model>-<preset>.yaml` (`mcgru.home`)
+            of the study on ``preset`` (True), or on the preset named (e.g. ``"quick"``).
         config_files: the user's own partial YAML configs, after the preset (``--config``).
 
     Raises:
@@ -331,16 +334,31 @@ def load_config(case: str, model: str, preset: str = "paper", overrides: Iterabl
             raise ValueError(f"--config {path}: no such file")
         later.append(_read(path))
     if tuned:
-        path = resources.TUNED_DIR / f"{case}-{model}.yaml"
-        if not path.exists():
-            raise ValueError(f"no tuned config {path}; run `mcgru tune {case} --model {model}` "
-                             "first or leave out --tuned")
-        later.append(_read(path))
+        later.append(_read(tuned_config(case, model, preset if tuned is True else tuned)))
     overrides = tuple(overrides)
     config = apply_overrides(functools.reduce(merge, [raw, *layers, *later]), overrides)
     if fixed_layer and config.data.fixed_structure:  # one structure's few samples: its own schedule
         config = apply_overrides(functools.reduce(merge, [raw, *layers, fixed_layer, *later]), overrides)
     return config
+
+
+def tuned_config(case: str, model: str, study_preset: str) -> Path:
+    """The tuned config of the study of ``case`` x ``model`` on ``study_preset`` (`mcgru.home.tuned_path`).
+
+    Raises:
+        ValueError: no such preset, or no such file: naming the path, the command that writes it
+            and the tuned configs of other presets there are.
+    """
+    if study_preset not in PRESETS:
+        raise ValueError(f"unknown preset {study_preset!r} of a tuned config; valid: {', '.join(PRESETS)}")
+    path = home.tuned_path(case, model, study_preset)
+    if not path.is_file():
+        others = [p for p in PRESETS if p != study_preset and home.tuned_path(case, model, p).is_file()]
+        raise ValueError(
+            f"no tuned config {path}: `make tune CASE={case} MODEL={model} PRESET={study_preset}` writes it"
+            + (f"; tuned on {', '.join(others)} instead: --tuned {others[0]} (make train ... TUNED={others[0]})"
+               if others else "") + "; or leave out --tuned")
+    return path
 
 
 def cli_trainer_flags() -> tuple[str, ...]:

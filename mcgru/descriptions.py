@@ -185,4 +185,4 @@ def study_run(case: str, model: str, preset: str, study: str, metric: str, direc
     return (f"**Optuna study `{study}`**: tunes {model} on case {case} (preset `{preset}`) to "
             f"{direction} `{metric}` (unit: see the experiment's description). Each trial is a "
             "child run (`<study>-trial-<n>`, tag `optuna.state`); the best trial keeps its "
-            "checkpoint; the tuned config is written to `configs/tuned/`.")
+            "checkpoint; the tuned config is written to `<home>/tuned/<case>-<model>-<preset>.yaml`.")

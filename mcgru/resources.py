@@ -8,7 +8,7 @@ a config. `CONFIG_DIR` is that folder on disk (tests point it at a copy). A user
 live in folders of the same layout (``cases/``, ``structures/``, ``train/``, see
 docs/adding-a-case.md): the ``configs/`` folder of the working directory and the folders of
 ``$MCGRU_CONFIG_PATH`` (`user_config_dirs`); they add files, a shipped file is never replaced.
-What `mcgru tune` writes, tuned configs, lives in the working directory too: `TUNED_DIR`.
+What `mcgru tune` writes, tuned configs, is the user's too: in the home (`mcgru.home.tuned_path`).
 """
 
 from __future__ import annotations
@@ -24,11 +24,6 @@ CONFIG_DIR = Path(str(importlib.resources.files("mcgru.configs")))
 
 PACKAGE_DIR = Path(str(importlib.resources.files(mcgru)))
 """The installed `mcgru` package (its sources enter the dataset hash)."""
-
-TUNED_DIR = Path("configs") / "tuned"
-"""Where `mcgru tune` writes, and `--tuned` reads, `<case>-<model>.yaml` (relative to the working
-directory: in a checkout this is the repository's configs/tuned)."""
-
 
 CONFIG_PATH_ENV = "MCGRU_CONFIG_PATH"
 """Environment variable: more folders of users' configs, separated by `os.pathsep`."""

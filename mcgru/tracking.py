@@ -1,20 +1,27 @@
 """MLflow: the store, one run per training (named, tagged), params, evaluation artifacts.
 
-Default store: `sqlite:///mlruns/mlflow.db` with artifacts under `mlruns/artifacts` (MLflow >= 3.14
-refuses a plain `./mlruns` file store); `tracking.tracking_uri` may name a remote server instead.
-All calls go through an explicit `MlflowClient(tracking_uri)`, never the global MLflow state, so
-runs of different stores can be made in one process. A new local SQLite store is created by one
-process at a time, under the lock `<db>.lock` (`mcgru.locking`): processes started together
-against a new store otherwise race inside MLflow's table migrations.
+Default store: `sqlite:///<home>/mlruns/mlflow.db` with artifacts under `<home>/mlruns/artifacts`
+(`mcgru.home`: ``$MCGRU_HOME`` or the project root, whatever the working directory; MLflow >= 3.14
+refuses a plain `./mlruns` file store); ``$MLFLOW_TRACKING_URI`` or `tracking.tracking_uri` may
+name another store or a remote server. All calls go through an explicit
+`MlflowClient(tracking_uri)`, never the global MLflow state, so runs of different stores can be
+made in one process. Reading creates nothing (`Store.find_run`); a new local SQLite store is
+created by the first write, by one process at a time, under the lock `<db>.lock`
+(`mcgru.locking`): processes started together against a new store otherwise race inside
+MLflow's table migrations.
 """
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import datetime
+import functools
 import logging
+import shlex
 import subprocess
 import tempfile
+import urllib.parse
 from pathlib import Path
 
 import mlflow
@@ -22,9 +29,10 @@ import numpy as np
 import yaml
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
+from mlflow.utils.file_utils import local_file_uri_to_path
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_GIT_COMMIT
 
-from mcgru import descriptions, locking, reports
+from mcgru import descriptions, home, locking, reports
 from mcgru.config import Config, TrackingConfig, validate
 from mcgru.evaluation import Evaluation
 
@@ -34,6 +42,7 @@ PREDICTIONS_ARTIFACT = "test/predictions.npz"
 SUBSETS_ARTIFACT = "test/subsets.csv"
 CONFIG_ARTIFACT = "config.yaml"
 TAG_CHECKPOINT_DIR = "mcgru.checkpoint_dir"
+UI_HOST, UI_PORT = "127.0.0.1", 5000
 _CREATED_STORES: set[str] = set()
 
 
@@ -61,23 +70,41 @@ class Store:
 
     @classmethod
     def from_config(cls, config: Config | TrackingConfig) -> "Store":
-        """The store of a config's (or of a) `tracking` section."""
+        """The store of a config's (or of a) `tracking` section; creates nothing."""
         tracking = config.tracking if isinstance(config, Config) else config
         uri = tracking.tracking_uri
         local = Path(uri[len(_SQLITE):]).parent if uri.startswith(_SQLITE) else None
-        if local is not None:
-            local.mkdir(parents=True, exist_ok=True)
         artifacts = tracking.artifact_location
         if artifacts is None and local is not None:
             artifacts = str(local / "artifacts")
         if artifacts is not None and "://" not in artifacts:
             artifacts = Path(artifacts).resolve().as_uri()
-        checkpoints = tracking.checkpoint_dir or (local or Path("mlruns")) / "checkpoints"
+        checkpoints = tracking.checkpoint_dir or (local or home.store_folder()) / "checkpoints"
         return cls(uri, artifacts, Path(checkpoints).resolve())
 
+    @property
+    def database(self) -> Path | None:
+        """The SQLite file of a local store (None for a server or another database)."""
+        return Path(self.tracking_uri[len(_SQLITE):]) if self.tracking_uri.startswith(_SQLITE) else None
+
     def client(self) -> MlflowClient:
+        """A client of the store, creating a new local store first (use it to write)."""
         create_store(self.tracking_uri)
         return MlflowClient(self.tracking_uri)
+
+    def find_run(self, run_id: str) -> mlflow.entities.Run:
+        """Run `run_id` of the store, creating nothing (a missing local store is not made).
+
+        Raises:
+            ValueError: no such store or no such run, naming the store searched.
+        """
+        if self.database is not None and not self.database.is_file():
+            raise ValueError(f"no run {run_id!r}: there is no MLflow store at {self.tracking_uri} "
+                             f"(the home is {home.root()}; set {home.HOME_ENV} or give the tracking URI)")
+        try:
+            return MlflowClient(self.tracking_uri).get_run(run_id)
+        except MlflowException:
+            raise ValueError(f"no run {run_id!r} in the MLflow store {self.tracking_uri}") from None
 
     def experiment_id(self, name: str) -> str:
         """Id of experiment `name`, created with artifacts under `<artifact_root>/<name>`; given
@@ -108,9 +135,28 @@ def experiment_tags(name: str, experiment_id: str) -> dict[str, str]:
 
 def ui_url(tracking_uri: str, experiment_id: str, run_id: str | None = None, tab: str = "") -> str:
     """Address of an experiment's run list (or a run) in the MLflow UI, in model-training mode:
-    the tracking server's, or `make ui`'s (127.0.0.1:5000) for a local store."""
-    base = tracking_uri if tracking_uri.startswith(("http://", "https://")) else "http://127.0.0.1:5000"
+    the tracking server's, or `ui_command`'s (127.0.0.1:5000) for a local store."""
+    base = tracking_uri if tracking_uri.startswith(("http://", "https://")) else f"http://{UI_HOST}:{UI_PORT}"
     return f"{base.rstrip('/')}/#{descriptions.ui_path(experiment_id, run_id, tab)}"
+
+
+def ui_command(store: Store, host: str = UI_HOST, port: int = UI_PORT) -> str | None:
+    """The shell command that serves the MLflow UI over a local store (`mlflow ui
+    --backend-store-uri ...`), None for a tracking server (it serves its own UI)."""
+    if store.tracking_uri.startswith(("http://", "https://")):
+        return None
+    command = ["mlflow", "ui", "--backend-store-uri", store.tracking_uri]
+    if store.artifact_root is not None:
+        command += ["--default-artifact-root", store.artifact_root]
+    return shlex.join([*command, "--host", host, "--port", str(port)])
+
+
+def ui_hint(store: Store, experiment_id: str, run_id: str | None = None, tab: str = "") -> str:
+    """One line for the end of a command: the store used, the page of the run (or experiment)
+    in the MLflow UI, and for a local store the command that serves that page."""
+    command = ui_command(store)
+    return (f"MLflow store {store.tracking_uri}; in the UI: {ui_url(store.tracking_uri, experiment_id, run_id, tab)}"
+            + (f" (serve it: {command})" if command else ""))
 
 
 def git_commit() -> str:
@@ -205,19 +251,34 @@ def delete_artifacts(client: MlflowClient, run_id: str, folder: str) -> bool:
 
 
 def download(store: Store, run_id: str, artifact_path: str) -> Path:
-    """Local path of a run's artifact (downloaded to a temporary folder when remote).
+    """Local path of a run's artifact, to read (never to write): in a store whose artifacts are
+    local files (the default) the stored file itself, nothing copied; else a copy in this
+    process's temporary folder (`_downloads`), removed when the process exits.
 
     Raises:
-        ValueError: no such run in the store, or the run has no such artifact.
+        ValueError: no such run in the store (naming the store), or the run has no such artifact.
     """
-    create_store(store.tracking_uri)
+    artifact_uri = store.find_run(run_id).info.artifact_uri
     try:
+        if urllib.parse.urlparse(artifact_uri).scheme in ("", "file"):
+            path = Path(local_file_uri_to_path(artifact_uri)) / artifact_path
+            if not path.exists():
+                raise FileNotFoundError(f"no such file {path}")
+            return path
         return Path(mlflow.artifacts.download_artifacts(
             run_id=run_id, artifact_path=artifact_path, tracking_uri=store.tracking_uri,
-            dst_path=tempfile.mkdtemp(prefix="mcgru-")))
+            dst_path=tempfile.mkdtemp(dir=_downloads().name)))
     except (MlflowException, OSError) as err:
         raise ValueError(f"cannot read {artifact_path!r} of run {run_id!r} in "
                          f"{store.tracking_uri}: {err}") from None
+
+
+@functools.cache
+def _downloads() -> tempfile.TemporaryDirectory:
+    """This process's folder of downloaded artifacts (`$TMPDIR/mcgru-downloads-*`), removed at exit."""
+    folder = tempfile.TemporaryDirectory(prefix="mcgru-downloads-")
+    atexit.register(folder.cleanup)
+    return folder
 
 
 def run_config(store: Store, run_id: str) -> Config:

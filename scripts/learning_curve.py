@@ -21,6 +21,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from mlflow.tracking import MlflowClient  # noqa: E402
 
+from mcgru import home  # noqa: E402
+
 PER_STRUCTURE = re.compile(r"^val/(\d+)/r2$")
 
 
@@ -80,7 +82,8 @@ def figure(runs: list[tuple[str, dict]], out: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", metavar="RUN_ID")
-    parser.add_argument("--tracking-uri", default="sqlite:///mlruns/mlflow.db")
+    parser.add_argument("--tracking-uri", default=home.tracking_uri(),
+                        help="default: $MLFLOW_TRACKING_URI, else the home's store (mcgru.home)")
     parser.add_argument("--labels", nargs="+", help="one per run (default: the run names)")
     parser.add_argument("--every", type=int, default=5, help="table row every N epochs")
     parser.add_argument("--out", type=Path, help="figure (PNG) to write")

@@ -1,8 +1,9 @@
 """A shared tracking server, for real: one `mlflow server` process per module (tests/servers.py)
 on a free local port, artifacts served over HTTP. A training run and a 2-worker tuning smoke log
 their metrics, per-subset table and checkpoint through it; `mcgru evaluate RUN_ID` downloads
-that checkpoint back; a 2-node, 1-process-per-node gloo job (torchrun on localhost) gives exactly
-one run whose test covers every test sample once."""
+that checkpoint back and `mcgru predict RUN_ID` leaves no download behind; a 2-node,
+1-process-per-node gloo job (torchrun on localhost) gives exactly one run whose test covers
+every test sample once."""
 
 from __future__ import annotations
 
@@ -65,6 +66,18 @@ def _served_file(root: Path, run_id: str, artifact: str) -> Path:
     return path
 
 
+PREDICT_AND_LIST = """
+import sys
+from pathlib import Path
+from mcgru import tracking
+from mcgru.cli import main
+assert main(["predict", sys.argv[1], "--tracking-uri", sys.argv[2], "--record", "farfield/12a", "--pga", "0.5",
+             "--mass", "150", "--stiffness", "40000", "--out", sys.argv[3]]) == 0
+folder = Path(tracking._downloads().name)
+print("downloads", folder, *sorted(p.name for p in folder.rglob("*") if p.is_file()))
+"""
+
+
 def test_a_training_run_logs_over_http_and_evaluate_downloads_its_checkpoint(
         server, data_dir, tmp_path, capsys):
     url, root = server
@@ -94,12 +107,37 @@ def test_a_training_run_logs_over_http_and_evaluate_downloads_its_checkpoint(
     downloaded = tracking.download(tracking.Store.from_config(TrackingConfig(tracking_uri=url)),
                                    run_id, tracking.CHECKPOINT_ARTIFACT)
     assert hashlib.sha256(downloaded.read_bytes()).digest() == hashlib.sha256(served.read_bytes()).digest()
+    assert downloaded.is_relative_to(tracking._downloads().name)  # this process's folder, gone at its exit
+    # predict RUN_ID in a process of its own: the checkpoint comes into that process's temporary
+    # folder, which is gone when the process ends ($TMPDIR left as it was)
+    temporary = tmp_path / "tmp"
+    temporary.mkdir()
+    done = subprocess.run([sys.executable, "-c", PREDICT_AND_LIST, run_id, url, str(tmp_path / "out.csv")],
+                          env={**os.environ, "TMPDIR": str(temporary), "OMP_NUM_THREADS": "1"},
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    [line] = [line for line in done.stdout.splitlines() if line.startswith("downloads ")]
+    _, folder, *copied = line.split()
+    assert Path(folder).parent == temporary and copied == ["best.pt"]  # it was there during the call
+    assert list(temporary.iterdir()) == [] and (tmp_path / "out.csv").is_file()
     after = _files(client, run_id)
     assert "farfield/subsets.csv" in after
     assert client.get_run(run_id).data.metrics["farfield/r2"] == pytest.approx(run.data.metrics["test/r2"])
     print(f"\ntracking server round trip: run {run_id}, artifacts (bytes): "
           + ", ".join(f"{k} {after[k]}" for k in ("checkpoint/best.pt", "test/subsets.csv",
                                                    "test/subsets.json", "test/predictions.npz")))
+
+
+PREDICT_AND_LIST = """
+import sys
+from pathlib import Path
+from mcgru import tracking
+from mcgru.cli import main
+assert main(["predict", sys.argv[1], "--tracking-uri", sys.argv[2], "--record", "farfield/12a", "--pga", "0.5",
+             "--mass", "150", "--stiffness", "40000", "--out", sys.argv[3]]) == 0
+folder = Path(tracking._downloads().name)
+print("downloads", folder, *sorted(p.name for p in folder.rglob("*") if p.is_file()))
+"""
 
 
 def test_a_two_worker_tuning_smoke_logs_its_trials_over_http(server, data_dir, tmp_path):

@@ -59,7 +59,8 @@ def installed(tmp_path_factory):
     _run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "-q", str(wheel)])
     # a fresh extension cache: the compiled CPU scan is built from the wheel's own source
     environment = {key: value for key, value in os.environ.items()
-                   if key not in ("PYTHONPATH", "MCGRU_DATA_DIR", "MCGRU_CONFIG_PATH")} | {
+                   if key not in ("PYTHONPATH", "MCGRU_DATA_DIR", "MCGRU_CONFIG_PATH", "MCGRU_HOME",
+                                   "MLFLOW_TRACKING_URI")} | {
         "OMP_NUM_THREADS": "1", "TORCH_EXTENSIONS_DIR": str(tmp_path / "extensions")}
     return types.SimpleNamespace(root=tmp_path, wheel=wheel, venv=venv, python=python, site=site,
                                  mcgru=str(venv / "bin" / "mcgru"), environment=environment)

@@ -173,18 +173,19 @@ def test_mlflow_parent_has_one_child_per_trial_with_its_state(smoke_study):
     assert parent.data.tags["optuna.fidelity"].endswith("samples), 2 epochs, median pruner after 0 epochs")
 
 
-def test_tuned_yaml_holds_the_best_trial_and_train_accepts_it(smoke_study):
+def test_tuned_yaml_holds_the_best_trial_and_train_accepts_it(smoke_study, monkeypatch):
     study = smoke_study["study"]
-    path = Path(smoke_study["tmp"]) / "tuned" / "linear-mcgru.yaml"
+    path = Path(smoke_study["tmp"]) / "tuned" / "linear-mcgru-smoke.yaml"  # named by the study's preset
     text = path.read_text()
     assert text.startswith("# Tuned by `mcgru tune`: study 'smoke'")
     assert "# case linear, model mcgru, preset smoke\n# trials trained on: preset smoke (" in text
     assert "# budget: --trials 6\n" in text
+    assert "# `mcgru train linear --model mcgru --preset smoke --tuned` (make train TUNED=1) applies it" in text
     tuned = yaml.safe_load(text)
     assert flatten(tuned) == study.best_trial.params
-    overrides = [*smoke_study["overrides"], *(f"{k}={v}" for k, v in flatten(tuned).items())]
-    config = training.load_config("linear", "mcgru", "smoke", overrides)
-    assert config.model.hidden_size == study.best_trial.params["model.hidden_size"]
+    monkeypatch.setenv("MCGRU_HOME", str(smoke_study["tmp"]))  # --tuned reads <home>/tuned/
+    config = training.load_config("linear", "mcgru", "smoke", smoke_study["overrides"], tuned=True)
+    assert {key: config.flat()[key] for key in study.best_trial.params} == study.best_trial.params
     metrics = training.train(config, log_checkpoint=False)
     assert metrics["val/loss"] > 0
 
@@ -278,7 +279,7 @@ def timed_study(tmp_path_factory):
         int(run.data.tags["optuna.trial"]): run for run in client.search_runs(
             [parent.info.experiment_id], filter_string=f"tags.mlflow.parentRunId = '{parent.info.run_id}'")
     }
-    tuned = tmp / "tuned" / "linear-mcgru.yaml"
+    tuned = tmp / "tuned" / "linear-mcgru-smoke.yaml"
     first["tuned"] = tuned.read_text() if tuned.is_file() else None  # none: no trial completed
     second = _timed_call([*study_command(tmp, workers=1)[0], "--timeout", str(SECOND_TIMEOUT_S), *budget])
     study = optuna.load_study(study_name="smoke", storage=storage)
@@ -327,7 +328,7 @@ def test_a_second_timed_command_continues_the_study_and_rewrites_the_tuned_file(
     added = study.trials[len(before):]
     assert added and [t.number for t in added] == list(range(len(before), len(study.trials)))
     assert all(t.datetime_start.astimezone(datetime.timezone.utc) <= deadline for t in added)
-    text = (Path(timed_study["tmp"]) / "tuned" / "linear-mcgru.yaml").read_text()
+    text = (Path(timed_study["tmp"]) / "tuned" / "linear-mcgru-smoke.yaml").read_text()
     assert text != first["tuned"]
     assert f"best of {len(study.trials)} trials: trial {study.best_trial.number}," in text
     assert flatten(yaml.safe_load(text)) == study.best_trial.params

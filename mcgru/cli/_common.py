@@ -48,7 +48,8 @@ def print_metrics(metrics: dict) -> None:
 def tracking_arguments(parser) -> None:
     """--tracking-uri and --set tracking.KEY=VALUE: the store of a run id (evaluate, predict)."""
     parser.add_argument("--tracking-uri", help="store of a RUN_ID, e.g. http://host:5000 "
-                        "(= --set tracking.tracking_uri=...; default: the local sqlite store)")
+                        "(= --set tracking.tracking_uri=...; default: $MLFLOW_TRACKING_URI, else the "
+                        "home's sqlite store, <MCGRU_HOME or project root>/mlruns/mlflow.db)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="tracking override, e.g. tracking.tracking_uri=http://host:5000 (repeatable)")
 
@@ -68,7 +69,13 @@ def tracking_uri(args) -> str | None:
 
 
 def checkpoint_source(source: str, tracking_uri: str | None) -> tuple[Path, str | None, object]:
-    """(local checkpoint path, run id or None, store) of a checkpoint file or a run id."""
+    """(local checkpoint path, run id or None, `mcgru.tracking.Store`) of a checkpoint file or a
+    run id of the store `tracking_uri` (None: the default store, `mcgru.home`). The path is to
+    read only (`mcgru.tracking.download`); a run id that is not in the store creates nothing.
+
+    Raises:
+        ValueError: neither a checkpoint file nor a run of the store (naming the store searched).
+    """
     from mcgru import tracking
     from mcgru.config import TrackingConfig
 
@@ -77,22 +84,11 @@ def checkpoint_source(source: str, tracking_uri: str | None) -> tuple[Path, str 
         return Path(source), None, store
     if Path(source).is_dir():
         raise ValueError(f"{source} is a directory, not a checkpoint file or a run id")
-    uri = store.tracking_uri
-    no_store = uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).is_file()
-    if no_store or not _run_exists(store, source):
-        raise ValueError(f"{source}: no such checkpoint file, and no run with that id in {uri}")
-    return tracking.download(store, source, tracking.CHECKPOINT_ARTIFACT), source, store
-
-
-def _run_exists(store, run_id: str) -> bool:
-    from mlflow.exceptions import MlflowException
-
     try:
-        store.client().get_run(run_id)
-    except MlflowException:
-        return False
-    return True
-
+        store.find_run(source)
+    except ValueError as err:
+        raise ValueError(f"{source} is no checkpoint file, and {err}") from None
+    return tracking.download(store, source, tracking.CHECKPOINT_ARTIFACT), source, store
 
 
 INPUT_FLAG = "input"

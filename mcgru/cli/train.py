@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 
 from mcgru.cli import _common
-from mcgru.data.cases import CASES
+from mcgru.data.cases import CASES, PRESETS
 from mcgru.models import MODELS
 
 
@@ -15,8 +15,9 @@ def register(subparsers) -> None:
     train.add_argument("case", choices=CASES)
     _common.config_arguments(train)
     train.add_argument("--model", default="mcgru", choices=tuple(MODELS))
-    train.add_argument("--tuned", action="store_true",
-                       help="apply configs/tuned/<case>-<model>.yaml (from `mcgru tune`)")
+    train.add_argument("--tuned", nargs="?", const=True, default=False, choices=PRESETS, metavar="STUDY_PRESET",
+                       help="apply the best parameters of `mcgru tune`, <home>/tuned/<case>-<model>-<preset>.yaml "
+                            "of the study on --preset, or on STUDY_PRESET (e.g. --tuned quick)")
     train.add_argument("--resume", metavar="RUN_ID",
                        help="continue an interrupted run from its last checkpoint, same run")
     train.add_argument("--continue-finished", action="store_true",

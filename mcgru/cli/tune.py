@@ -13,7 +13,7 @@ def register(subparsers) -> None:
         description="Run trials of an Optuna study (created, or resumed when the --study name "
         "exists in --storage) by --workers processes on this machine until the study holds "
         "--trials trials or its --timeout is spent; writes the best parameters to "
-        "<tuned-dir>/<case>-<model>.yaml for `mcgru train --tuned`. Processes on other machines "
+        "<tuned-dir>/<case>-<model>-<preset>.yaml for `mcgru train --tuned`. Processes on other machines "
         "join with the same --storage (postgresql://...) and --study; --trials and --timeout "
         "count the whole study, all of them together.",
     )
@@ -39,8 +39,9 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     parser.add_argument(
-        "--storage", default="sqlite:///mlruns/optuna.db",
-        help="Optuna RDB storage URL (default sqlite:///mlruns/optuna.db; "
+        "--storage",
+        help="Optuna RDB storage URL (default sqlite:///<home>/mlruns/optuna.db, the home being "
+        "$MCGRU_HOME or the project root; "
         "e.g. postgresql://user:pw@host/optuna to share a study across machines)",
     )
     parser.add_argument("--study", help="study name (default <case>-<model>-<preset>)")
@@ -53,7 +54,7 @@ def register(subparsers) -> None:
     )
     parser.add_argument(
         "--tuned-dir",
-        help="folder of the best-parameters YAML (default configs/tuned)",
+        help="folder of the best-parameters YAML (default <home>/tuned)",
     )
     parser.add_argument(
         "--summary", action="store_true",
@@ -114,5 +115,6 @@ def run(args: argparse.Namespace) -> int:
         print("no trial completed: no tuned config written")
         return 1
     print(f"best parameters: {result.tuned_path} "
-          f"(use: mcgru train {args.case} --model {args.model} --tuned)")
+          f"(use: mcgru train {args.case} --model {args.model} --preset {args.preset} --tuned, "
+          f"or at another preset --tuned {args.preset})")
     return 1 if result.crashed_workers else 0

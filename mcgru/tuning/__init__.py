@@ -5,7 +5,7 @@ parameters applied as config overrides; it returns the validation metric (`val/l
 epoch's value, by default). TPE samples; a median or Hyperband pruner stops poor trials, fed once
 per epoch by optuna-integration's Lightning pruning callback.
 
-Studies live in an Optuna RDB storage: an SQLite file under `mlruns/` by default, or a
+Studies live in an Optuna RDB storage: an SQLite file, `<home>/mlruns/optuna.db`, by default (`mcgru.home`), or a
 PostgreSQL database that processes on several machines share (Optuna's distributed mode).
 `n_trials` is the study's total, over every process on every machine and all states: the
 storage creates a trial only under a lock shared by all of them, after counting the study's
@@ -35,7 +35,7 @@ _EXPORTS = {
     "summary_table": "results", "write_tuned_config": "results",
     "PARENT_RUNS_ATTR": "runs",
     "load_study": "storage", "open_storage": "storage", "default_study_name": "storage",
-    "DEFAULT_STORAGE": "storage", "StudyStorage": "storage", "TrialBudgetSpent": "storage",
+    "default_storage": "storage", "StudyStorage": "storage", "TrialBudgetSpent": "storage",
     "DEADLINE_ATTR": "storage", "MIN_TRIAL_S": "storage", "share_deadline": "storage",
 }
 __all__ = list(_EXPORTS)

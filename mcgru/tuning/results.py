@@ -12,7 +12,7 @@ import pandas as pd
 import yaml
 
 from mcgru.config import merge, nest
-from mcgru.tuning.storage import DEFAULT_STORAGE, load_study, public_url
+from mcgru.tuning.storage import default_storage, load_study, public_url
 
 
 def write_tuned_config(study: optuna.Study, path: str | Path, storage: str, *, fidelity: str = "",
@@ -21,18 +21,19 @@ def write_tuned_config(study: optuna.Study, path: str | Path, storage: str, *, f
     `load_config(..., tuned=True)` merges over the preset; its header says where they came from:
     the study, its preset and fidelity, its budget."""
     best = study.best_trial
+    case, model, preset = (study.user_attrs.get(key) for key in ("case", "model", "preset"))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     header = (
         f"# Tuned by `mcgru tune`: study {study.study_name!r} ({public_url(storage)}),\n"
-        f"# case {study.user_attrs.get('case')}, model {study.user_attrs.get('model')}, "
-        f"preset {study.user_attrs.get('preset')}\n"
+        f"# case {case}, model {model}, preset {preset}\n"
         + (f"# trials trained on: {fidelity}\n" if fidelity else "")
         + (f"# budget: {budget}\n" if budget else "")
         + f"# best of {len(study.trials)} trials: trial {best.number}, "
         f"{study.user_attrs.get('metric', 'value')} = {best.value:.6g}; written {when}.\n"
-        "# `mcgru train CASE --model MODEL --tuned` (make train TUNED=1) applies it.\n"
+        f"# `mcgru train {case} --model {model} --preset {preset} --tuned` (make train TUNED=1) applies it; "
+        f"at another preset: --tuned {preset} (TUNED={preset}).\n"
     )
     path.write_text(header + yaml.safe_dump(functools.reduce(merge, (nest(k, v) for k, v in best.params.items()), {}), sort_keys=True))
     return path
@@ -45,9 +46,11 @@ def state_counts(trials: list[optuna.trial.FrozenTrial]) -> dict[str, int]:
 STATE_ORDER = {"COMPLETE": 0, "PRUNED": 1, "RUNNING": 2, "WAITING": 3, "FAIL": 4}
 
 
-def summary_table(study_name: str, storage: str = DEFAULT_STORAGE, top: int = 10) -> str:
+def summary_table(study_name: str, storage: str | None = None, top: int = 10) -> str:
     """The study's best `top` trials as text: completed ones by value, then pruned, running
-    and failed ones; columns trial, state, value, each parameter, duration (s), error."""
+    and failed ones; columns trial, state, value, each parameter, duration (s), error
+    (``storage`` None: `default_storage`)."""
+    storage = default_storage(storage)
     study = load_study(study_name, storage)
     trials = study.get_trials(deepcopy=False)
     sign = 1.0 if study.direction == optuna.study.StudyDirection.MINIMIZE else -1.0

@@ -39,9 +39,8 @@ import optuna
 import sqlalchemy
 from sqlalchemy.engine import make_url
 
-from mcgru import locking
+from mcgru import home, locking
 
-DEFAULT_STORAGE = "sqlite:///mlruns/optuna.db"
 HEARTBEAT_S = 60
 """Default heartbeat interval of a running trial (s); a trial silent for 3 x this is FAIL."""
 GRACE_FACTOR = 3
@@ -227,8 +226,15 @@ def default_study_name(case: str, model: str, preset: str) -> str:
     return f"{case}-{model}-{preset}"
 
 
-def load_study(study_name: str, storage: str = DEFAULT_STORAGE) -> optuna.Study:
-    """An existing study; `ValueError` listing the storage's studies when there is none."""
+def default_storage(storage: str | None = None) -> str:
+    """``storage``, else the home's SQLite file, ``sqlite:///<home>/mlruns/optuna.db`` (`mcgru.home`)."""
+    return storage or home.optuna_storage_uri()
+
+
+def load_study(study_name: str, storage: str | None = None) -> optuna.Study:
+    """An existing study of ``storage`` (None: `default_storage`); `ValueError` listing the
+    storage's studies when there is none."""
+    storage = default_storage(storage)
     backend = open_storage(storage)
     names = optuna.get_all_study_names(backend)
     if study_name not in names:

@@ -20,13 +20,13 @@ import optuna
 import torch
 from optuna.trial import TrialState
 
-from mcgru import resources, tracking, training
+from mcgru import home, resources, tracking, training
 from mcgru.tuning.objective import Job, Objective, worker_name
 from mcgru.tuning.plots import log_history, log_plots
 from mcgru.tuning.results import state_counts, write_tuned_config
 from mcgru.tuning.runs import best_trial, keep_best_checkpoint, mark_stale_trial, parent_run, study_tags
 from mcgru.tuning.space import load_search_space, make_pruner
-from mcgru.tuning.storage import (DEFAULT_STORAGE, HEARTBEAT_S, MIN_TRIAL_S, TimeBudget, TrialBudgetSpent,
+from mcgru.tuning.storage import (HEARTBEAT_S, MIN_TRIAL_S, TimeBudget, TrialBudgetSpent, default_storage,
                                   default_study_name, open_storage, public_url, share_deadline, time_budget_spent,
                                   utc_text)
 
@@ -178,7 +178,7 @@ def tune(
     timeout_s: float | None = None,
     workers: int = 1,
     preset: str = "paper",
-    storage: str = DEFAULT_STORAGE,
+    storage: str | None = None,
     study_name: str | None = None,
     overrides: tuple[str, ...] | list[str] = (),
     search_space: str | Path | None = None,
@@ -190,8 +190,9 @@ def tune(
     processes on this machine until the study holds `n_trials` trials, counted over every
     process on every machine that shares the storage and over all states, or its time budget
     is spent, whichever comes first; then log plots and the best checkpoint and write the best
-    parameters to `<tuned_dir>/<case>-<model>.yaml` (default `configs/tuned`). A study that
-    holds `n_trials` already runs none.
+    parameters to `<tuned_dir>/<case>-<model>-<preset>.yaml` (`mcgru.home.tuned_path`; default
+    `<home>/tuned`). A study that holds `n_trials` already runs none. ``storage``: the Optuna
+    RDB URL (None: `default_storage`, the home's SQLite file).
 
     `timeout_s` (s): the study's wall-clock budget, its deadline stored in the study and
     shared by every process that joins while it is ahead (`share_deadline`); none starts a
@@ -215,6 +216,7 @@ def tune(
     if int(heartbeat_s) < 1:
         raise ValueError(f"heartbeat_s must be >= 1, got {heartbeat_s}")
     overrides = tuple(overrides)
+    storage = default_storage(storage)
     space = load_search_space(model, search_space)
     config = training.load_config(case, model, preset, ["trainer.devices=1", *overrides])  # not one per core
     if config.trainer.devices != 1 or config.trainer.strategy != "auto":
@@ -299,7 +301,7 @@ def tune(
     tuned_path = None
     if best is not None:
         keep_best_checkpoint(study, client)
-        tuned_path = Path(tuned_dir or resources.TUNED_DIR) / f"{case}-{model}.yaml"
+        tuned_path = home.tuned_path(case, model, preset, tuned_dir)
         write_tuned_config(study, tuned_path, storage, fidelity=trained_on,
                            budget=_budget_text(job, budget))
         client.log_artifact(parent_run_id, str(tuned_path), "tuned")

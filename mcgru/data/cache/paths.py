@@ -5,12 +5,14 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from mcgru import home
+
 DATA_DIR_ENV = "MCGRU_DATA_DIR"
 
 
 def resolve_data_dir(data_dir: str | os.PathLike | None = None) -> Path:
-    """``data_dir``, else ``$MCGRU_DATA_DIR``, else ``data/`` (relative to the working directory)."""
-    return Path(data_dir or os.environ.get(DATA_DIR_ENV) or "data")
+    """``data_dir``, else ``$MCGRU_DATA_DIR``, else ``<home>/data`` (`mcgru.home.data_dir`)."""
+    return Path(data_dir or os.environ.get(DATA_DIR_ENV) or home.data_dir())
 
 
 def stem(case: str, preset: str, variant: str) -> str:
