@@ -20,7 +20,6 @@ from pathlib import Path
 import mlflow
 import numpy as np
 import pandas as pd
-from mlflow.exceptions import MlflowException
 from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME
 
 from mcgru import checkpoints, descriptions, reports, tracking
@@ -125,14 +124,11 @@ def compare_runs(run_ids, *, overrides=(), fixed_structure: str | None = None,
     if len(run_ids) < 2:
         raise ValueError("--runs needs at least two run ids to compare")
     store = tracking.Store.from_config(tracking_section(overrides))
-    client = store.client()
     runs, configs = {}, {}
     for run_id in run_ids:
-        try:
-            runs[run_id] = client.get_run(run_id)
-        except MlflowException:
-            raise ValueError(f"no run {run_id!r} in {store.tracking_uri}") from None
+        runs[run_id] = store.find_run(run_id)  # a store that is not there is not made
         configs[run_id] = apply_overrides(tracking.run_config(store, run_id), overrides)
+    client = store.client()
     _check_same_test_set(configs, case)
     first = next(iter(configs.values()))
     trained_on_fixed = {c.data.fixed_structure for c in configs.values()} - {None}

@@ -99,12 +99,12 @@ class Store:
             ValueError: no such store or no such run, naming the store searched.
         """
         if self.database is not None and not self.database.is_file():
-            raise ValueError(f"no run {run_id!r}: there is no MLflow store at {self.tracking_uri} "
-                             f"(the home is {home.root()}; set {home.HOME_ENV} or give the tracking URI)")
+            raise ValueError(f"no run {run_id!r} in {self.tracking_uri}: no MLflow store is there (the home "
+                             f"is {home.root()}; set {home.HOME_ENV} or give the tracking URI)")
         try:
             return MlflowClient(self.tracking_uri).get_run(run_id)
         except MlflowException:
-            raise ValueError(f"no run {run_id!r} in the MLflow store {self.tracking_uri}") from None
+            raise ValueError(f"no run {run_id!r} in {self.tracking_uri}") from None
 
     def experiment_id(self, name: str) -> str:
         """Id of experiment `name`, created with artifacts under `<artifact_root>/<name>`; given

@@ -74,15 +74,16 @@ def test_the_home_is_mcgru_home_else_the_project_root_else_the_working_directory
     assert not (project / "results").exists()  # a store of a config creates nothing
 
 
-@pytest.mark.parametrize("command", [["predict", UNKNOWN, *PREDICT, "--out", "out.csv"], ["evaluate", UNKNOWN]])
+@pytest.mark.parametrize("command", [["predict", UNKNOWN, *PREDICT, "--out", "out.csv"], ["evaluate", UNKNOWN],
+                                     ["compare", "--runs", UNKNOWN, UNKNOWN[::-1]]])
 def test_an_unknown_run_id_names_the_store_searched_and_creates_nothing(command, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     before = our_temporary_folders()
     assert main(command) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1, err
-    assert f"{UNKNOWN} is no checkpoint file, and no run '{UNKNOWN}': there is no MLflow store at " \
-           f"sqlite:///{tmp_path}/mlruns/mlflow.db" in err
+    assert f"no run '{UNKNOWN}' in sqlite:///{tmp_path}/mlruns/mlflow.db: no MLflow store is there" in err
+    assert command[0] == "compare" or f"{UNKNOWN}: no such checkpoint file, and no run" in err
     assert list(tmp_path.iterdir()) == [] and our_temporary_folders() == before
 
 
@@ -129,14 +130,14 @@ def test_predict_and_evaluate_find_the_run_from_another_subfolder_copying_nothin
 
     stored = files(project / "mlruns")
     assert main(["evaluate", UNKNOWN]) == 2  # a store that exists but lacks the run: changed in nothing
-    assert capsys.readouterr().err == (f"mcgru evaluate: error: {UNKNOWN} is no checkpoint file, and no run "
-                                       f"'{UNKNOWN}' in the MLflow store sqlite:///{project}/mlruns/mlflow.db\n")
+    assert capsys.readouterr().err == (f"mcgru evaluate: error: {UNKNOWN}: no such checkpoint file, and no run "
+                                       f"'{UNKNOWN}' in sqlite:///{project}/mlruns/mlflow.db\n")
     assert files(project / "mlruns") == stored
 
     other = project / "other-home"
     monkeypatch.setenv(home.HOME_ENV, str(other))  # another home: not this project's store
     assert main(["predict", run_id, *PREDICT, "--out", "again.csv"]) == 2
-    assert f"there is no MLflow store at sqlite:///{other}/mlruns/mlflow.db" in capsys.readouterr().err
+    assert f"in sqlite:///{other}/mlruns/mlflow.db: no MLflow store is there" in capsys.readouterr().err
     assert not other.exists() and not (elsewhere / "again.csv").exists()
 
 

@@ -472,7 +472,7 @@ def test_predict_takes_the_column_by_its_height_and_axial_ratio(column_run, tmp_
     ("tensor", "holds a Tensor, not an mcgru checkpoint"),
     ("other_dict", "is a torch file but not an mcgru checkpoint (no state_dict, hyper_parameters"),
     ("directory", "is a directory"),
-    ("missing", "no such checkpoint file, and no run with that id in sqlite:///"),
+    ("missing", "no such checkpoint file, and no run '{path}' in sqlite:///"),
 ])
 def test_predict_answers_a_bad_checkpoint_in_one_line_naming_it(kind, message, mcgru_run, tmp_path,
                                                                   capsys):
@@ -495,7 +495,7 @@ def test_predict_answers_a_bad_checkpoint_in_one_line_naming_it(kind, message, m
                  "--tracking-uri", config.tracking.tracking_uri])
     err = capsys.readouterr().err
     assert code == 2 and not (tmp_path / "out.csv").exists()
-    assert len(err.strip().splitlines()) == 1 and str(path) in err and message in err, err
+    assert len(err.strip().splitlines()) == 1 and str(path) in err and message.format(path=path) in err, err
 
 
 TINY = {"name": "gru", "hidden_size": 2, "num_layers": 1}

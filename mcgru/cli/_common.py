@@ -87,7 +87,7 @@ def checkpoint_source(source: str, tracking_uri: str | None) -> tuple[Path, str 
     try:
         store.find_run(source)
     except ValueError as err:
-        raise ValueError(f"{source} is no checkpoint file, and {err}") from None
+        raise ValueError(f"{source}: no such checkpoint file, and {err}") from None
     return tracking.download(store, source, tracking.CHECKPOINT_ARTIFACT), source, store
 
 
