@@ -4,7 +4,8 @@ A sub-command's handler receives the parsed `argparse.Namespace` and returns an 
 0 done, 1 failed (e.g. a non-finite loss before any checkpoint), 2 refused (bad input, one line),
 130 / 143 stopped by SIGINT (Ctrl-C) / SIGTERM (a training's run is marked KILLED first).
 Only the module of the command being run is imported, so `mcgru data` on a cached dataset does
-not pay for importing torch or Lightning.
+not pay for importing torch or Lightning, and `mcgru --help` (one line per command, from
+`COMMANDS`) imports none of them.
 """
 
 from __future__ import annotations
@@ -13,28 +14,34 @@ import argparse
 import importlib
 import sys
 
-# sub-command -> module under mcgru.cli that registers it
+import mcgru
+
+# sub-command -> (module under mcgru.cli that registers it, its line in `mcgru --help`)
 COMMANDS = {
-    "records": "records",
-    "data": "data",
-    "simulate": "data",
-    "column": "column",
-    "train": "train",
-    "evaluate": "evaluate",
-    "predict": "predict",
-    "compare": "compare",
-    "tune": "tune",
-    "bench": "bench",
+    "records": ("records", "list the FEMA P695 records, their metadata and split"),
+    "data": ("data", "build (or find) the cached dataset of a case and print its summary"),
+    "simulate": ("data", "simulate one structure under one record and write its responses as CSV"),
+    "column": ("column", "RC column (case 3): properties table, cyclic pushover"),
+    "train": ("train", "train a model and log one MLflow run"),
+    "evaluate": ("evaluate", "re-evaluate a trained model on a test set"),
+    "predict": ("predict", "predict the responses of a structure under your own .AT2 record"),
+    "compare": ("compare", "GRU/LSTM on the fixed structure vs MC-GRU (paper Tables 6, 12)"),
+    "tune": ("tune", "Optuna study of network size and training settings (MLflow parent + child runs)"),
+    "bench": ("bench", "speed benchmarks: MC-GRU vs nn.GRU training step, surrogate vs simulators"),
 }
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
-    """The parser with every sub-command, or only the one module that registers `command`."""
-    parser = argparse.ArgumentParser(prog="mcgru", description=__doc__.splitlines()[0])
+    """The parser of `command` in full (only the module that registers it is imported), or, for
+    anything else, one line per command and no command's flags (`mcgru --help`, a typo)."""
+    parser = argparse.ArgumentParser(prog="mcgru", description=mcgru.__doc__.splitlines()[0],
+                                     epilog="`mcgru COMMAND --help` lists a command's arguments.")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    modules = [COMMANDS[command]] if command in COMMANDS else dict.fromkeys(COMMANDS.values())
-    for name in modules:
-        importlib.import_module(f"mcgru.cli.{name}").register(subparsers)
+    if command in COMMANDS:
+        importlib.import_module(f"mcgru.cli.{COMMANDS[command][0]}").register(subparsers)
+    else:
+        for name, (_, line) in COMMANDS.items():
+            subparsers.add_parser(name, help=line)
     return parser
 
 

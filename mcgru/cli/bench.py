@@ -8,7 +8,6 @@ import argparse
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "bench",
-        help="speed benchmarks: MC-GRU vs nn.GRU training step, surrogate vs simulators",
         description=__doc__,
     )
     parser.add_argument("--out", default="bench.json", help="JSON file written (default: bench.json)")

@@ -109,7 +109,7 @@ def _pushover(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    parser = subparsers.add_parser("column", help="RC column (case 3): properties table, cyclic pushover")
+    parser = subparsers.add_parser("column")
     commands = parser.add_subparsers(dest="column_command", required=True, metavar="COMMAND")
 
     props = commands.add_parser("properties", help="model mass / stiffness / frequency vs Tables 8-10")

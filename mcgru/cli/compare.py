@@ -12,7 +12,7 @@ from mcgru.models import MODELS
 
 def register(subparsers) -> None:
     compare = subparsers.add_parser(
-        "compare", help="GRU/LSTM on the fixed structure vs MC-GRU (paper Tables 6, 12)",
+        "compare",
         description="Train gru/lstm on the case's fixed structure and mcgru (and, with --models, "
                     "gru_static, lstm_static) on the training structures; score all on the fixed structure's "
                     "test records; one parent MLflow run with a child per model, holding the "

@@ -18,7 +18,6 @@ from mcgru.data import cases
 def register(subparsers) -> None:
     data = subparsers.add_parser(
         "data",
-        help="build (or find) the cached dataset of a case and print its summary",
         description="Build the HDF5 dataset of a case once (resumable: rerun after an interruption) "
         "and reuse it; prints its path, sample counts and a per-structure summary.",
     )
@@ -37,7 +36,6 @@ def register(subparsers) -> None:
 
     simulate = subparsers.add_parser(
         "simulate",
-        help="simulate one structure under one record and write its responses as CSV",
         description="Ground truth for one structure, given by the inputs of the case's simulator, "
         "under one record scaled to a PGA: CSV columns time_s, ground_acceleration_m_s2 and one per "
         "response (<name>_<unit>, e.g. displacement_m).",

@@ -12,7 +12,7 @@ from mcgru.data.cases import GROUND_MOTION_SETS
 
 def register(subparsers) -> None:
     evaluate = subparsers.add_parser(
-        "evaluate", help="re-evaluate a trained model on a test set",
+        "evaluate",
         description="Score a run's (or a checkpoint file's) model on a test set; with a RUN_ID "
                     "the metrics and tables are logged to that run under <set>/.")
     evaluate.add_argument("source", metavar="RUN_ID_OR_CHECKPOINT")

@@ -16,7 +16,7 @@ from mcgru.cli import _common
 
 def register(subparsers) -> None:
     predict = subparsers.add_parser(
-        "predict", help="predict the responses of a structure under your own .AT2 record",
+        "predict",
         description="Predict every response history of a structure, given by the inputs of the "
                     "model's simulator (e.g. --height and --axial-ratio for the column) or by the "
                     "network's features (e.g. --mass and --stiffness), under a PEER .AT2 record (or a "

@@ -24,7 +24,6 @@ _COLUMNS = (  # header, metadata key, format
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "records",
-        help="list the FEMA P695 records, their metadata and split",
         description=__doc__,
     )
     parser.add_argument(

@@ -10,8 +10,7 @@ from mcgru.models import MODELS
 
 
 def register(subparsers) -> None:
-    train = subparsers.add_parser("train", help="train a model and log one MLflow run",
-                                  description="Train MODEL on CASE and log one MLflow run.")
+    train = subparsers.add_parser("train", description="Train MODEL on CASE and log one MLflow run.")
     train.add_argument("case", choices=CASES)
     _common.config_arguments(train)
     train.add_argument("--model", default="mcgru", choices=tuple(MODELS))

@@ -9,7 +9,6 @@ import math
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "tune",
-        help="Optuna study of network size and training settings (MLflow parent + child runs)",
         description="Run trials of an Optuna study (created, or resumed when the --study name "
         "exists in --storage) by --workers processes on this machine until the study holds "
         "--trials trials or its --timeout is spent; writes the best parameters to "
