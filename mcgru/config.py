@@ -36,7 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationErr
 from mcgru import resources
 from mcgru.data.cases import CASES, GROUND_MOTION_SETS, PRESETS, fixed_structure_names
 from mcgru.simulate.signature import SCALINGS
-from mcgru.models import MODELS, build_model
+from mcgru.models import MODEL_NAMES
 
 PRECISIONS = ("32-true", "16-mixed", "bf16-mixed", "16-true", "bf16-true", "64-true", 16, 32, 64)
 SCHEDULERS = ("none", "cosine", "plateau")
@@ -152,8 +152,10 @@ class TrackingConfig(Section):
 def model_schema(name: str) -> type[Section]:
     """The `model` section of network ``name``: its ``name`` and the keyword arguments that
     `configs/models/<name>.yaml` exposes, typed by the network's constructor, defaulted by the file."""
-    if name not in MODELS:
-        raise ValueError(f"unknown model {name!r}; valid: {', '.join(MODELS)}")
+    from mcgru.models import MODELS
+
+    if name not in MODEL_NAMES:
+        raise ValueError(f"unknown model {name!r}; valid: {', '.join(MODEL_NAMES)}")
     defaults = _read(resources.config_path("models", f"{name}.yaml"))
     parameters = inspect.signature(MODELS[name].__init__).parameters
     unknown = sorted(set(defaults) - set(parameters))
@@ -207,15 +209,17 @@ def validate(raw: dict) -> Config:
     raw = copy.deepcopy(raw)
     model = raw.get("model")
     if not isinstance(model, dict) or "name" not in model:
-        raise ValueError(f"config misses model.name; valid: {', '.join(MODELS)}")
-    if model["name"] not in MODELS:
-        raise ValueError(f"model.name = {model['name']!r} is not valid; valid: {', '.join(MODELS)}")
+        raise ValueError(f"config misses model.name; valid: {', '.join(MODEL_NAMES)}")
+    if model["name"] not in MODEL_NAMES:
+        raise ValueError(f"model.name = {model['name']!r} is not valid; valid: {', '.join(MODEL_NAMES)}")
     schema = model_schema(model["name"])
     try:
         raw["model"] = schema.model_validate(model)
         config = Config.model_validate(raw)
     except ValidationError as err:
         raise ValueError(_message(err, "model." if not isinstance(raw["model"], Section) else "")) from None
+    from mcgru.models import build_model
+
     try:
         build_model(config.model.name, **config.network_kwargs)
     except ValueError as err:  # impossible sizes
@@ -301,7 +305,7 @@ def load_config(case: str, model: str, preset: str = "paper", overrides: Iterabl
     """The merged, validated training config of ``case`` x ``model`` at ``preset``.
 
     Args:
-        case: one of `mcgru.data.CASES`. model: one of `mcgru.models.MODELS`.
+        case: one of `mcgru.data.CASES`. model: one of `mcgru.models.MODEL_NAMES`.
         preset: one of `mcgru.data.PRESETS` (data size and training length).
         overrides: ``key=value`` strings applied last (``--set``).
         tuned: apply `configs/tuned/<case>-<model>.yaml` of the working directory.

@@ -7,7 +7,7 @@ import sys
 
 from mcgru.cli import _common
 from mcgru.data.cases import CASES
-from mcgru.models import MODELS
+from mcgru.models import MODEL_NAMES
 
 
 def register(subparsers) -> None:
@@ -20,7 +20,7 @@ def register(subparsers) -> None:
                     "instead (their checkpoints, scored on the same records; nothing is trained).")
     compare.add_argument("case", nargs="?", choices=CASES, help="required unless --runs is given")
     _common.config_arguments(compare)
-    compare.add_argument("--models", nargs="+", choices=tuple(MODELS),
+    compare.add_argument("--models", nargs="+", choices=MODEL_NAMES,
                          help="default: the paper's gru lstm mcgru (Tables 6, 12)")
     compare.add_argument("--fixed-structure", help="default: the case's first (baseline); with "
                          "--runs the one the fixed-structure runs were trained on")

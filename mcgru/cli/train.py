@@ -6,14 +6,14 @@ import sys
 
 from mcgru.cli import _common
 from mcgru.data.cases import CASES
-from mcgru.models import MODELS
+from mcgru.models import MODEL_NAMES
 
 
 def register(subparsers) -> None:
     train = subparsers.add_parser("train", description="Train MODEL on CASE and log one MLflow run.")
     train.add_argument("case", choices=CASES)
     _common.config_arguments(train)
-    train.add_argument("--model", default="mcgru", choices=tuple(MODELS))
+    train.add_argument("--model", default="mcgru", choices=MODEL_NAMES)
     train.add_argument("--tuned", action="store_true",
                        help="apply configs/tuned/<case>-<model>.yaml (from `mcgru tune`)")
     train.add_argument("--resume", metavar="RUN_ID",

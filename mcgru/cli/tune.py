@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import math
 
+from mcgru.data.cases import CASES, PRESETS
+from mcgru.models import MODEL_NAMES
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -16,11 +19,9 @@ def register(subparsers) -> None:
         "join with the same --storage (postgresql://...) and --study; --trials and --timeout "
         "count the whole study, all of them together.",
     )
-    from mcgru.data.cases import CASES, PRESETS
-
     parser.add_argument("case", choices=CASES)
-    parser.add_argument("--model", required=True, help="mcgru | gru | lstm | gru_static | lstm_static")
-    parser.add_argument("--preset", default="paper", help=f"data size and epochs: {' | '.join(PRESETS)}")
+    parser.add_argument("--model", required=True, choices=MODEL_NAMES)
+    parser.add_argument("--preset", default="paper", choices=PRESETS, help="data size and epochs (default: paper)")
     parser.add_argument(
         "--trials", type=int,
         help="the study's total number of trials, all states, over every process and machine "
