@@ -30,6 +30,7 @@ TORCH_SPEC ?= torch==2.13.0
 PY    := $(VENV)/bin/python
 MCGRU := $(VENV)/bin/mcgru
 STAMP := $(VENV)/.installed
+TEST_STAMP := $(VENV)/.installed-test
 
 TRAIN_FLAGS = --model $(MODEL) --preset $(PRESET) \
 	$(if $(DEVICES),--devices $(DEVICES)) $(if $(STRATEGY),--strategy $(STRATEGY)) \
@@ -42,19 +43,26 @@ help: ## list the targets
 	@awk 'BEGIN {FS = ":.*## "} /^[a-z-]+:.*## / {printf "  make %-10s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
 	@echo "  variables: CASE=linear|bouc_wen|column MODEL=mcgru|gru|lstm|gru_static|lstm_static PRESET=paper|quick|smoke"
 
+# $(STAMP): mcgru and what it needs to run (data, train, compare, tune, ui, server, bench);
+# $(TEST_STAMP): its test extras on top (test, test-slow, ui-check, gpu-check). Each is redone
+# when pyproject.toml changes, and only then.
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@$(PY) -m pip install -q --upgrade pip
 	@$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q "$(TORCH_SPEC)"
+	$(PY) -m pip install -q -e .
+	@touch $@
+
+$(TEST_STAMP): $(STAMP)
 	$(PY) -m pip install -q -e ".[test]"
 	@touch $@
 
-venv: $(STAMP) ## create .venv and install mcgru with its test extras (idempotent)
+venv: $(TEST_STAMP) ## create .venv and install mcgru with its test extras (idempotent)
 
-test: $(STAMP) ## run the test suite (fast presets; well inside CI's time)
+test: $(TEST_STAMP) ## run the test suite (fast presets; well inside CI's time)
 	$(PY) -m pytest -m "not slow" -q
 
-test-slow: $(STAMP) ## run the paper-scale checks marked slow
+test-slow: $(TEST_STAMP) ## run the paper-scale checks marked slow
 	$(PY) -m pytest -m slow -q
 
 data: $(STAMP) ## build (or find) the cached dataset: make data CASE=bouc_wen PRESET=paper
@@ -78,7 +86,7 @@ ui: $(STAMP) ## open the MLflow UI on 127.0.0.1 over ./mlruns
 		--default-artifact-root ./mlruns/artifacts --host 127.0.0.1 --port 5000
 
 .PHONY: ui-check
-ui-check: $(STAMP) ## the MLflow UI in headless Chromium (a smoke comparison) -> screenshots in ui-check/
+ui-check: $(TEST_STAMP) ## the MLflow UI in headless Chromium (a smoke comparison) -> screenshots in ui-check/
 	MCGRU_UI_SCREENSHOTS=ui-check $(PY) -m pytest -q -s tests/test_ui.py
 
 server: $(STAMP) ## MLflow tracking server: SERVER_HOST=0.0.0.0 SERVER_PORT= SERVER_STORE= SERVER_ARTIFACTS=
@@ -88,7 +96,7 @@ server: $(STAMP) ## MLflow tracking server: SERVER_HOST=0.0.0.0 SERVER_PORT= SER
 bench: $(STAMP) ## speed benchmarks: MC-GRU vs GRU training step, surrogate vs simulator per response -> bench.json
 	$(MCGRU) bench --out bench.json
 
-gpu-check: $(STAMP) ## on a CUDA machine: the fused scan against the CPU scan, bf16 + DDP, then bench -> gpu-check/
+gpu-check: $(TEST_STAMP) ## on a CUDA machine: the fused scan against the CPU scan, bf16 + DDP, then bench -> gpu-check/
 	PYTHON=$(PY) bash scripts/gpu_check.sh gpu-check
 
 clean: ## remove caches of the tests (keeps data/, mlruns/ and .venv)
