@@ -23,6 +23,10 @@ Inference per response: the surrogate's forward pass over a batch divided by its
 every built-in simulator (`mcgru.simulate.BUILT_IN`) on its example structures; a simulator
 that cannot be imported is reported "unavailable".
 
+Start-up: the wall time of `mcgru --help` and `mcgru train --help` as new processes
+(`python -m mcgru`, the interpreter's start and every import included), median of the repeats:
+what a user waits for before any work (the goal for `mcgru --help`: at most 1 s).
+
 On CUDA `gpu_benchmarks` adds the GPU rows (key "gpu" of bench.json): training step and
 inference at B = 64, T = 1500, hidden 64, 2 layers in float32 and bf16-mixed for MC-GRU (the
 fused Triton scan), MC-GRU's torch loop and cuDNN's nn.GRU, and MC-GRU's responses per second
@@ -35,6 +39,8 @@ import functools
 import json
 import platform
 import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Callable
@@ -214,6 +220,26 @@ def simulator_seconds_per_response(sizes: dict, seed: int = 0) -> dict[str, dict
     return results
 
 
+STARTUP_COMMANDS = (("--help",), ("train", "--help"))
+"""The command lines whose start-up `startup_seconds` times."""
+
+
+def startup_seconds(repeats: int) -> dict[str, float]:
+    """{"mcgru --help": s, ...}: median wall seconds of each of `STARTUP_COMMANDS` run as a new
+    process (`python -m mcgru`), after one untimed run (the file cache warm)."""
+    seconds = {}
+    for args in STARTUP_COMMANDS:
+        command = [sys.executable, "-m", "mcgru", *args]
+        subprocess.run(command, capture_output=True, check=True)
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            subprocess.run(command, capture_output=True, check=True)
+            times.append(time.perf_counter() - start)
+        seconds[" ".join(["mcgru", *args])] = statistics.median(times)
+    return seconds
+
+
 def run(out: str | Path = "bench.json", *, quick: bool = False, device: str | None = None) -> dict:
     """Run every benchmark, print a side-by-side table, write the results to `out` (JSON).
 
@@ -270,6 +296,7 @@ def run(out: str | Path = "bench.json", *, quick: bool = False, device: str | No
         "mcgru_scan": _scan_name(torch_device, sizes["hidden"]),
         "training_step": training,
         "inference": cases,
+        "startup_s": startup_seconds(sizes["repeats"]),
     }
     if gpu is not None:
         results["gpu"] = gpu
@@ -319,6 +346,8 @@ def format_table(results: dict) -> str:
             notes += f", analyses: {', '.join(entry['analysis_status'])}"
         lines.append(f"  {case:<9}  {entry['simulator_s_per_response']:>13.3e}  {surrogate}  "
                      f"{entry['speedup']:>9.3g}  {notes}")
+    lines += ["", f"start-up (a new process, median of {s['repeats']}; goal for mcgru --help: <= 1 s)"]
+    lines += [f"  {command:<20}  {seconds:.3f} s" for command, seconds in results["startup_s"].items()]
     if "gpu" in results:
         lines += ["", format_gpu_table(results["gpu"])]
     return "\n".join(lines)

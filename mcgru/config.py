@@ -83,8 +83,14 @@ class OptimConfig(Section):
 
 
 class TrainerConfig(Section):
-    """`trainer`: `lightning.pytorch.Trainer`'s own options, passed as they are
-    (`trainer_kwargs`), and ``patience`` of the EarlyStopping on val/loss."""
+    """`trainer`: the `lightning.pytorch.Trainer` options that a user sets, passed as they are
+    (`trainer_kwargs`), and ``patience`` of the EarlyStopping on val/loss.
+
+    Only these: mcgru sets the callbacks, the logger, the checkpointing and the progress bar
+    itself, and splits ``data.batch_size`` over the processes (`mcgru.layout`), which options
+    such as ``accumulate_grad_batches`` or ``limit_train_batches`` would silently change; any
+    other key is refused, naming these (`unknown_key`).
+    """
 
     patience: int = Field(30, ge=1)  # EarlyStopping, counted in validations
     max_epochs: int = Field(300, ge=1)
@@ -103,6 +109,16 @@ class TrainerConfig(Section):
     def trainer_kwargs(self) -> dict:
         """Keyword arguments of `lightning.pytorch.Trainer`: every field but `NOT_TRAINER_OPTIONS`."""
         return self.model_dump(exclude=set(self.NOT_TRAINER_OPTIONS))
+
+    @classmethod
+    def unknown_key(cls, key: str) -> str:
+        """Why ``trainer.<key>`` is refused: a Lightning Trainer option that mcgru does not pass
+        on (checked against the Trainer's signature), or no option at all."""
+        from lightning.pytorch import Trainer
+
+        if key in inspect.signature(Trainer.__init__).parameters:
+            return f"{key} is a Lightning Trainer option that mcgru does not pass on"
+        return f"{key} is no option of mcgru's trainer section nor of Lightning's Trainer"
 
     @field_validator("max_time")
     @classmethod
@@ -238,8 +254,9 @@ def _message(err: ValidationError, prefix: str) -> str:
     key = prefix + ".".join(str(part) for part in error["loc"] if not isinstance(part, int)
                             and part not in ("literal['auto']", "int", "list[int]"))
     if error["type"] == "extra_forbidden":
-        where, _, _ = key.rpartition(".")
-        return f"unknown config key {key!r}; valid keys{' under ' + where if where else ''}: {_keys(where, err)}"
+        where, _, name = key.rpartition(".")
+        why = f" ({TrainerConfig.unknown_key(name)})" if where == "trainer" else ""
+        return f"unknown config key {key!r}{why}; valid keys{' under ' + where if where else ''}: {_keys(where, err)}"
     if error["type"] == "missing":
         return f"config misses {key}"
     message = error["msg"].removeprefix("Value error, ")
