@@ -5,7 +5,8 @@ range, and a section is what its user's constructor takes (`DataConfig` ->
 `mcgru.data.CaseDataModule`, `OptimConfig` and the model -> `mcgru.lightning_module.SurrogateModule`,
 `TrainerConfig.trainer_kwargs()` -> `lightning.pytorch.Trainer` as they are). Adding a Trainer
 option is one field of `TrainerConfig`: YAML, ``--set trainer.<name>=``, the CLI flag
-``--<name>`` (`cli_trainer_flags`), the MLflow params and the Trainer all follow from it. The
+``--<name>`` (`cli_trainer_flags`), the MLflow params and the Trainer all follow from it; the
+README lists them by hand (tests/test_cli.py compares). Other Trainer keys are refused. The
 model section is made from the network's own keyword arguments (`model_schema`).
 
 Layers, later ones win, each a partial YAML mapping: the schema's defaults <-
@@ -110,8 +111,8 @@ class TrainerConfig(Section):
         """Keyword arguments of `lightning.pytorch.Trainer`: every field but `NOT_TRAINER_OPTIONS`."""
         return self.model_dump(exclude=set(self.NOT_TRAINER_OPTIONS))
 
-    @classmethod
-    def unknown_key(cls, key: str) -> str:
+    @staticmethod
+    def unknown_key(key: str) -> str:
         """Why ``trainer.<key>`` is refused: a Lightning Trainer option that mcgru does not pass
         on (checked against the Trainer's signature), or no option at all."""
         from lightning.pytorch import Trainer
