@@ -5,7 +5,8 @@ range, and a section is what its user's constructor takes (`DataConfig` ->
 `mcgru.data.CaseDataModule`, `OptimConfig` and the model -> `mcgru.lightning_module.SurrogateModule`,
 `TrainerConfig.trainer_kwargs()` -> `lightning.pytorch.Trainer` as they are). Adding a Trainer
 option is one field of `TrainerConfig`: YAML, ``--set trainer.<name>=``, the CLI flag
-``--<name>`` (`cli_trainer_flags`), the MLflow params and the Trainer all follow from it. The
+``--<name>`` (`cli_trainer_flags`), the MLflow params and the Trainer all follow from it; the
+README lists them by hand (tests/test_cli.py compares). Other Trainer keys are refused. The
 model section is made from the network's own keyword arguments (`model_schema`).
 
 Layers, later ones win, each a partial YAML mapping: the schema's defaults <-
@@ -37,7 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationErr
 from mcgru import home, resources
 from mcgru.data.cases import CASES, GROUND_MOTION_SETS, PRESETS, fixed_structure_names
 from mcgru.simulate.signature import SCALINGS
-from mcgru.models import MODELS, build_model
+from mcgru.models import MODEL_NAMES
 
 PRECISIONS = ("32-true", "16-mixed", "bf16-mixed", "16-true", "bf16-true", "64-true", 16, 32, 64)
 SCHEDULERS = ("none", "cosine", "plateau")
@@ -84,8 +85,14 @@ class OptimConfig(Section):
 
 
 class TrainerConfig(Section):
-    """`trainer`: `lightning.pytorch.Trainer`'s own options, passed as they are
-    (`trainer_kwargs`), and ``patience`` of the EarlyStopping on val/loss."""
+    """`trainer`: the `lightning.pytorch.Trainer` options that a user sets, passed as they are
+    (`trainer_kwargs`), and ``patience`` of the EarlyStopping on val/loss.
+
+    Only these: mcgru sets the callbacks, the logger, the checkpointing and the progress bar
+    itself, and splits ``data.batch_size`` over the processes (`mcgru.layout`), which options
+    such as ``accumulate_grad_batches`` or ``limit_train_batches`` would silently change; any
+    other key is refused, naming these (`unknown_key`).
+    """
 
     patience: int = Field(30, ge=1)  # EarlyStopping, counted in validations
     max_epochs: int = Field(300, ge=1)
@@ -104,6 +111,16 @@ class TrainerConfig(Section):
     def trainer_kwargs(self) -> dict:
         """Keyword arguments of `lightning.pytorch.Trainer`: every field but `NOT_TRAINER_OPTIONS`."""
         return self.model_dump(exclude=set(self.NOT_TRAINER_OPTIONS))
+
+    @staticmethod
+    def unknown_key(key: str) -> str:
+        """Why ``trainer.<key>`` is refused: a Lightning Trainer option that mcgru does not pass
+        on (checked against the Trainer's signature), or no option at all."""
+        from lightning.pytorch import Trainer
+
+        if key in inspect.signature(Trainer.__init__).parameters:
+            return f"{key} is a Lightning Trainer option that mcgru does not pass on"
+        return f"{key} is no option of mcgru's trainer section nor of Lightning's Trainer"
 
     @field_validator("max_time")
     @classmethod
@@ -154,8 +171,10 @@ class TrackingConfig(Section):
 def model_schema(name: str) -> type[Section]:
     """The `model` section of network ``name``: its ``name`` and the keyword arguments that
     `configs/models/<name>.yaml` exposes, typed by the network's constructor, defaulted by the file."""
-    if name not in MODELS:
-        raise ValueError(f"unknown model {name!r}; valid: {', '.join(MODELS)}")
+    from mcgru.models import MODELS
+
+    if name not in MODEL_NAMES:
+        raise ValueError(f"unknown model {name!r}; valid: {', '.join(MODEL_NAMES)}")
     defaults = _read(resources.config_path("models", f"{name}.yaml"))
     parameters = inspect.signature(MODELS[name].__init__).parameters
     unknown = sorted(set(defaults) - set(parameters))
@@ -209,15 +228,17 @@ def validate(raw: dict) -> Config:
     raw = copy.deepcopy(raw)
     model = raw.get("model")
     if not isinstance(model, dict) or "name" not in model:
-        raise ValueError(f"config misses model.name; valid: {', '.join(MODELS)}")
-    if model["name"] not in MODELS:
-        raise ValueError(f"model.name = {model['name']!r} is not valid; valid: {', '.join(MODELS)}")
+        raise ValueError(f"config misses model.name; valid: {', '.join(MODEL_NAMES)}")
+    if model["name"] not in MODEL_NAMES:
+        raise ValueError(f"model.name = {model['name']!r} is not valid; valid: {', '.join(MODEL_NAMES)}")
     schema = model_schema(model["name"])
     try:
         raw["model"] = schema.model_validate(model)
         config = Config.model_validate(raw)
     except ValidationError as err:
         raise ValueError(_message(err, "model." if not isinstance(raw["model"], Section) else "")) from None
+    from mcgru.models import build_model
+
     try:
         build_model(config.model.name, **config.network_kwargs)
     except ValueError as err:  # impossible sizes
@@ -236,8 +257,9 @@ def _message(err: ValidationError, prefix: str) -> str:
     key = prefix + ".".join(str(part) for part in error["loc"] if not isinstance(part, int)
                             and part not in ("literal['auto']", "int", "list[int]"))
     if error["type"] == "extra_forbidden":
-        where, _, _ = key.rpartition(".")
-        return f"unknown config key {key!r}; valid keys{' under ' + where if where else ''}: {_keys(where, err)}"
+        where, _, name = key.rpartition(".")
+        why = f" ({TrainerConfig.unknown_key(name)})" if where == "trainer" else ""
+        return f"unknown config key {key!r}{why}; valid keys{' under ' + where if where else ''}: {_keys(where, err)}"
     if error["type"] == "missing":
         return f"config misses {key}"
     message = error["msg"].removeprefix("Value error, ")
@@ -303,7 +325,7 @@ def load_config(case: str, model: str, preset: str = "paper", overrides: Iterabl
     """The merged, validated training config of ``case`` x ``model`` at ``preset``.
 
     Args:
-        case: one of `mcgru.data.CASES`. model: one of `mcgru.models.MODELS`.
+        case: one of `mcgru.data.CASES`. model: one of `mcgru.models.MODEL_NAMES`.
         preset: one of `mcgru.data.PRESETS` (data size and training length).
         overrides: ``key=value`` strings applied last (``--set``).
         tuned: apply the tuned config `<home>/tuned/<case>-<model>-<preset>.yaml` (`mcgru.home`)

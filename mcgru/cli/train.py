@@ -6,15 +6,14 @@ import sys
 
 from mcgru.cli import _common
 from mcgru.data.cases import CASES, PRESETS
-from mcgru.models import MODELS
+from mcgru.models import MODEL_NAMES
 
 
 def register(subparsers) -> None:
-    train = subparsers.add_parser("train", help="train a model and log one MLflow run",
-                                  description="Train MODEL on CASE and log one MLflow run.")
+    train = subparsers.add_parser("train", description="Train MODEL on CASE and log one MLflow run.")
     train.add_argument("case", choices=CASES)
     _common.config_arguments(train)
-    train.add_argument("--model", default="mcgru", choices=tuple(MODELS))
+    train.add_argument("--model", default="mcgru", choices=MODEL_NAMES)
     train.add_argument("--tuned", nargs="?", const=True, default=False, choices=PRESETS, metavar="STUDY_PRESET",
                        help="apply the best parameters of `mcgru tune`, <home>/tuned/<case>-<model>-<preset>.yaml "
                             "of the study on --preset, or on STUDY_PRESET (e.g. --tuned quick)")
