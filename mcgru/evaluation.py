@@ -34,8 +34,9 @@ class Evaluation:
         prediction: [N, T, R] predicted responses, every step.
         target: [N, T, R] simulated responses, NaN after each sample's valid steps.
         valid_steps: [N] valid leading steps of each sample (T for SDOF cases).
-        truncation_displacement: [N] |drift response| past which a history is truncated
-            (truncation drift x the drift's length), inf where the case has no truncation drift.
+        drift_length: [N, D] the length input of each of the simulator's drifts.
+        truncation_drift: [N] the drift ratio past which a history is truncated, inf where the
+            case has no truncation drift.
         status: [N] outcome codes (`mcgru.data.cache.STATUS`).
         ci: [N] correlation index of each sample.
         structure_id, record_id: [N] int; pga: [N] (g).
@@ -46,7 +47,8 @@ class Evaluation:
     prediction: np.ndarray
     target: np.ndarray
     valid_steps: np.ndarray
-    truncation_displacement: np.ndarray
+    drift_length: np.ndarray
+    truncation_drift: np.ndarray
     status: np.ndarray
     ci: np.ndarray
     structure_id: np.ndarray
@@ -69,7 +71,7 @@ class Evaluation:
         evaluation = cls(metrics=scores, signature=signature, **arrays)
         if len(signature.responses) > 1:
             scores.update(evaluation.response_scores(prefix))
-        if np.isfinite(evaluation.truncation_displacement).any():
+        if evaluation.truncates:
             scores.update(exceedance_scores(evaluation.exceeded, evaluation.predicted_exceeded, prefix))
         return evaluation
 
@@ -87,15 +89,21 @@ class Evaluation:
         return scores
 
     @property
+    def truncates(self) -> bool:
+        """The case truncates its histories at a drift (so exceedance is scored)."""
+        return bool(np.isfinite(self.truncation_drift).any())
+
+    @property
     def exceeded(self) -> np.ndarray:
         """[N] bool: the simulated drift passed the truncation drift (collapses included)."""
         return self.valid_steps < self.target.shape[1]
 
     @property
     def predicted_exceeded(self) -> np.ndarray:
-        """[N] bool: the predicted |drift response| passes the truncation displacement at some step."""
-        drift = self.signature.drift_index or 0  # without a drift the truncation displacement is inf
-        return np.abs(self.prediction[..., drift]).max(axis=1) > self.truncation_displacement
+        """[N] bool: the largest predicted |drift| passes the truncation drift at some step."""
+        lengths = {drift.length: self.drift_length[:, i] for i, drift in enumerate(self.signature.drifts)}
+        peak = np.abs(self.signature.drift_histories(self.prediction, lengths)).max(axis=(1, 2), initial=0.0)
+        return peak > self.truncation_drift
 
 
 def _one_device_trainer(accelerator: str) -> pl.Trainer:

@@ -37,7 +37,7 @@ def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame
         structures: `dm.structure_table("test")` rows (structure_id, name, label, inputs,
             features), one per structure.
     """
-    outcomes = bool(np.isfinite(evaluation.truncation_displacement).any())
+    outcomes = evaluation.truncates
     rows = []
     for structure in structures:
         mask = evaluation.structure_id == structure["structure_id"]

@@ -192,7 +192,7 @@ def synthetic_evaluation(offset: float, steps: int = 60) -> Evaluation:
     target[np.arange(steps)[None, :] >= valid[:, None]] = np.nan
     prediction = np.nan_to_num(target) + offset * (1 + structure_id[:, None]) * 1e-4
     return Evaluation(metrics={}, prediction=prediction[..., None], target=target[..., None], valid_steps=valid,
-                      truncation_displacement=np.full(6, np.inf), status=np.zeros(6, int),
+                      drift_length=np.zeros((6, 0)), truncation_drift=np.full(6, np.inf), status=np.zeros(6, int),
                       ci=np.linspace(0.9, 1.0, 6) - offset / 10, structure_id=structure_id,
                       record_id=record_id, pga=np.full(6, 0.5), signature=SDOF)
 

@@ -431,11 +431,11 @@ def test_scalers_are_fitted_on_the_training_split_only(smoke_dm, smoke_dir):
 def test_batches_hold_the_simulated_response_of_their_triple(smoke_dm):
     batch = next(iter(smoke_dm.test_dataloader()))
     assert set(batch) == {"ground_motion", "structure", "response", "mask", "status", "structure_id",
-                          "record_id", "pga", "truncation_displacement"}
+                          "record_id", "pga", "drift_length", "truncation_drift"}
     assert batch["ground_motion"].shape == batch["response"].shape == batch["mask"].shape == (5, 1500, 1)
     # an SDOF case has no truncation: every step is valid, every analysis ok
     assert batch["mask"].all() and (batch["status"] == 0).all()
-    assert torch.isinf(batch["truncation_displacement"]).all()
+    assert torch.isinf(batch["truncation_drift"]).all() and batch["drift_length"].shape == (5, 0)
     assert batch["structure"].shape == (5, 2) and batch["ground_motion"].dtype == torch.float32
     assert batch["structure_id"].dtype == batch["record_id"].dtype == torch.long
     assert smoke_dm.dt == 0.02 and smoke_dm.n_steps == 1500 and smoke_dm.case == "linear"

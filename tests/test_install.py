@@ -98,7 +98,7 @@ def recipe_files() -> dict[str, str]:
 
 
 def test_a_simulator_from_outside_mcgru_is_a_case_of_every_command(installed):
-    """The recipe's shear building (3 inputs, 3 features, 2 responses, a drift on a
+    """The recipe's shear building (3 inputs, 3 features, 2 responses, the drifts of both storeys on a
     "storey_height"), installed as a package beside the wheel, with its case in the working
     directory: data, train, predict, compare; and by its import path."""
     files = recipe_files()
@@ -134,7 +134,7 @@ def test_a_simulator_from_outside_mcgru_is_a_case_of_every_command(installed):
     structure = ["--mass", "3e5", "--stiffness", "1.2e8", "--input", "storey_height=3.2"]
     predicted = mcgru("predict", metrics["run_id"], "--record", "farfield/12a", "--pga", "0.3", *structure,
                       "--out", "mine.csv")
-    assert "floor_1: peak |x|" in predicted and "floor_2: peak |x|" in predicted and "drift (floor_1 / storey_height)" in predicted
+    assert "floor_1: peak |x|" in predicted and "floor_2: peak |x|" in predicted and "drift (floor_1 / storey_height, floor_2 - floor_1 / storey_height)" in predicted
     table = np.loadtxt(project / "mine.csv", delimiter=",", skiprows=1)
     assert (project / "mine.csv").read_text().startswith("time_s,ground_acceleration_m_s2,floor_1_m,floor_2_m")
     assert table.shape == (1500, 4) and np.isfinite(table).all()

@@ -85,7 +85,8 @@ def test_the_datamodule_serves_every_kept_history_with_its_mask(column_case):
     assert batch["mask"][..., 0].sum(dim=1).tolist() == valid.tolist()
     assert (batch["response"][~batch["mask"]] == 0).all()  # invalid steps hold 0, not NaN
     test_column = dm.structure_table("test")[0]["structure_id"]
-    assert batch["truncation_displacement"].tolist() == pytest.approx([0.05 * height[test_column]] * 3)
+    assert batch["drift_length"][:, 0].tolist() == pytest.approx([height[test_column]] * 3)
+    assert batch["truncation_drift"].tolist() == pytest.approx([0.05] * 3)
     assert dm.truncation_drift == 0.05
 
 
@@ -96,14 +97,14 @@ def test_masked_scores_equal_the_scores_of_the_valid_steps_by_hand():
     target = np.cumsum(rng.standard_normal((n, steps)), axis=1) * 1e-3
     prediction = target + 3e-4 * rng.standard_normal((n, steps))
     valid = np.array([40, 25, 7, 40, 12, 33])
-    limit = np.full(n, 0.008)
+    height, limit = 1.6, 0.005  # the drift ratio: 8 mm of displacement
     mask = np.arange(steps)[None, :] < valid[:, None]
     structure = np.array([0, 0, 0, 1, 1, 1])
     batch = {"ground_motion": torch.zeros(n, steps, 1), "structure": torch.zeros(n, 2),
              "response": torch.tensor(np.where(mask, target, 0.0), dtype=torch.float32)[..., None],
              "mask": torch.tensor(mask)[..., None], "status": torch.zeros(n, dtype=torch.long),
              "structure_id": torch.tensor(structure), "record_id": torch.arange(n),
-             "pga": torch.full((n,), 0.5), "truncation_displacement": torch.tensor(limit, dtype=torch.float32)}
+             "pga": torch.full((n,), 0.5), "drift_length": torch.full((n, 1), height), "truncation_drift": torch.full((n,), limit)}
 
     class Fixed(torch.nn.Module):
         def forward(self, ground_motion, structure):
@@ -122,7 +123,7 @@ def test_masked_scores_equal_the_scores_of_the_valid_steps_by_hand():
     assert np.isnan(result.target[~mask]).all() and result.valid_steps.tolist() == valid.tolist()
 
     exceeded = valid < steps
-    flagged = np.abs(prediction.astype(np.float32)).max(axis=1) > limit
+    flagged = np.abs(prediction.astype(np.float32)).max(axis=1) / height > limit
     assert result.metrics["test/exceed_tp"] == np.sum(exceeded & flagged)
     assert result.metrics["test/exceed_fn"] == np.sum(exceeded & ~flagged)
     assert result.metrics["test/exceed_fp"] == np.sum(~exceeded & flagged)

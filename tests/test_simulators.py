@@ -14,21 +14,23 @@ import numpy as np
 import pytest
 
 from mcgru import simulate
+from mcgru.evaluation import Evaluation
 from mcgru.simulate import Drift, Feature, Input, Response, Signature, runner
 from mcgru.simulate.linear import SIMULATOR as LINEAR
 
 
 def _signature(**changes) -> Signature:
     fields = dict(simulator="toy", inputs=(Input("span", "m"), Input("load", "N", bounds=(-1.0, 1.0))),
-                  features=(Feature("span", "m"),), responses=(Response("sway", "m"),), drift=Drift("sway", "span"))
+                  features=(Feature("span", "m"),), responses=(Response("sway", "m"),), drifts=(Drift("sway", "span"),))
     return Signature(**{**fields, **changes})
 
 
 @pytest.mark.parametrize("changes, message", [
     ({"inputs": (Input("span", "m"), Input("span", "m"))}, "inputs ['span', 'span'] name one twice"),
     ({"responses": ()}, "declares no responses"),
-    ({"drift": Drift("roof", "span")}, "drift response 'roof' is not one of its responses sway"),
-    ({"drift": Drift("sway", "height")}, "drift length 'height' is not one of its inputs span, load"),
+    ({"drifts": (Drift("roof", "span"),)}, "drift response 'roof' is not one of its responses sway"),
+    ({"drifts": (Drift("sway", "span", below="base"),)}, "drift below 'base' is not one of its responses sway"),
+    ({"drifts": (Drift("sway", "height"),)}, "drift length 'height' is not one of its inputs span, load"),
     ({"features": (Feature("span", "mm"),)}, "input and feature span differ in unit (m vs mm)"),
 ])
 def test_a_declaration_that_contradicts_itself_is_refused_naming_it(changes, message):
@@ -56,7 +58,7 @@ def test_the_paper_cases_declare_what_eq_4_feeds_the_network():
     column = simulate.get("column")
     assert [f.name for f in column.features] == [f.name for f in LINEAR.features] == ["mass", "stiffness"]
     assert [f.scaling for f in column.features] == ["log", "log"] and LINEAR.features[0].scaling == "linear"
-    assert column.drift == Drift("displacement", "height") and LINEAR.drift is None
+    assert column.drifts == (Drift("displacement", "height"),) and LINEAR.drifts == ()
     assert column.input_names == ("height", "axial_ratio") and column.inputs[0].table_column == "height_m"
 
 
@@ -81,6 +83,31 @@ def test_simulators_are_found_by_import_path_and_entry_point(monkeypatch):
     monkeypatch.setattr(simulate, "entry_points", lambda: {"frames": point})
     assert simulate.get("frames") is simulate.get("bouc_wen")
     assert simulate.names() == ("linear", "bouc_wen", "column", "frames")
+
+
+def test_inter_storey_drifts_are_the_floor_differences_over_their_storey_heights():
+    """Two floors, drifts u1 / h1 and (u2 - u1) / h2: the histories by hand, and the largest
+    |drift| is what the evaluation flags (a case's truncation drift of 1 %)."""
+    two_storeys = Signature(
+        "toy", inputs=(Input("h1", "m"), Input("h2", "m")), features=(Feature("h1", "m"),),
+        responses=(Response("floor_1", "m"), Response("floor_2", "m")),
+        drifts=(Drift("floor_1", "h1"), Drift("floor_2", "h2", below="floor_1")))
+    u1 = np.array([[0.0, 0.02, -0.03], [0.0, 0.01, 0.01]])  # [sample, step] m
+    u2 = np.array([[0.0, 0.05, -0.02], [0.0, 0.02, 0.04]])
+    h1, h2 = np.array([4.0, 3.0]), np.array([3.0, 2.5])
+    drifts = two_storeys.drift_histories(np.stack([u1, u2], axis=-1), {"h1": h1, "h2": h2})
+    np.testing.assert_allclose(drifts[..., 0], u1 / h1[:, None])
+    np.testing.assert_allclose(drifts[..., 1], (u2 - u1) / h2[:, None])
+    assert Drift("floor_2", "h2", below="floor_1").label == "floor_2 - floor_1 / h2"
+    assert Signature.from_dict(two_storeys.to_dict()) == two_storeys
+    # sample 0 peaks at 1.001 x (0.05 - 0.02) / 3 = 1.001 % < 1.01 %; sample 1 at its upper storey,
+    # (0.04 - 0.01) / 2.5 = 1.2 % (its first storey's 0.33 % alone would not be flagged)
+    evaluation = Evaluation(metrics={}, prediction=np.stack([u1, u2], axis=-1) * [[[1.001]], [[1.0]]],
+                            target=np.zeros((2, 3, 2)), valid_steps=np.array([3, 2]),
+                            drift_length=np.stack([h1, h2], axis=1), truncation_drift=np.full(2, 0.0101),
+                            status=np.zeros(2, int), ci=np.ones(2), structure_id=np.arange(2),
+                            record_id=np.zeros(2, int), pga=np.full(2, 0.5), signature=two_storeys)
+    assert evaluation.predicted_exceeded.tolist() == [False, True] and evaluation.exceeded.tolist() == [False, True]
 
 
 def test_derive_must_give_one_row_of_every_feature():

@@ -80,15 +80,17 @@ def report(signature, responses, inputs: dict | None, features: dict, dt: float)
     peak, residual = np.abs(responses).max(axis=0), np.abs(responses[-window:].mean(axis=0))  # [R]
     lines = [f"{r.name}: peak |x| {peak[i]:.4g} {r.unit}, residual {residual[i]:.4g} {r.unit}"
              for i, r in enumerate(signature.responses)]
-    if signature.drift is not None:
+    if signature.drifts:
         known = {**features, **(inputs or {})}
-        d, length = signature.drift_index, known.get(signature.drift.length)
-        if length is None:
-            lines.append(f"drift: give the inputs ({_common.flags(signature.input_names)}) to see "
-                         f"{signature.drift.response} / {signature.drift.length}")
+        lengths = {d.length: known.get(d.length) for d in signature.drifts}
+        labels = ", ".join(d.label for d in signature.drifts)
+        if None in lengths.values():
+            lines.append(f"drift: give the inputs ({_common.flags(signature.input_names)}) to see {labels}")
         else:
-            lines.append(f"drift ({signature.drift.response} / {signature.drift.length}): peak "
-                         f"{100 * peak[d] / length:.3g} %, residual {100 * residual[d] / length:.3g} %")
+            drift = signature.drift_histories(responses, lengths)  # [T, D]
+            peak_drift = np.abs(drift).max()
+            residual_drift = np.abs(drift[-window:].mean(axis=0)).max()
+            lines.append(f"drift ({labels}): peak {100 * peak_drift:.3g} %, residual {100 * residual_drift:.3g} %")
     return lines
 
 

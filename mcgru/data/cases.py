@@ -206,7 +206,7 @@ def load_case(case: str) -> dict:
         collapse = (simulator.get("params") or {}).get("collapse_drift", drift)
         if isinstance(drift, bool) or not isinstance(drift, (int, float)) or not 0 < drift <= collapse:
             _fail(path, "truncation_drift", f"must be a drift ratio in (0, collapse_drift = {collapse}], got {drift!r}")
-        if simulate.get(simulator["name"]).drift is None:
+        if not simulate.get(simulator["name"]).drifts:
             _fail(path, "truncation_drift", f"needs a simulator that declares a drift; {simulator['name']} does not")
 
     for name, structure_id in (config["fixed_structures"] or {}).items():

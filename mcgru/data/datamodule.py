@@ -16,8 +16,9 @@ float32 (0 on invalid steps); ``mask`` [B, T, 1] bool, True on the valid steps o
 response (all True for SDOF cases); ``structure_id`` [B] and ``record_id`` [B] long (the ``structure_id`` /
 ``record_id`` keys of `structure_table` / `record_table` of the batch's split); ``pga`` [B]
 float32 in g; ``status`` [B] long, the code of the analysis' outcome in
-`mcgru.data.cache.STATUS`; ``truncation_displacement`` [B] float32, the |drift response| past
-which a history is truncated (truncation drift x the drift's length input; inf without one).
+`mcgru.data.cache.STATUS`; ``drift_length`` [B, D] float32, the length input of each of the
+simulator's drifts (`mcgru.simulate.Signature.drift_histories`); ``truncation_drift`` [B]
+float32, the drift ratio past which a history is truncated (inf without one).
 """
 
 from __future__ import annotations
@@ -52,13 +53,14 @@ class CaseDataset(Dataset):
         responses: [N, T, R] float32 normalised responses of each triple, 0 after its valid steps.
         valid_steps: [N] number of valid leading steps of each sample.
         status: [N] outcome codes (`mcgru.data.cache.STATUS`).
-        truncation_displacement: [n_s] float32 truncation drift x length, inf where none.
+        drift_lengths: [n_s, D] float32 the length input of each declared drift (m), per structure.
+        truncation_drift: the case's truncation drift (a ratio), inf where it has none.
     """
 
     def __init__(self, records, structures, pga_g, cells, responses, valid_steps, status,
-                 truncation_displacement):
+                 drift_lengths, truncation_drift: float):
         self.records, self.structures, self.pga_g = records, structures, np.asarray(pga_g, np.float32)
-        self.truncation_displacement = truncation_displacement
+        self.drift_lengths, self.truncation_drift = drift_lengths, torch.tensor(truncation_drift, dtype=torch.float32)
         self.cells, self.responses = cells, responses
         self.valid_steps, self.status = valid_steps, status
         self._steps = torch.arange(responses.shape[1])
@@ -78,7 +80,8 @@ class CaseDataset(Dataset):
             "structure_id": torch.tensor(s, dtype=torch.long),
             "record_id": torch.tensor(r, dtype=torch.long),
             "pga": torch.tensor(pga, dtype=torch.float32),
-            "truncation_displacement": torch.tensor(self.truncation_displacement[s]),
+            "drift_length": torch.from_numpy(self.drift_lengths[s]),  # [D]
+            "truncation_drift": self.truncation_drift,
         }
 
 
@@ -108,13 +111,10 @@ def _read_split(path, split: str) -> dict:
         }
 
 
-def _truncation_displacement(split: dict) -> np.ndarray:
-    """[n_s] float32: truncation drift x the drift's length input per structure (the |drift
-    response| past which a history is cut), inf when the case has none."""
-    n_structures = len(split["structures"])
-    if split["truncation_drift"] is None:
-        return np.full(n_structures, np.inf, dtype=np.float32)
-    return (split["truncation_drift"] * split["inputs"][split["signature"].drift.length]).astype(np.float32)
+def _drift_lengths(split: dict) -> np.ndarray:
+    """[n_s, D] float32: per structure the length input of each of the simulator's drifts."""
+    lengths = [split["inputs"][drift.length] for drift in split["signature"].drifts]
+    return np.stack(lengths, axis=1).astype(np.float32) if lengths else np.zeros((len(split["structures"]), 0), np.float32)
 
 
 class CaseDataModule(pl.LightningDataModule):
@@ -192,7 +192,8 @@ class CaseDataModule(pl.LightningDataModule):
                 responses=np.nan_to_num(sc.normalize("response", data.pop("responses")).astype(np.float32)),
                 valid_steps=data["valid_steps"],
                 status=data["status"],
-                truncation_displacement=_truncation_displacement(data),
+                drift_lengths=_drift_lengths(data),
+                truncation_drift=np.inf if data["truncation_drift"] is None else data["truncation_drift"],
             )  # the physical responses are dropped: one copy per sample in memory
 
     def train_ranges(self) -> dict:

@@ -61,7 +61,8 @@ class Simulator:
             array [n] in its unit (`Input`: name, unit, bounds, structure-table column).
         features: what the network is fed about a structure (`Feature`: name, unit, scaling).
         responses: the histories each analysis gives (`Response`: name, unit), in order.
-        drift: which response divided by which length input is the drift (`Drift`), or None.
+        drift: which response (less the one below it) divided by which length input is a
+            drift (`Drift`): one, several (a frame's storeys: the largest counts) or None.
         simulate_iter: ``(ground_acceleration [n, T], dt, **inputs, **options)`` -> an iterator
             of `Result`, exactly one per row, in any order; inputs are checked (ValueError naming
             the argument) before any analysis runs.
@@ -85,7 +86,7 @@ class Simulator:
     simulate_iter: Callable[..., Iterator[Result]]
     derive: Callable[..., np.ndarray]
     sources: tuple[str, ...]
-    drift: Drift | None = None
+    drift: Drift | tuple[Drift, ...] | None = None
     model_options: tuple[str, ...] = ()
     examples: Mapping[str, tuple[float, ...]] = dataclasses.field(default_factory=dict)
     example_pga_g: float = 0.5
@@ -93,7 +94,7 @@ class Simulator:
     distributed: bool = False
 
     def __post_init__(self):
-        self.signature()  # names, units and the drift checked when the simulator is made
+        self.signature()  # names, units and the drifts checked when the simulator is made
 
     @property
     def input_names(self) -> tuple[str, ...]:
@@ -101,8 +102,13 @@ class Simulator:
 
     def signature(self, model_options: Mapping | None = None) -> Signature:
         """Its `Signature`, with the model options (plain containers) its features depend on."""
-        return Signature(self.name, tuple(self.inputs), tuple(self.features), tuple(self.responses), self.drift,
+        return Signature(self.name, tuple(self.inputs), tuple(self.features), tuple(self.responses), self.drifts,
                          dict(model_options or {}))
+
+    @property
+    def drifts(self) -> tuple[Drift, ...]:
+        """The declared drifts as a tuple (none, one or several)."""
+        return () if self.drift is None else (self.drift,) if isinstance(self.drift, Drift) else tuple(self.drift)
 
     def features_of(self, inputs: Mapping[str, np.ndarray], options: Mapping) -> np.ndarray:
         """[n, F] float64 features of structures {input: [n]} (``options``: the case's simulator

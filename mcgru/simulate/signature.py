@@ -8,8 +8,10 @@ figures and metric names, the flags of `mcgru predict` and `mcgru simulate`).
   simulator (paper eq. 4: mass kg and stiffness N/m), with the scaling that maps it to [-1, 1].
 * `Response`: one output history, e.g. the displacement of a floor (m); the network's head
   predicts every response.
-* `Drift`: which response, divided by which length input, is the drift that truncates a history
-  (the case's ``truncation_drift``) and that exceedance is scored on.
+* `Drift`: which response (less the one ``below`` it, for an inter-storey drift), divided by
+  which length input, is a drift. A simulator declares none, one (the column's top
+  displacement over its height) or several (a frame's storeys); the largest |drift| of a step
+  is what truncates a history (the case's ``truncation_drift``) and what exceedance is scored on.
 
 `Signature` gathers them with the simulator's name and the model options the features depend
 on; `Signature.to_dict` is plain containers (a dataset attribute, a checkpoint's
@@ -21,6 +23,8 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
+
+import numpy as np
 
 SCALINGS = ("linear", "log")
 """How a feature is mapped to [-1, 1]: min-max of the value, or of its logarithm."""
@@ -90,22 +94,29 @@ class Response:
 
 @dataclasses.dataclass(frozen=True)
 class Drift:
-    """The drift: response ``response`` divided by the length input ``length``."""
+    """A drift ratio: (response ``response`` - response ``below``) / input ``length``; without
+    ``below`` the response itself (relative to the ground) over the length."""
 
     response: str
     length: str
+    below: str | None = None
+
+    @property
+    def label(self) -> str:
+        """``"floor_2 - floor_1 / storey_height"``, ``"displacement / height"``."""
+        return f"{self.response}{f' - {self.below}' if self.below else ''} / {self.length}"
 
 
 @dataclasses.dataclass(frozen=True)
 class Signature:
-    """A simulator's inputs, features, responses and drift, and the model options its features
+    """A simulator's inputs, features, responses and drifts, and the model options its features
     were derived with (plain containers)."""
 
     simulator: str
     inputs: tuple[Input, ...]
     features: tuple[Feature, ...]
     responses: tuple[Response, ...]
-    drift: Drift | None = None
+    drifts: tuple[Drift, ...] = ()
     model_options: Mapping = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
@@ -120,12 +131,13 @@ class Signature:
             if feature.name in units and units[feature.name] != feature.unit:
                 raise ValueError(f"simulator {self.simulator}: input and feature {feature.name} differ in unit "
                                  f"({units[feature.name]} vs {feature.unit}): one name is one quantity")
-        if self.drift is not None:
-            if self.drift.response not in self.response_names:
-                raise ValueError(f"simulator {self.simulator}: drift response {self.drift.response!r} is not "
-                                 f"one of its responses {', '.join(self.response_names)}")
-            if self.drift.length not in self.input_names:
-                raise ValueError(f"simulator {self.simulator}: drift length {self.drift.length!r} is not "
+        for drift in self.drifts:
+            for kind, name in (("response", drift.response), ("below", drift.below)):
+                if name is not None and name not in self.response_names:
+                    raise ValueError(f"simulator {self.simulator}: drift {kind} {name!r} is not "
+                                     f"one of its responses {', '.join(self.response_names)}")
+            if drift.length not in self.input_names:
+                raise ValueError(f"simulator {self.simulator}: drift length {drift.length!r} is not "
                                  f"one of its inputs {', '.join(self.input_names)}")
 
     @property
@@ -140,15 +152,24 @@ class Signature:
     def response_names(self) -> tuple[str, ...]:
         return tuple(item.name for item in self.responses)
 
-    @property
-    def drift_index(self) -> int | None:
-        """Index of the drift response in `responses`, None without a drift."""
-        return None if self.drift is None else self.response_names.index(self.drift.response)
+    def drift_histories(self, responses, lengths: Mapping) -> np.ndarray:
+        """The declared drifts' histories [.., T, D] (signed ratios) of ``responses`` [.., T, R],
+        with ``lengths`` {length input: value or [..]} (one per leading index); [.., T, 0]
+        without drifts."""
+        responses = np.asarray(responses, dtype=np.float64)
+        histories = []
+        for drift in self.drifts:
+            relative = responses[..., self.response_names.index(drift.response)]
+            if drift.below is not None:
+                relative = relative - responses[..., self.response_names.index(drift.below)]
+            histories.append(relative / np.asarray(lengths[drift.length], dtype=np.float64)[..., None])
+        return np.stack(histories, axis=-1) if histories else np.zeros((*responses.shape[:-1], 0))
 
     @property
     def headline(self) -> int:
-        """The response the figures show: the drift response, else the first."""
-        return self.drift_index or 0
+        """The response the figures show: that of the first drift (the column's top, a frame's
+        first storey), else the first."""
+        return self.response_names.index(self.drifts[0].response) if self.drifts else 0
 
     def check_inputs(self, values: Mapping[str, float]) -> dict[str, float]:
         """{input: float} of exactly the inputs, each within its bounds; ValueError naming the
@@ -175,7 +196,7 @@ class Signature:
                            for i in self.inputs],
                 "features": [dataclasses.asdict(f) for f in self.features],
                 "responses": [dataclasses.asdict(r) for r in self.responses],
-                "drift": None if self.drift is None else dataclasses.asdict(self.drift),
+                "drifts": [dataclasses.asdict(d) for d in self.drifts],
                 "model_options": dict(self.model_options)}
 
     @classmethod
@@ -184,13 +205,13 @@ class Signature:
                    inputs=tuple(Input(i["name"], i["unit"], tuple(i["bounds"])) for i in content["inputs"]),
                    features=tuple(Feature(**f) for f in content["features"]),
                    responses=tuple(Response(**r) for r in content["responses"]),
-                   drift=None if content.get("drift") is None else Drift(**content["drift"]),
+                   drifts=tuple(Drift(**d) for d in content["drifts"]),
                    model_options=dict(content.get("model_options") or {}))
 
     def same_quantities(self, other: Signature) -> bool:
-        """The same inputs, features, responses and drift by name and unit (bounds, options and
+        """The same inputs, features, responses and drifts by name and unit (bounds, options and
         the simulator's name aside): what a trained network and a dataset must share."""
         def quantities(s):
             return ([(i.name, i.unit) for i in s.inputs], [(f.name, f.unit) for f in s.features],
-                    [(r.name, r.unit) for r in s.responses], s.drift)
+                    [(r.name, r.unit) for r in s.responses], s.drifts)
         return quantities(self) == quantities(other)

@@ -211,14 +211,14 @@ def _cells(spec: DatasetSpec) -> dict[str, np.ndarray]:
     return out
 
 
-def _checked(spec, responses, status, reason, lengths, drift_index):
+def _checked(spec, responses, status, reason, lengths):
     """Simulated rows as stored: float32 responses [n, T, R] (NaN after each row's valid steps),
     status and reason [n].
 
     "ok" rows must be finite and "collapsed" rows a finite prefix (else they become "failed");
-    both are then cut at the first step whose |drift| (response ``drift_index`` / ``lengths`` [n])
-    passes ``truncation_drift`` (unused when the case has no truncation drift). "failed" and
-    "timeout" rows are NaN.
+    both are then cut at the first step whose largest |drift| (the simulator's declared drifts,
+    with ``lengths`` {length input: [n]}) passes ``truncation_drift`` (unused when the case has
+    no truncation drift). "failed" and "timeout" rows are NaN.
     """
     responses = np.array(responses, dtype=np.float32)
     status, reason = np.array(status, dtype=object), np.array(reason, dtype=object)
@@ -232,8 +232,8 @@ def _checked(spec, responses, status, reason, lengths, drift_index):
     status[broken], reason[broken] = "failed", "non-finite response"
     keep = np.isin(status, KEPT_STATUS)
     if spec.truncation_drift is not None:
-        beyond = (np.abs(responses[:, :, drift_index])
-                  > spec.truncation_drift * np.asarray(lengths, dtype=np.float64)[:, None])
+        drifts = spec.simulator_contract().signature().drift_histories(responses, lengths)  # [n, T, D]
+        beyond = (np.abs(drifts) > spec.truncation_drift).any(axis=2)
         first = np.where(beyond.any(axis=1), np.argmax(beyond, axis=1), responses.shape[1])
         prefix = np.minimum(prefix, first)
     steps = np.arange(responses.shape[1])
@@ -287,8 +287,8 @@ def _simulate_resumable(spec, records, inputs, cells, parts_dir, progress, on_ch
 
     def save(rows, responses, status, reason):
         rows = np.asarray(rows, dtype=np.int64)
-        lengths = None if signature.drift is None else inputs[signature.drift.length][everything[rows, 0]]
-        responses, status, reason = _checked(spec, responses, status, reason, lengths, signature.drift_index)
+        lengths = {d.length: inputs[d.length][everything[rows, 0]] for d in signature.drifts}
+        responses, status, reason = _checked(spec, responses, status, reason, lengths)
         part = parts_dir / f"part-{next(next_number):05d}.npz"
         tmp = part.with_name(part.stem + ".tmp.npz")
         np.savez(tmp, rows=rows, responses=responses, status=status, reason=reason)

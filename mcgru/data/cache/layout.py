@@ -42,10 +42,11 @@ import numpy as np
 from mcgru import simulate
 from mcgru.data.cases import SPLITS
 
-FORMAT_VERSION = "3"
+FORMAT_VERSION = "4"
 """Version of the file layout above and of the order of the samples; enters the hash (bump it when
 either changes). 3: the simulator's declared features [n_s, F] and responses [n, T, R], their
-names and units (``signature``), the inputs under ``/inputs``."""
+names and units (``signature``), the inputs under ``/inputs``. 4: the signature lists its drifts
+(several, inter-storey ones too)."""
 
 STATUS = simulate.STATUSES
 """Analysis outcomes, stored as int8 codes (index into this tuple)."""

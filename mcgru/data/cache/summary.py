@@ -41,8 +41,9 @@ def summarize(path: Path) -> dict:
     of analyses, counts per `OUTCOMES`, and per response the range of peak |response| over the
     kept histories' valid steps and of residual (|mean of the last `RESIDUAL_WINDOW_S`|) over the
     complete "ok" ones (``peak``, ``residual``: {response: [min, max]} in its unit); where the
-    simulator declares a drift also as drift, % of its length (``peak_drift_pct``,
-    ``residual_drift_pct``).
+    simulator declares drifts also the largest of them, % (``peak_drift_pct``,
+    ``residual_drift_pct``: the peak |drift| over the drifts and steps, the largest |residual
+    drift|).
     """
     with h5py.File(path, "r") as f:
         signature = simulate.Signature.from_dict(json.loads(f.attrs["signature"]))
@@ -65,7 +66,8 @@ def summarize(path: Path) -> dict:
                 rows = cells[:, 0] == s
                 peak = (np.nanmax(np.abs(responses[rows & kept]), axis=1) if (rows & kept).any()
                         else np.zeros((0, len(signature.responses))))  # [n_kept, R]
-                residual = np.abs(np.mean(responses[rows & (outcome == "ok")][:, -window:], axis=1))
+                complete = responses[rows & (outcome == "ok")]
+                residual = np.abs(np.mean(complete[:, -window:], axis=1))
                 entry = {"structure": str(ids[s]), "split": split,
                          "inputs": {name: float(values[s]) for name, values in inputs.items()},
                          "features": {name: float(features[s, i]) for i, name in enumerate(signature.feature_names)},
@@ -74,10 +76,14 @@ def summarize(path: Path) -> dict:
                          "peak": {name: _range(peak[:, r]) for r, name in enumerate(signature.response_names)},
                          "residual": {name: _range(residual[:, r])
                                       for r, name in enumerate(signature.response_names)}}
-                if signature.drift is not None:
-                    length, d = inputs[signature.drift.length][s], signature.drift_index
-                    entry["peak_drift_pct"] = _range(100 * peak[:, d] / length)
-                    entry["residual_drift_pct"] = _range(100 * residual[:, d] / length)
+                if signature.drifts:
+                    lengths = {name: values[s] for name, values in inputs.items()}
+                    drift = signature.drift_histories(responses[rows & kept], lengths)  # [n_kept, T, D]
+                    peak_drift = np.nanmax(np.abs(drift), axis=(1, 2)) if len(drift) else np.zeros(0)
+                    residual_drift = np.abs(np.mean(signature.drift_histories(complete, lengths)[:, -window:],
+                                                    axis=1)).max(axis=1, initial=0.0)
+                    entry["peak_drift_pct"] = _range(100 * peak_drift)
+                    entry["residual_drift_pct"] = _range(100 * residual_drift)
                 summary["structures"].append(entry)
     return summary
 
@@ -95,17 +101,19 @@ def load_summary(path: Path) -> dict:
 
 def format_summary(summary: dict) -> str:
     """A plain-text table of `summarize`'s output (what `mcgru data` prints): per structure its
-    inputs, the outcome counts, and the peak and residual of every response (as drift, %, for
-    the drift response when the simulator declares one)."""
+    inputs, the outcome counts, the peak and residual of every response, and of the largest
+    drift (%) where the simulator declares drifts (one drift of a response over a length, the
+    column's, stands for that response)."""
     def fmt_range(r, digits=3):
         return "-" if r is None else f"{r[0]:.{digits}g}..{r[1]:.{digits}g}"
 
     signature = simulate.Signature.from_dict(summary["signature"])
-    drift = signature.drift.response if signature.drift is not None else None
+    drifts = signature.drifts
+    as_drift = drifts[0].response if len(drifts) == 1 and drifts[0].below is None else None
     columns = [with_unit(i.name, i.unit) for i in signature.inputs]
-    ranges = [label for r in signature.responses if r.name != drift
+    ranges = [label for r in signature.responses if r.name != as_drift
               for label in (with_unit(f"peak {r.name}", r.unit), with_unit(f"residual {r.name}", r.unit))]
-    ranges += ["peak drift %", "residual drift %"] if drift else []
+    ranges += ["peak drift %", "residual drift %"] if drifts else []
     widths = [max(9, len(c)) for c in columns]
     range_widths = [max(18, len(label)) for label in ranges]
     header = (f"{'split':5} {'structure':12} " + " ".join(f"{c:>{w}}" for c, w in zip(columns, widths))
@@ -113,8 +121,8 @@ def format_summary(summary: dict) -> str:
               + " ".join(f"{label:{w}}" for label, w in zip(ranges, range_widths)))
     lines = [header.rstrip()]
     for s in summary["structures"]:
-        values = [s[kind][r.name] for r in signature.responses if r.name != drift for kind in ("peak", "residual")]
-        if drift:
+        values = [s[kind][r.name] for r in signature.responses if r.name != as_drift for kind in ("peak", "residual")]
+        if drifts:
             values += [s["peak_drift_pct"], s["residual_drift_pct"]]
         lines.append((
             f"{s['split']:5} {s['structure']:12} "
