@@ -25,7 +25,7 @@ from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME
 
 from mcgru import checkpoints, descriptions, reports, tracking
 from mcgru.config import TrackingConfig, apply_overrides, load_config, merge, parse_override, print_config, section
-from mcgru.data.cases import fixed_structure_names
+from mcgru.data.cases import fixed_structure_names, load_case
 from mcgru.evaluation import Evaluation, evaluate
 from mcgru.training import datamodule, train
 from mcgru.units import common_unit, display, squared
@@ -89,7 +89,10 @@ def compare(case: str, preset: str = "paper", *, overrides=(), models=PAPER_MODE
     parent = _open_parent(store, first.tracking.experiment, case, preset, fixed)
     compared, dm = [], None
     try:
-        for model, config in configs.items():
+        for number, (model, config) in enumerate(configs.items(), 1):
+            on = (f"the fixed structure {_fixed_text(case, fixed)}" if model in FIXED_STRUCTURE_MODELS
+                  else f"the {TRAINING_STRUCTURES}")
+            _heading(f"training {model} on {on}", number, len(configs))
             result = train(config, parent_run_id=parent)
             module = checkpoints.load(tracking.download(store, result["run_id"], tracking.CHECKPOINT_ARTIFACT))
             dm = datamodule(config, scalers=module.scalers, fixed_structure=fixed)
@@ -145,7 +148,9 @@ def compare_runs(run_ids, *, overrides=(), fixed_structure: str | None = None,
                              f"{config.data.fixed_structure!r} only, not on {fixed!r}")
     labels = _labels({run_id: config.model.name for run_id, config in configs.items()})
     compared, dm = [], None
-    for run_id, config in configs.items():
+    for number, (run_id, config) in enumerate(configs.items(), 1):
+        _heading(f"scoring {labels[run_id]} (run {run_id}) on the test records of the fixed structure "
+                 f"{_fixed_text(first.case, fixed)}", number, len(configs))
         module = checkpoints.load(tracking.download(store, run_id, tracking.CHECKPOINT_ARTIFACT))
         dm = datamodule(config, scalers=module.scalers, fixed_structure=fixed)
         evaluation = evaluate(module, dm, prefix=PREFIX, accelerator=config.trainer.accelerator)
@@ -175,6 +180,16 @@ def _fixed_structure(case: str, fixed_structure: str | None) -> str:
     if fixed not in names:
         raise ValueError(f"unknown fixed structure {fixed!r}; valid: {', '.join(names)}")
     return fixed
+
+
+def _fixed_text(case: str, fixed: str) -> str:
+    """``baseline (test/2)``: a fixed structure's name and the structure it is."""
+    return f"{fixed} ({load_case(case)['fixed_structures'][fixed]})"
+
+
+def _heading(text: str, number: int, total: int) -> None:
+    """``training gru on ... (1 of 3)``: which model of a comparison the lines below are about."""
+    print(f"{text} ({number} of {total})", flush=True)
 
 
 def _check_same_test_set(configs: dict, case: str | None) -> None:

@@ -145,6 +145,9 @@ def test_compare_runs_builds_the_same_comparison_from_existing_runs_without_trai
     assert main(["compare", "--runs", *ids, *sets]) == 0
     printed = capsys.readouterr()
     assert "MAE (mm)" in printed.out and "compare/mae_ranking.png" in printed.err
+    assert [line for line in printed.out.splitlines() if line.startswith("scoring ")] == [
+        f"scoring {m} (run {i}) on the test records of the fixed structure baseline (table2/53) ({n} of 3)"
+        for n, (m, i) in enumerate(zip(MODELS, ids), 1)]
     after = {r.info.run_id: r for r in client.search_runs([experiment])}
     [new] = set(after) - set(before)  # one run more, the comparison: nothing was trained
     parent = after[new]
