@@ -19,11 +19,14 @@ Model (units inside OpenSees: N, m, s, Pa):
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import dataclasses
 import functools
 import importlib.util
 import math
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -40,6 +43,7 @@ def import_opensees():
     former cannot find the latter, so the plain import fails with "Failed to import openseespy".
     Loading the bundled BLAS globally first lets the dynamic linker resolve it; nothing for the
     user to set. On other platforms (no ``openseespylinux``) this is a plain import.
+    The process's exit is silenced too (`_silence_exit_message`).
     """
     spec = importlib.util.find_spec("openseespylinux")
     if spec is not None and spec.submodule_search_locations:
@@ -48,7 +52,20 @@ def import_opensees():
             ctypes.CDLL(str(blas), mode=ctypes.RTLD_GLOBAL)
     import openseespy.opensees as ops
 
+    atexit.register(_silence_exit_message)
     return ops
+
+
+def _silence_exit_message() -> None:
+    """OpenSees writes "Process 0 Terminating" to stderr (C level) as a process that loaded it
+    exits, after Python's exit handlers, one line per worker process and one for the parent of a
+    column dataset: point this process's stderr (fd 2) at /dev/null once what Python wrote is
+    flushed. Run at exit (`atexit`, before the handlers registered before OpenSees was loaded,
+    which write nothing in mcgru's processes)."""
+    sys.stderr.flush()
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
+    os.close(devnull)
 
 
 @dataclasses.dataclass(frozen=True)
