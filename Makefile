@@ -16,6 +16,8 @@ TUNED   ?=
 SET     ?=
 RUNS    ?=
 VENV    ?= .venv
+# make ui: the local store the UI serves (default: mcgru's own, as `mcgru train` uses it)
+UI_STORE ?=
 # make server: the shared MLflow tracking server (README "Beyond one machine")
 SERVER_STORE     ?= sqlite:///mlruns/mlflow.db
 SERVER_ARTIFACTS ?= ./mlruns/artifacts
@@ -70,12 +72,8 @@ tune: $(STAMP) ## Optuna study, 2 workers for 1 h 55 min on the quick preset: ma
 	$(MCGRU) tune $(CASE) --model $(MODEL) --preset $(TUNE_PRESET) $(if $(TRIALS),--trials $(TRIALS)) \
 		$(if $(TIMEOUT),--timeout $(TIMEOUT)) --workers $(WORKERS)
 
-ui: $(STAMP) ## open the MLflow UI on 127.0.0.1 over ./mlruns
-	@$(PY) -c 'from mcgru import tracking; from mcgru.config import TrackingConfig; \
-		store = tracking.Store.from_config(TrackingConfig()); \
-		print("open", tracking.ui_url(store.tracking_uri, store.experiment_id("mcgru")), "(model-training mode)")'
-	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db \
-		--default-artifact-root ./mlruns/artifacts --host 127.0.0.1 --port 5000
+ui: $(STAMP) ## the MLflow UI on 127.0.0.1:5000 over mcgru's store, or UI_STORE=sqlite:///... as train prints
+	@$(PY) -c 'import sys; from mcgru import terminal; terminal.serve_ui(sys.argv[1] or None)' "$(UI_STORE)"
 
 .PHONY: ui-check
 ui-check: $(STAMP) ## the MLflow UI in headless Chromium (a smoke comparison) -> screenshots in ui-check/

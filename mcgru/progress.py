@@ -2,7 +2,7 @@
 
 `EpochLine` prints, on global rank 0, with or without a terminal (nohup, SLURM, CI, a pipe)::
 
-    epoch  3/40  train/loss 0.01234  val/r2 0.851  val/mae 2.31 mm  elapsed 5m12s  eta 31m05s
+    epoch  3/40  train/loss 0.01234 (-)  val/r2 0.851 (-)  val/mae 2.31 mm  elapsed 5m12s  eta 31m05s
 
 `RunProgressBar` is Lightning's tqdm bar with that ETA of the whole run (``run_eta``) in its
 postfix. Both time the epochs of this process only (a resumed run's earlier epochs are not
@@ -18,8 +18,8 @@ import lightning.pytorch as pl
 from lightning.pytorch.callbacks import Timer, TQDMProgressBar
 from lightning.pytorch.callbacks.progress.tqdm_progress import Tqdm
 
+from mcgru import terminal
 from mcgru.metrics import TRAIN_LOSS, VAL_MAE, VAL_R2
-from mcgru.units import common_unit, display
 
 __all__ = ["EpochLine", "RunProgressBar", "callbacks", "eta_seconds", "format_duration", "plan"]
 
@@ -80,9 +80,9 @@ def plan(trainer: pl.Trainer) -> str:
 
 class EpochLine(pl.Callback):
     """Prints one flushed line per epoch to stdout on global rank 0: epoch N/max_epochs,
-    `train/loss` (1), `val/r2` (1) and `val/mae` (in the responses' unit, metres as mm) of that
-    epoch, elapsed time, run ETA; led by `label` when given (the run's name, so the lines of
-    trials that share a terminal can be told apart)."""
+    `train/loss` (-), `val/r2` (-) and `val/mae` (in the responses' unit, metres as mm) of that
+    epoch, each with its unit (`mcgru.terminal.metric`), elapsed time, run ETA; led by `label`
+    when given (the run's name, so the lines of trials that share a terminal can be told apart)."""
 
     def __init__(self, label: str | None = None):
         self.clock, self.label = RunClock(), label
@@ -102,12 +102,11 @@ class EpochLine(pl.Callback):
         if not trainer.is_global_zero:
             return
         epoch, total, metrics = trainer.current_epoch + 1, trainer.max_epochs, trainer.callback_metrics
-        parts = [f"epoch {epoch:>{len(str(total))}}/{total}",
-                 f"{TRAIN_LOSS} {float(metrics[TRAIN_LOSS]):.4g}"]
+        parts = [f"epoch {epoch:>{len(str(total))}}/{total}", terminal.metric(TRAIN_LOSS, float(metrics[TRAIN_LOSS]))]
         if self.validated_epoch == trainer.current_epoch:
-            factor, shown = display(common_unit(r.unit for r in pl_module.signature.responses))
-            parts += [f"{VAL_R2} {float(metrics[VAL_R2]):.3f}",
-                      f"{VAL_MAE} {float(metrics[VAL_MAE]) * factor:.3g} {shown}"]
+            signature = pl_module.signature  # the unit of the responses
+            parts += [terminal.metric(VAL_R2, float(metrics[VAL_R2]), signature, ".3f"),
+                      terminal.metric(VAL_MAE, float(metrics[VAL_MAE]), signature, ".3g")]
         else:
             parts.append("val not run this epoch")
         parts += [f"elapsed {format_duration(self.clock.elapsed())}", f"eta {self.clock.eta(trainer, epoch)}"]

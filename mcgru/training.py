@@ -22,7 +22,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-from mcgru import checkpoints, layout, memory, progress, tracking
+from mcgru import checkpoints, layout, memory, progress, terminal, tracking
 from mcgru.config import Config, load_config, validate
 from mcgru.data import CaseDataModule
 from mcgru.evaluation import evaluate
@@ -124,6 +124,7 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
         Interrupted: SIGINT or SIGTERM stopped the fit (the run is marked KILLED).
     """
     config = config if isinstance(config, Config) else validate(config)
+    terminal.quiet()  # one Lightning banner per process, here too (tuner workers, scripts)
     memory.keep_freed_memory()  # each step reuses the last one's blocks (mcgru.memory)
     store = tracking.Store.from_config(config)
     pl.seed_everything(config.seed, workers=True, verbose=False)
@@ -133,16 +134,16 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
     # every epoch, for --resume (save_last=True writes only when the best improves, Lightning 2.6)
     latest = ModelCheckpoint(filename=LAST_CHECKPOINT.removesuffix(".ckpt"), monitor=None, save_top_k=1,
                              enable_version_counter=False)
-    terminal = sys.stderr.isatty()  # the bar on a terminal; one line per epoch on stdout always
+    on_terminal = sys.stderr.isatty()  # the bar on a terminal; one line per epoch on stdout always
     trainer = pl.Trainer(
         **{**config.trainer.trainer_kwargs(), **layout.trainer_layout(config.trainer, config.data.batch_size)},
         logger=False,
         callbacks=[checkpoint, latest, EarlyStopping(VAL_LOSS, patience=config.trainer.patience),
                    StopOnNonFiniteLoss(), StopOnSignal(), memory.KeepFreedMemory(),
-                   *progress.callbacks(bar=terminal, label=run_name),
+                   *progress.callbacks(bar=on_terminal, label=run_name),
                    *extra_callbacks],
         default_root_dir=store.checkpoint_dir, enable_model_summary=False,
-        enable_progress_bar=terminal)
+        enable_progress_bar=on_terminal)
     # data.batch_size is the effective batch: each process loads its share (mcgru.layout)
     dm = datamodule(config, batch_size=layout.batch_per_process(config.data.batch_size, trainer.world_size))
     # Lightning knows this process's global rank before fitting, however it was started (its
@@ -204,6 +205,12 @@ def _leave_process_group() -> None:
         dist.destroy_process_group()
 
 
+def exported_checkpoint(folder: str | Path) -> Path:
+    """The run's exported checkpoint in its local checkpoint folder (tag
+    `tracking.TAG_CHECKPOINT_DIR`), named as its artifact `tracking.CHECKPOINT_ARTIFACT`: best.pt."""
+    return Path(folder) / Path(tracking.CHECKPOINT_ARTIFACT).name
+
+
 def _last_checkpoint(client, run_id: str) -> str:
     folder = client.get_run(run_id).data.tags.get(tracking.TAG_CHECKPOINT_DIR)
     last = Path(folder or "") / LAST_CHECKPOINT
@@ -241,7 +248,7 @@ def _finish(config: Config, store, run_id, checkpoint: ModelCheckpoint, log_chec
                **evaluation.metrics,
                "best_epoch": float(checkpoints.read(best)["epoch"])}
     if log_checkpoint:
-        path = checkpoints.export(best, Path(checkpoint.dirpath) / "best.pt", metrics)
+        path = checkpoints.export(best, exported_checkpoint(checkpoint.dirpath), metrics)
         client.log_artifact(run_id, str(path), Path(tracking.CHECKPOINT_ARTIFACT).parent.as_posix())
     client.set_terminated(run_id, "FINISHED")
     return {**metrics, "run_id": run_id}

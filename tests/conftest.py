@@ -10,7 +10,8 @@ os.environ["TRITON_INTERPRET"] = "1"
 
 
 import contextlib  # noqa: E402
-import io  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import types  # noqa: E402
 
 import pytest  # noqa: E402
@@ -38,23 +39,25 @@ def one_thread():
 
 @pytest.fixture(scope="session")
 def comparison(tmp_path_factory):
-    """`mcgru compare bouc_wen --preset smoke --models gru lstm mcgru` into a store of its own
-    (for tests/test_comparison.py and the UI test): root, overrides, exit code, printed table,
-    the client, the parent run and the children by model."""
+    """`mcgru compare bouc_wen --preset smoke --models gru lstm mcgru` into a store of its own,
+    run as a user runs it, in a process of its own with every warning shown (`-W default`), for
+    tests/test_comparison.py, tests/test_terminal.py and the UI test: root, overrides, exit code,
+    printed table (stdout) and messages (stderr), the client, the parent run and the children by
+    model."""
     from mlflow.tracking import MlflowClient
-
-    from mcgru.cli import main
 
     root = tmp_path_factory.mktemp("comparison")
     overrides = [f"tracking.tracking_uri=sqlite:///{root}/mlflow.db", f"data.data_dir={root / 'data'}"]
-    printed = io.StringIO()
-    with _one_torch_thread(), contextlib.redirect_stdout(printed):
-        code = main(["compare", "bouc_wen", "--preset", "smoke", "--models", "gru", "lstm", "mcgru",
-                     *[a for o in overrides for a in ("--set", o)]])
+    done = subprocess.run(
+        [sys.executable, "-W", "default", "-m", "mcgru", "compare", "bouc_wen", "--preset", "smoke",
+         "--models", "gru", "lstm", "mcgru", *[a for o in overrides for a in ("--set", o)]],
+        capture_output=True, text=True, timeout=600,
+        env={**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})  # one torch thread
     client = MlflowClient(f"sqlite:///{root}/mlflow.db")
     experiment = client.get_experiment_by_name("mcgru")
     runs = client.search_runs([experiment.experiment_id]) if experiment else []
     parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
     children = {r.data.tags["model"]: r for r in runs if "mlflow.parentRunId" in r.data.tags}
-    return types.SimpleNamespace(root=root, overrides=overrides, code=code, printed=printed.getvalue(),
-                                 client=client, experiment=experiment, parents=parents, children=children)
+    return types.SimpleNamespace(root=root, overrides=overrides, code=done.returncode, printed=done.stdout,
+                                 err=done.stderr, client=client, experiment=experiment, parents=parents,
+                                 children=children)

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import types
 from datetime import timedelta
+from pathlib import Path
 from unittest import mock
 
 import torch
@@ -20,7 +21,7 @@ from mcgru import metrics as keys
 from mcgru.data import cases
 from mcgru.progress import EpochLine, RunClock, eta_seconds, format_duration
 
-LINE = re.compile(r"epoch +(\d+)/(\d+)  train/loss (\S+)  val/r2 (\S+)  val/mae (\S+) mm  "
+LINE = re.compile(r"epoch +(\d+)/(\d+)  train/loss (\S+) \(-\)  val/r2 (\S+) \(-\)  val/mae (\S+) mm  "
                   r"elapsed (\d+m\d\ds)  eta (\d+m\d\ds)")
 
 
@@ -74,7 +75,7 @@ def test_an_epoch_without_validation_says_so_and_other_ranks_print_nothing(capsy
         line.on_train_epoch_end(other_rank, None)
     assert capsys.readouterr().out == (
         "fit: epochs 1-40 of 94 steps, 1 process x 16 samples per step (SingleDeviceStrategy)\n"
-        "epoch  3/40  train/loss 0.01234  val not run this epoch  elapsed 5m12s  eta 1h04m08s\n")
+        "epoch  3/40  train/loss 0.01234 (-)  val not run this epoch  elapsed 5m12s  eta 1h04m08s\n")
 
 
 def test_a_named_run_leads_its_lines_with_its_name(capsys):
@@ -89,11 +90,13 @@ def test_a_named_run_leads_its_lines_with_its_name(capsys):
         line.on_train_epoch_end(fake_trainer(current_epoch=0, callback_metrics=metrics), column_module())
     first, second = capsys.readouterr().out.splitlines()
     assert first.startswith("column-mcgru-quick-trial-3  fit: epochs 1-40 of 94 steps")
-    assert second == ("column-mcgru-quick-trial-3  epoch  1/40  train/loss 0.5  val/r2 0.250  val/mae 4 mm  "
+    assert second == ("column-mcgru-quick-trial-3  epoch  1/40  train/loss 0.5 (-)  val/r2 0.250 (-)  val/mae 4 mm  "
                       "elapsed 0m30s  eta 19m30s")
 
 
 def test_train_without_a_terminal_prints_one_line_per_epoch_with_the_logged_numbers(tmp_path):
+    """... and ends with the run id, the test metrics in their units, the checkpoint's paths and
+    the run's address in the UI of its own store."""
     store = f"sqlite:///{tmp_path}/mlflow.db"
     done = subprocess.run(
         [sys.executable, "-m", "mcgru", "train", "linear", "--preset", "smoke", "--max-epochs", "3",
@@ -117,3 +120,16 @@ def test_train_without_a_terminal_prints_one_line_per_epoch_with_the_logged_numb
     for epoch, match in enumerate(parsed):
         assert float(match[4]) == round(r2[epoch], 3)
         assert match[5] == f"{mae[epoch] * 1e3:.3g}" and match[3] == f"{loss[epoch]:.4g}"
+
+    # the end: the run's test metrics with their units, both copies of its checkpoint, its address
+    run = client.get_run(run_id)
+    printed = {line.split()[0]: line.split()[1:] for line in done.stdout.splitlines()[-12:]}
+    assert printed[keys.TEST_MAE] == [f"{run.data.metrics[keys.TEST_MAE] * 1e3:.4g}", "mm"]
+    assert printed[keys.TEST_MSE] == [f"{run.data.metrics[keys.TEST_MSE] * 1e6:.4g}", "mm²"]
+    assert printed[keys.TEST_R2] == [f"{run.data.metrics[keys.TEST_R2]:.4g}", "(-)"]
+    assert printed["checkpoint"] == [str(tmp_path / "checkpoints" / run_id / "best.pt")]
+    assert Path(printed["checkpoint"][0]).is_file()
+    assert printed["run"] == ["artifact", f"{run.info.artifact_uri}/checkpoint/best.pt"]
+    assert Path(printed["run"][1].removeprefix("file://")).is_file()
+    assert (f"in the MLflow UI (make ui UI_STORE={store}): http://127.0.0.1:5000/#/experiments/"
+            f"{run.info.experiment_id}/runs/{run_id}") in done.stderr

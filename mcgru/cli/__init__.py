@@ -13,6 +13,8 @@ import argparse
 import importlib
 import sys
 
+from mcgru import terminal
+
 # sub-command -> module under mcgru.cli that registers it
 COMMANDS = {
     "records": "records",
@@ -40,6 +42,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    terminal.quiet()  # the dependencies' banners, bars and warnings (mcgru.terminal)
     args = build_parser(argv[0] if argv else None).parse_args(argv)
     try:
         return int(args.handler(args) or 0)

@@ -23,7 +23,7 @@ def register(subparsers) -> None:
 
 
 def _evaluate(args) -> int:
-    from mcgru import checkpoints
+    from mcgru import checkpoints, terminal
     from mcgru.config import validate
     from mcgru.evaluation import evaluate
     from mcgru.training import datamodule
@@ -36,7 +36,7 @@ def _evaluate(args) -> int:
     evaluation = evaluate(module, dm, prefix=args.ground_motions, accelerator=config.trainer.accelerator)
     if run_id is not None:
         _log_evaluation_once(store.client(), run_id, evaluation, dm, path, args.ground_motions)
-    _common.print_metrics(evaluation.metrics)
+    print("\n".join(terminal.metric_lines(evaluation.metrics, evaluation.signature)))
     return 0
 
 

@@ -48,9 +48,23 @@ def _train(args) -> int:
         print(f"mcgru train: error: {err}", file=sys.stderr)
         return 1
     if metrics:  # {} on DDP ranks > 0
-        _common.print_metrics(metrics)
-        store = tracking.Store.from_config(config)
-        experiment_id = store.client().get_run(metrics["run_id"]).info.experiment_id
-        print(f"in the MLflow UI (make ui): {tracking.ui_url(store.tracking_uri, experiment_id, metrics['run_id'])}",
-              file=sys.stderr)
+        _print_result(config, metrics)
     return 0
+
+
+def _print_result(config, metrics: dict) -> None:
+    """The run id, the metrics with their units, both copies of the checkpoint (the local file
+    and the run's artifact) and the run's address in the MLflow UI of the store it went to."""
+    from mcgru import terminal, tracking
+    from mcgru.data.cases import signature
+    from mcgru.training import exported_checkpoint
+
+    run_id = metrics["run_id"]
+    store = tracking.Store.from_config(config)
+    run = store.client().get_run(run_id)
+    scores = {key: value for key, value in metrics.items() if key != "run_id"}
+    print("\n".join(terminal.metric_lines({"run_id": run_id, **scores}, signature(config.case))))
+    print(f"{'checkpoint':18s} {exported_checkpoint(run.data.tags[tracking.TAG_CHECKPOINT_DIR])}")
+    print(f"{'run artifact':18s} {run.info.artifact_uri}/{tracking.CHECKPOINT_ARTIFACT}")
+    url = tracking.ui_url(store.tracking_uri, run.info.experiment_id, run_id)
+    print(f"in the MLflow UI ({terminal.ui_hint(store.tracking_uri)}): {url}", file=sys.stderr)

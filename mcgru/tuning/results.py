@@ -11,6 +11,7 @@ import optuna
 import pandas as pd
 import yaml
 
+from mcgru import terminal
 from mcgru.config import merge, nest
 from mcgru.tuning.storage import DEFAULT_STORAGE, load_study, public_url
 
@@ -47,7 +48,8 @@ STATE_ORDER = {"COMPLETE": 0, "PRUNED": 1, "RUNNING": 2, "WAITING": 3, "FAIL": 4
 
 def summary_table(study_name: str, storage: str = DEFAULT_STORAGE, top: int = 10) -> str:
     """The study's best `top` trials as text: completed ones by value, then pruned, running
-    and failed ones; columns trial, state, value, each parameter, duration (s), error."""
+    and failed ones; columns trial, state, the study's metric with its unit (``val/loss (-)``),
+    each parameter, duration (s), error."""
     study = load_study(study_name, storage)
     trials = study.get_trials(deepcopy=False)
     sign = 1.0 if study.direction == optuna.study.StudyDirection.MINIMIZE else -1.0
@@ -57,17 +59,21 @@ def summary_table(study_name: str, storage: str = DEFAULT_STORAGE, top: int = 10
                        sign * t.value if t.value is not None else 0.0, t.number),
     )
     names = sorted({name for t in trials for name in t.params})
+    metric = study.user_attrs.get("metric", "value")
+    factor, column = 1.0, metric
+    if "metric" in study.user_attrs:  # its unit as `mcgru train` prints it: val/mae in mm
+        factor, unit = terminal.metric_display(metric)
+        column = f"{metric} ({unit})"
     rows = []
     for trial in trials[:top]:
         duration = trial.duration.total_seconds() if trial.duration is not None else None
-        value = trial.value if trial.value is not None else float("nan")
-        row = {"trial": trial.number, "state": trial.state.name, "value": value}
+        value = trial.value * factor if trial.value is not None else float("nan")
+        row = {"trial": trial.number, "state": trial.state.name, column: value}
         row.update({name.rsplit(".", 1)[-1]: trial.params.get(name) for name in names})
         row["duration_s"] = None if duration is None else round(duration, 1)
         row["error"] = trial.user_attrs.get("error", "")[:80]
         rows.append(row)
     counts = state_counts(trials)
-    metric = study.user_attrs.get("metric", "value")
     head = (
         f"study {study_name!r} ({public_url(storage)}), {metric} "
         f"({study.direction.name.lower()}): {len(trials)} trials "
