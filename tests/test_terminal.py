@@ -7,6 +7,7 @@ serves the store it is given."""
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import re
 import subprocess
@@ -60,6 +61,19 @@ def test_a_smoke_compare_prints_one_banner_no_deprecation_no_bar_and_a_unit_afte
     assert {m["key"]: m["unit"] for m in metrics} == {"train/loss": "(-)", "val/r2": "(-)", "val/mae": "mm"}
     # the UI hint names the store the comparison went to
     assert f"make ui UI_STORE=sqlite:///{comparison.root}/mlflow.db" in err
+
+
+def test_the_banner_of_a_gpu_machine_shows_once_and_what_each_fit_did_always():
+    once = terminal.OncePerProcess()
+    said = ["GPU available: True (cuda), used: True", "TPU available: False, using: 0 TPU cores",
+            "LOCAL_RANK: 0 - CUDA_VISIBLE_DEVICES: [0]", "You are using a CUDA device ('NVIDIA H100') that has "
+            "Tensor Cores. To properly utilize them, ...", "Using bfloat16 Automatic Mixed Precision (AMP)",
+            "💡 Tip: For seamless cloud logging and experiment tracking, try installing [litlogger](...)",
+            "`Trainer.fit` stopped: `max_epochs=2` reached."]
+    logger = "lightning.pytorch.utilities.rank_zero"
+    shown = [m for _ in range(3) for m in said
+             if once.filter(logging.LogRecord(logger, logging.INFO, "", 0, m, None, None))]
+    assert shown == said[:5] + [said[6]] * 3
 
 
 def test_opensees_processes_exit_without_a_word(tmp_path):
