@@ -19,6 +19,8 @@ RUNS    ?=
 VENV    ?= .venv
 # the home's store folder, <MCGRU_HOME or the project root>/mlruns (mcgru.home), whatever folder make runs in
 STORE_DIR = $(shell $(PY) -c 'from mcgru import home; print(home.store_folder())')
+# make ui: the local store the UI serves (default: mcgru's own, as `mcgru train` uses it)
+UI_STORE ?=
 # make server: the shared MLflow tracking server (README "Beyond one machine")
 SERVER_STORE     ?= sqlite:///$(STORE_DIR)/mlflow.db
 SERVER_ARTIFACTS ?= $(STORE_DIR)/artifacts
@@ -81,12 +83,8 @@ tune: $(STAMP) ## Optuna study, 2 workers for 1 h 55 min on the quick preset: ma
 	$(MCGRU) tune $(CASE) --model $(MODEL) --preset $(TUNE_PRESET) $(if $(TRIALS),--trials $(TRIALS)) \
 		$(if $(TIMEOUT),--timeout $(TIMEOUT)) --workers $(WORKERS)
 
-ui: $(STAMP) ## open the MLflow UI on 127.0.0.1 over ./mlruns
-	@$(PY) -c 'from mcgru import tracking; from mcgru.config import TrackingConfig; \
-		store = tracking.Store.from_config(TrackingConfig()); \
-		print("open", tracking.ui_url(store.tracking_uri, store.experiment_id("mcgru")), "(model-training mode)")'
-	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db \
-		--default-artifact-root ./mlruns/artifacts --host 127.0.0.1 --port 5000
+ui: $(STAMP) ## the MLflow UI on 127.0.0.1:5000 over mcgru's store, or UI_STORE=sqlite:///... as train prints
+	@$(PY) -c 'import sys; from mcgru import terminal; terminal.serve_ui(sys.argv[1] or None)' "$(UI_STORE)"
 
 .PHONY: ui-check
 ui-check: $(TEST_STAMP) ## the MLflow UI in headless Chromium (a smoke comparison) -> screenshots in ui-check/
