@@ -9,8 +9,8 @@ fit filtered. OpenSees' "Process 0 Terminating" is silenced where OpenSees is lo
 (`mcgru.simulate._column_model.import_opensees`).
 
 `metric`, `metric_lines` write metrics as the comparison table does (metres as mm,
-`mcgru.units.display`), each with its unit; `ui_hint` and `serve_ui` (`make ui`) name and serve
-the store a run went to. This module imports nothing heavy at its top: the command line's
+`mcgru.units.display`), each with its unit; `serve_ui` (`make ui`) serves
+the store a run went to (`mcgru.tracking.ui_hint` names it). This module imports nothing heavy at its top: the command line's
 start-up stays fast.
 """
 
@@ -120,18 +120,6 @@ def metric_lines(metrics: dict, signature=None) -> list[str]:
     return lines
 
 
-def ui_hint(tracking_uri: str) -> str:
-    """How to open the MLflow UI of a store: a tracking server serves its own; a local store
-    through `make ui`, naming it (``UI_STORE=...``) unless it is mcgru's default."""
-    from mcgru.config import TrackingConfig
-
-    if tracking_uri.startswith(("http://", "https://")):
-        return "the tracking server's UI"
-    if tracking_uri == TrackingConfig().tracking_uri:
-        return "make ui"
-    return f"make ui UI_STORE={tracking_uri}"
-
-
 def serve_ui(tracking_uri: str | None = None) -> None:
     """`make ui`: print the run list's address in model-training mode and replace this process
     with ``mlflow ui`` on 127.0.0.1:5000 (the address `mcgru.tracking.ui_url` gives) over a local
@@ -150,6 +138,4 @@ def serve_ui(tracking_uri: str | None = None) -> None:
     print("open", tracking.ui_url(store.tracking_uri, store.experiment_id(config.experiment)),
           f"(model-training mode) for {store.tracking_uri}", flush=True)
     mlflow = str(Path(sys.executable).with_name("mlflow"))
-    os.execv(mlflow, [mlflow, "ui", "--backend-store-uri", store.tracking_uri,
-                      *(["--default-artifact-root", store.artifact_root] if store.artifact_root else []),
-                      "--host", "127.0.0.1", "--port", "5000"])
+    os.execv(mlflow, [mlflow, *tracking.ui_arguments(store)])

@@ -140,15 +140,20 @@ def ui_url(tracking_uri: str, experiment_id: str, run_id: str | None = None, tab
     return f"{base.rstrip('/')}/#{descriptions.ui_path(experiment_id, run_id, tab)}"
 
 
-def ui_command(store: Store, host: str = UI_HOST, port: int = UI_PORT) -> str | None:
-    """The shell command that serves the MLflow UI over a local store (`mlflow ui
-    --backend-store-uri ...`), None for a tracking server (it serves its own UI)."""
+def ui_arguments(store: Store, host: str = UI_HOST, port: int = UI_PORT) -> list[str] | None:
+    """The arguments of ``mlflow`` that serve the MLflow UI over a local store (``ui
+    --backend-store-uri ...``), None for a tracking server (it serves its own UI)."""
     if store.tracking_uri.startswith(("http://", "https://")):
         return None
-    command = ["mlflow", "ui", "--backend-store-uri", store.tracking_uri]
-    if store.artifact_root is not None:
-        command += ["--default-artifact-root", store.artifact_root]
-    return shlex.join([*command, "--host", host, "--port", str(port)])
+    artifacts = [] if store.artifact_root is None else ["--default-artifact-root", store.artifact_root]
+    return ["ui", "--backend-store-uri", store.tracking_uri, *artifacts, "--host", host, "--port", str(port)]
+
+
+def ui_command(store: Store, host: str = UI_HOST, port: int = UI_PORT) -> str | None:
+    """The shell command of `ui_arguments` (``mlflow ui --backend-store-uri ...``), None for a
+    tracking server."""
+    arguments = ui_arguments(store, host, port)
+    return None if arguments is None else shlex.join(["mlflow", *arguments])
 
 
 def ui_hint(store: Store, experiment_id: str, run_id: str | None = None, tab: str = "") -> str:

@@ -131,5 +131,5 @@ def test_train_without_a_terminal_prints_one_line_per_epoch_with_the_logged_numb
     assert Path(printed["checkpoint"][0]).is_file()
     assert printed["run"] == ["artifact", f"{run.info.artifact_uri}/checkpoint/best.pt"]
     assert Path(printed["run"][1].removeprefix("file://")).is_file()
-    assert (f"in the MLflow UI (make ui UI_STORE={store}): http://127.0.0.1:5000/#/experiments/"
+    assert (f"MLflow store {store}; in the UI: http://127.0.0.1:5000/#/experiments/"
             f"{run.info.experiment_id}/runs/{run_id}") in done.stderr

@@ -19,7 +19,6 @@ import pytest
 
 import mcgru
 from mcgru import terminal, tuning
-from mcgru.config import TrackingConfig
 from mcgru.data import cases
 from mcgru.metrics import UNITS
 from mcgru.simulate.signature import Response
@@ -60,7 +59,7 @@ def test_a_smoke_compare_prints_one_banner_no_deprecation_no_bar_and_a_unit_afte
     assert [m.group(0) for m in metrics if m["unit"] not in PRINTED_UNITS] == []
     assert {m["key"]: m["unit"] for m in metrics} == {"train/loss": "(-)", "val/r2": "(-)", "val/mae": "mm"}
     # the UI hint names the store the comparison went to
-    assert f"make ui UI_STORE=sqlite:///{comparison.root}/mlflow.db" in err
+    assert f"MLflow store sqlite:///{comparison.root}/mlflow.db; in the UI: http://127.0.0.1:5000/#/" in err
 
 
 def test_the_banner_of_a_gpu_machine_shows_once_and_what_each_fit_did_always():
@@ -129,7 +128,5 @@ def test_make_ui_serves_the_store_it_is_given(comparison, monkeypatch, capsys):
     assert argv[argv.index("--default-artifact-root") + 1] == (comparison.root / "artifacts").as_uri()
     experiment = comparison.experiment.experiment_id
     assert capsys.readouterr().out.startswith(f"open http://127.0.0.1:5000/#/experiments/{experiment}/runs?")
-    assert terminal.ui_hint(store) == f"make ui UI_STORE={store}"
-    assert terminal.ui_hint(TrackingConfig().tracking_uri) == "make ui"
     with pytest.raises(ValueError, match="tracking server"):
         terminal.serve_ui("http://host:5000")

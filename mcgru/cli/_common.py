@@ -40,11 +40,6 @@ def load(args, model: str):
                        config_files=args.config_files)
 
 
-def print_metrics(metrics: dict) -> None:
-    for key, value in metrics.items():
-        print(f"{key:18s} {value:.6g}" if isinstance(value, float) else f"{key:18s} {value}")
-
-
 def tracking_arguments(parser) -> None:
     """--tracking-uri and --set tracking.KEY=VALUE: the store of a run id (evaluate, predict)."""
     parser.add_argument("--tracking-uri", help="store of a RUN_ID, e.g. http://host:5000 "

@@ -48,11 +48,12 @@ def _compare(args) -> int:
                         fixed_structure=args.fixed_structure, config_files=args.config_files,
                         print_only=args.print_config)
     if table is not None:
-        from mcgru import terminal, tracking
+        from mcgru import tracking
+        from mcgru.config import TrackingConfig
 
         print(table.drop(columns="run id").to_string(index=False, float_format=lambda v: f"{v:.4g}"))
-        url = tracking.ui_url(table.attrs["tracking_uri"], table.attrs["experiment_id"], table.attrs["run_id"],
-                              "artifacts/compare/mae_ranking.png")
-        print(f"comparison run {table.attrs['run_id']}; in the MLflow UI "
-              f"({terminal.ui_hint(table.attrs['tracking_uri'])}): {url}", file=sys.stderr)
+        store = tracking.Store.from_config(TrackingConfig(tracking_uri=table.attrs["tracking_uri"]))
+        print(f"comparison run {table.attrs['run_id']}; " + tracking.ui_hint(
+            store, table.attrs["experiment_id"], table.attrs["run_id"], "artifacts/compare/mae_ranking.png"),
+            file=sys.stderr)
     return 0

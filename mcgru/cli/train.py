@@ -66,5 +66,4 @@ def _print_result(config, metrics: dict) -> None:
     print("\n".join(terminal.metric_lines({"run_id": run_id, **scores}, signature(config.case))))
     print(f"{'checkpoint':18s} {exported_checkpoint(run.data.tags[tracking.TAG_CHECKPOINT_DIR])}")
     print(f"{'run artifact':18s} {run.info.artifact_uri}/{tracking.CHECKPOINT_ARTIFACT}")
-    url = tracking.ui_url(store.tracking_uri, run.info.experiment_id, run_id)
-    print(f"in the MLflow UI ({terminal.ui_hint(store.tracking_uri)}): {url}", file=sys.stderr)
+    print(tracking.ui_hint(store, run.info.experiment_id, run_id), file=sys.stderr)
