@@ -3,7 +3,8 @@
 `evaluate` runs `SurrogateModule.test_step` under a Lightning Trainer on one device (no
 DistributedSampler, which pads and duplicates samples under DDP), also after a DDP fit; the
 module collects an `Evaluation`: the predictions in their units, one row per sample, and their scores.
-`predict` runs `predict_step` on structures (their features) and records given in physical units.
+`predict` runs `predict_step` on structures (their features) and records given in physical units
+(unchecked: `mcgru.prediction` checks them against the training ranges).
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import dataclasses
 import lightning.pytorch as pl
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, TensorDataset
 
 from mcgru.metrics import exceedance_scores, r2_score, response_key
 from mcgru.simulate import Signature
@@ -121,9 +121,14 @@ def predict(module, ground_acceleration: np.ndarray, structure: np.ndarray, *, a
             batch_size: int = 256) -> np.ndarray:
     """Responses [n, T, R] (in their units) of structures given by their features [n, F] (the
     module's `signature`, e.g. mass kg and stiffness N/m) under ground accelerations [n, T]
-    (m/s², prepared at dt 0.02 s), by ``module``'s `predict_step`."""
+    (m/s², prepared at dt 0.02 s), by ``module``'s `predict_step`, batch by batch on one device
+    ("auto": a GPU when there is one). Unchecked: `mcgru.prediction.Predictor` checks the
+    structures and PGAs against the training ranges first."""
+    cuda = accelerator in ("gpu", "cuda") or (accelerator == "auto" and torch.cuda.is_available())
+    module = module.to("cuda" if cuda else "cpu").eval()
     ground = torch.as_tensor(np.asarray(ground_acceleration, dtype=np.float32))[..., None]  # [n, T, 1]
     structures = torch.as_tensor(np.asarray(structure, dtype=np.float32))  # [n, F]
-    loader = DataLoader(TensorDataset(ground, structures), batch_size=batch_size)
-    batches = _one_device_trainer(accelerator).predict(module, dataloaders=loader)
+    with torch.inference_mode():
+        batches = [module.predict_step((g.to(module.device), s.to(module.device)), i)
+                   for i, (g, s) in enumerate(zip(ground.split(batch_size), structures.split(batch_size)))]
     return torch.cat(batches).numpy()

@@ -1,33 +1,58 @@
-"""`mcgru predict`: the response histories of a structure under a record, from a trained model.
+"""`mcgru predict`: the response histories of structures under records, from a trained model.
 
 The structure is given in its own terms, the inputs of the simulator the model was trained on
 (``--height 1.6 --axial-ratio 0.38`` for the column, or ``--input height=1.6``), whose features
 are derived as the dataset derived them; or directly by the network's features (``--mass``,
-``--stiffness``). Both are checked against the model's training ranges.
+``--stiffness``). Many at once: ``--batch CSV`` (one row per record, PGA and structure) or
+``--records DIR --structures CSV`` (every .AT2 file of DIR under every structure and --pga).
+Every one is checked against the model's training ranges before any is predicted
+(`mcgru.prediction`, which the Python API shares).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
 from mcgru.cli import _common
 
+RECORD_COLUMN, PGA_COLUMN = "record", "pga"
+"""The --batch CSV's columns besides the structure's."""
+SUMMARY_FILE, HISTORIES_DIR = "summary.csv", "histories"
+"""What a batch writes under --out."""
+ALLOW_HINT = "pass --allow-extrapolation"
+
 
 def register(subparsers) -> None:
     predict = subparsers.add_parser(
-        "predict", help="predict the responses of a structure under your own .AT2 record",
+        "predict", help="predict the responses of structures under your own .AT2 records",
         description="Predict every response history of a structure, given by the inputs of the "
                     "model's simulator (e.g. --height and --axial-ratio for the column) or by the "
                     "network's features (e.g. --mass and --stiffness), under a PEER .AT2 record (or a "
                     "record id) scaled to --pga; writes CSV (time_s, ground_acceleration_m_s2, one "
-                    "column per response) and prints each response's peak and residual, and the drift.")
+                    "column per response) and prints each response's peak and residual, and the drift. "
+                    f"Many at once: --batch CSV (columns {RECORD_COLUMN}, {PGA_COLUMN} in g and the "
+                    "structure's inputs or features, one row per prediction) or --records DIR --structures "
+                    "CSV (every .AT2 file of DIR under every structure of CSV at every --pga); --out is then "
+                    f"a folder: {HISTORIES_DIR}/<row>.csv and {SUMMARY_FILE} (per row the peak and residual "
+                    "of every response, the peak drift and whether it passes the case's truncation drift).")
     predict.add_argument("source", metavar="CHECKPOINT",
                          help="a checkpoint (best.pt, or a run's Lightning .ckpt) or a RUN_ID")
-    predict.add_argument("--record", required=True,
+    predict.add_argument("--record",
                          help="a PEER NGA .AT2 file or a record id such as farfield/12a (see `mcgru records`)")
-    predict.add_argument("--pga", required=True, type=float, help="peak ground acceleration (g)")
-    predict.add_argument("--out", required=True, type=Path, help="CSV file to write")
+    predict.add_argument("--pga", type=float, nargs="+", metavar="G",
+                         help="peak ground acceleration (g); with --records one or more, each crossed")
+    predict.add_argument("--batch", type=Path, metavar="CSV",
+                         help=f"one prediction per row: columns {RECORD_COLUMN} (an id or .AT2 path, relative "
+                              f"to the CSV's folder), {PGA_COLUMN} (g) and the structure's inputs or features")
+    predict.add_argument("--records", type=Path, metavar="DIR",
+                         help="a folder of .AT2 files, each under every structure of --structures")
+    predict.add_argument("--structures", type=Path, metavar="CSV",
+                         help="with --records: one structure per row, columns its inputs or its features")
+    predict.add_argument("--out", required=True, type=Path,
+                         help=f"CSV file to write (--record); a folder with {SUMMARY_FILE} and "
+                              f"{HISTORIES_DIR}/ (--batch, --records)")
     predict.add_argument("--allow-extrapolation", action="store_true",
                          help="predict even outside the training ranges (with a warning)")
     _common.tracking_arguments(predict)
@@ -35,92 +60,183 @@ def register(subparsers) -> None:
     predict.set_defaults(handler=_predict)
 
 
-def features_of(signature, given: dict[str, float]) -> tuple[dict[str, float] | None, dict[str, float]]:
-    """(inputs or None, features) of a structure given by the simulator's inputs (the features
-    derived as the dataset derived them) or by the network's features; ValueError naming what
-    is missing or unknown and the two valid sets of flags otherwise."""
-    import numpy as np
+@dataclasses.dataclass(frozen=True)
+class Row:
+    """One prediction asked for: its label ("row 3"), record (an id or an .AT2 path), PGA (g)
+    and structure as given ({name: value})."""
 
-    from mcgru import simulate
-
-    if set(given) == set(signature.input_names):
-        inputs = signature.check_inputs(given)
-        derived = simulate.get(signature.simulator).features_of(
-            {name: np.array([value]) for name, value in inputs.items()}, signature.model_options)[0]
-        return inputs, dict(zip(signature.feature_names, map(float, derived)))
-    if set(given) == set(signature.feature_names):
-        return None, dict(given)
-    raise ValueError(f"the model takes a structure by its inputs {_common.flags(signature.input_names)} "
-                     f"or by its features {_common.flags(signature.feature_names)} (or --input NAME=VALUE), "
-                     f"got {_common.flags(given)}")
+    label: str
+    record: str
+    pga: float
+    given: dict[str, float]
 
 
-def out_of_range(module, inputs: dict | None, features: dict, pga: float) -> list[str]:
-    """What lies outside the training ranges: the inputs (when given), the features not among
-    them, the PGA."""
-    from mcgru import checkpoints
+def _check_pga(pga: float, where: str) -> float:
+    import math
 
-    signature, ranges = module.signature, module.ranges()
-    units = {q.name: q.unit for q in (*signature.inputs, *signature.features)} | {"pga": "g"}
-    problems = []
-    if inputs is not None:
-        problems += checkpoints.outside_training(ranges["inputs"], inputs, units)
-    problems += checkpoints.outside_training(
-        ranges["features"], {k: v for k, v in features.items() if k not in (inputs or {})}, units)
-    return problems + checkpoints.outside_training({"pga": ranges["pga"]}, {"pga": pga}, units)
+    if not (math.isfinite(pga) and pga > 0):
+        raise ValueError(f"{where}: the PGA must be a finite number > 0 (g), got {pga!r}")
+    return pga
 
 
-def report(signature, responses, inputs: dict | None, features: dict, dt: float) -> list[str]:
-    """One line per response (peak |x| and residual, in its unit), and the drift's (in %)."""
-    import numpy as np
+def _read_csv(path: Path, required: tuple[str, ...] = ()) -> list[tuple[int, dict[str, str]]]:
+    """(row number from 1, {column: text}) of each data row of a CSV with the ``required`` columns."""
+    import csv
 
-    from mcgru.data.cache.summary import RESIDUAL_WINDOW_S
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = [name.strip().replace("-", "_") for name in next(reader, [])]
+        rows = [(n, dict(zip(header, (v.strip() for v in values))))
+                for n, values in enumerate((v for v in reader if any(x.strip() for x in v)), start=1)]
+    missing = [name for name in required if name not in header]
+    if missing or len(header) <= len(required):
+        raise ValueError(f"{path}: needs the columns {', '.join(required) or '(none)'} and the structure's "
+                         f"inputs or features; it has {', '.join(header) or 'no header'}")
+    if not rows:
+        raise ValueError(f"{path}: no rows")
+    return rows
 
-    window = max(1, round(RESIDUAL_WINDOW_S / dt))
-    peak, residual = np.abs(responses).max(axis=0), np.abs(responses[-window:].mean(axis=0))  # [R]
-    lines = [f"{r.name}: peak |x| {peak[i]:.4g} {r.unit}, residual {residual[i]:.4g} {r.unit}"
-             for i, r in enumerate(signature.responses)]
-    if signature.drift is not None:
-        known = {**features, **(inputs or {})}
-        d, length = signature.drift_index, known.get(signature.drift.length)
-        if length is None:
-            lines.append(f"drift: give the inputs ({_common.flags(signature.input_names)}) to see "
-                         f"{signature.drift.response} / {signature.drift.length}")
-        else:
-            lines.append(f"drift ({signature.drift.response} / {signature.drift.length}): peak "
-                         f"{100 * peak[d] / length:.3g} %, residual {100 * residual[d] / length:.3g} %")
-    return lines
+
+def _number(path: Path, n: int, column: str, text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"{path} row {n}, column {column}: {text!r} is not a number") from None
+
+
+def _batch_rows(path: Path) -> list[Row]:
+    rows = []
+    for n, values in _read_csv(path, (RECORD_COLUMN, PGA_COLUMN)):
+        record = values[RECORD_COLUMN]
+        if Path(record).suffix.lower() == ".at2" and not Path(record).is_absolute():
+            record = str(path.parent / record)
+        given = {k: _number(path, n, k, v) for k, v in values.items() if k not in (RECORD_COLUMN, PGA_COLUMN)}
+        pga = _check_pga(_number(path, n, PGA_COLUMN, values[PGA_COLUMN]), f"{path} row {n}")
+        rows.append(Row(f"row {n}", record, pga, given))
+    return rows
+
+
+def _crossed_rows(folder: Path, structures: Path, pgas: list[float]) -> list[Row]:
+    if not folder.is_dir():
+        raise ValueError(f"--records {folder}: no such folder")
+    records = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".at2")
+    if not records:
+        raise ValueError(f"--records {folder}: no .AT2 file in it")
+    given = [{k: _number(structures, n, k, v) for k, v in values.items()} for n, values in _read_csv(structures)]
+    cells = [(str(r), pga, g) for r in records for g in given for pga in pgas]
+    return [Row(f"row {i}", record, pga, g) for i, (record, pga, g) in enumerate(cells, start=1)]
+
+
+def _rows(args) -> tuple[list[Row], bool]:
+    """The predictions asked for, and whether they are a batch (--out a folder)."""
+    modes = [flag for flag, value in (("--record", args.record), ("--batch", args.batch), ("--records", args.records))
+             if value is not None]
+    if len(modes) != 1:
+        raise ValueError("give one of --record (one record), --batch CSV, or --records DIR with --structures CSV"
+                         + (f"; got {', '.join(modes)}" if modes else ""))
+    if (args.structures is None) != (args.records is None):
+        raise ValueError("--records DIR and --structures CSV go together (every record under every structure)")
+    given = _common.structure_values(args)
+    if args.record is None and given:
+        raise ValueError(f"the structures come from {args.batch or args.structures}; leave out "
+                         f"{_common.flags(given)}")
+    pgas = [_check_pga(p, "--pga") for p in args.pga or []]
+    if args.batch is not None:
+        if pgas:
+            raise ValueError(f"--batch takes each row's PGA from its {PGA_COLUMN} column; leave out --pga")
+        return _batch_rows(args.batch), True
+    if not pgas:
+        raise ValueError("--pga is required with --record and --records")
+    if args.records is not None:
+        return _crossed_rows(args.records, args.structures, pgas), True
+    if len(pgas) != 1:
+        raise ValueError(f"--record takes one --pga, got {len(pgas)}")
+    return [Row("", args.record, pgas[0], given)], False
 
 
 def _predict(args) -> int:
     import numpy as np
 
-    from mcgru import checkpoints
-    from mcgru.cli.data import load_record, response_columns
-    from mcgru.evaluation import predict
-    from mcgru.groundmotions import DT
+    from mcgru.cli.data import load_record
+    from mcgru.prediction import Predictor, refuse_outside, report, summarize
 
-    if not (np.isfinite(args.pga) and args.pga > 0):
-        raise ValueError(f"--pga must be a finite number > 0, got {args.pga!r}")
-    given = _common.structure_values(args)
+    rows, batch = _rows(args)
     path, _, _ = _common.checkpoint_source(args.source, _common.tracking_uri(args))
-    module = checkpoints.load(path)
-    signature = module.signature
-    inputs, features = features_of(signature, given)
-    problems = out_of_range(module, inputs, features, args.pga)
-    if problems and not args.allow_extrapolation:
-        raise ValueError("; ".join(problems) + " (the model was not trained there; pass "
-                         "--allow-extrapolation to predict anyway)")
-    for problem in problems:
-        print(f"mcgru predict: warning: extrapolating: {problem}", file=sys.stderr)
-    unit_record, _ = load_record(args.record)  # [T] m/s² at 1 g, prepared at DT
-    ground = unit_record * args.pga  # [T] m/s² at the requested PGA
-    vector = np.array([[features[name] for name in signature.feature_names]])  # [1, F]
-    responses = predict(module, ground[None], vector, accelerator="cpu")[0]  # [T, R]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    np.savetxt(args.out, np.column_stack([np.arange(len(ground)) * DT, ground, responses]), delimiter=",",
-               header=",".join(["time_s", "ground_acceleration_m_s2", *response_columns(signature)]), comments="")
-    for line in report(signature, responses, inputs, features, DT):
-        print(line)
-    print(f"wrote {args.out} ({len(ground)} steps of {DT} s)")
+    predictor = Predictor.from_checkpoint(path)  # once, for every row
+    spelling = {} if batch else {"spell": _common.flags}  # a batch's names are its CSV's columns
+    structures: dict[tuple, object] = {}  # one derivation per distinct structure (the column's: OpenSees)
+    for row in rows:
+        key = tuple(sorted(row.given.items()))
+        if key not in structures:
+            try:
+                structures[key] = predictor.structure(row.given, **spelling)
+            except ValueError as err:
+                raise ValueError(f"{row.label}: {err}" if batch else str(err)) from None
+    checked = [structures[tuple(sorted(row.given.items()))] for row in rows]
+    records = {record: load_record(record)[0] for record in dict.fromkeys(row.record for row in rows)}  # [T] at 1 g, DT
+    problems = [predictor.problems(s, row.pga) for s, row in zip(checked, rows)]
+    for line in refuse_outside(problems, allow_extrapolation=args.allow_extrapolation, hint=ALLOW_HINT,
+                               labels=[row.label for row in rows] if batch else None):
+        print(f"mcgru predict: warning: extrapolating: {line}", file=sys.stderr)
+    ground = np.stack([records[row.record] * row.pga for row in rows])  # [n, T] m/s² at each PGA
+    responses = predictor.responses(ground, checked)  # [n, T, R]
+    summaries = [summarize(predictor.signature, r, s, predictor.dt, predictor.truncation_drift)
+                 for r, s in zip(responses, checked)]
+    if not batch:
+        _write_history(args.out, predictor, ground[0], responses[0])
+        for line in report(predictor.signature, summaries[0], predictor.truncation_drift, spell=_common.flags):
+            print(line)
+        print(f"wrote {args.out} ({ground.shape[1]} steps of {predictor.dt} s)")
+        return 0
+    width = len(str(len(rows)))
+    names = [f"{n:0{width}d}.csv" for n in range(1, len(rows) + 1)]
+    for name, g, r in zip(names, ground, responses):
+        _write_history(args.out / HISTORIES_DIR / name, predictor, g, r)
+    _write_summary(args.out / SUMMARY_FILE, predictor, rows, checked, summaries, names)
+    exceeded = sum(bool(s.exceeded) for s in summaries)
+    print(f"wrote {len(rows)} histories to {args.out / HISTORIES_DIR} and {args.out / SUMMARY_FILE}"
+          + (f" ({exceeded} past the truncation drift {100 * predictor.truncation_drift:.3g} %)"
+             if predictor.truncation_drift is not None else ""))
     return 0
+
+
+def _write_history(path: Path, predictor, ground, responses) -> None:
+    """CSV: time_s, ground_acceleration_m_s2 and one column per response (`response_columns`)."""
+    import numpy as np
+
+    from mcgru.cli.data import response_columns
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, np.column_stack([np.arange(len(ground)) * predictor.dt, ground, responses]), delimiter=",",
+               header=",".join(["time_s", "ground_acceleration_m_s2", *response_columns(predictor.signature)]),
+               comments="")
+
+
+def _write_summary(path: Path, predictor, rows: list[Row], structures, summaries, histories: list[str]) -> None:
+    """One line per row: its number, record, PGA (g), structure (as given, and the derived
+    features), peak and residual of every response, peak and residual drift (ratios), whether
+    the peak drift passes the case's truncation drift, and its history's file."""
+    import csv
+
+    from mcgru.cli.data import response_columns
+
+    signature = predictor.signature
+    given = list(rows[0].given)
+    derived = [name for name in signature.feature_names if name not in given]
+    columns = response_columns(signature)
+    header = ["row", RECORD_COLUMN, "pga_g", *given, *derived,
+              *[f"{kind}_{c}" for c in columns for kind in ("peak", "residual")]]
+    if signature.drift is not None:
+        header += ["peak_drift", "residual_drift", "exceeds_truncation_drift"]
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow([*header, "history"])
+        for n, (row, structure, summary, history) in enumerate(zip(rows, structures, summaries, histories), start=1):
+            values = [n, row.record, row.pga, *(row.given[k] for k in given), *(structure.features[k] for k in derived),
+                      *[float(v) for pair in zip(summary.peak, summary.residual) for v in pair]]
+            if signature.drift is not None:
+                values += [summary.peak_drift, summary.residual_drift, summary.exceeded]
+            writer.writerow([*("" if v is None else f"{v:.10g}" if isinstance(v, float) else v for v in values),
+                             f"{HISTORIES_DIR}/{history}"])
