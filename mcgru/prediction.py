@@ -58,8 +58,10 @@ def structure_of(signature, given: Mapping[str, float], *, spell: Callable[[Iter
         return Structure(inputs, dict(zip(signature.feature_names, map(float, derived))))
     if set(given) == set(signature.feature_names):
         return Structure(None, {name: float(given[name]) for name in signature.feature_names})
-    raise ValueError(f"the model takes a structure by its inputs {spell(signature.input_names)} "
-                     f"or by its features {spell(signature.feature_names)}, got {spell(given)}")
+    features = "" if set(signature.feature_names) == set(signature.input_names) else (
+        f" or by its features {spell(signature.feature_names)}")
+    raise ValueError(f"the model takes a structure by its inputs {spell(signature.input_names)}{features}, "
+                     f"got {spell(given)}")
 
 
 def out_of_range(signature, ranges: dict, structure: Structure, pga: float) -> list[str]:
@@ -80,15 +82,15 @@ def refuse_outside(problems: Sequence[list[str]], *, allow_extrapolation: bool, 
     """The warnings of the samples' range ``problems`` (one list per sample, named by ``labels``
     when there are several) when ``allow_extrapolation``; else ValueError listing every sample
     outside the training ranges and saying how to predict anyway (``hint``)."""
-    named = [(label, p) for label, sample in zip(labels or [None] * len(problems), problems) for p in sample]
-    if not named:
-        return []
-    lines = [f"{label}: {p}" if label else p for label, p in named]
+    outside = [(label, sample) for label, sample in zip(labels or [None] * len(problems), problems) if sample]
     if allow_extrapolation:
-        return lines
-    bad = list(dict.fromkeys(label for label, _ in named if label))
-    lead = f"{', '.join(bad)} lie outside the training ranges: " if bad else ""
-    raise ValueError(f"{lead}{'; '.join(lines)} (the model was not trained there; {hint} to predict anyway)")
+        return [f"{label}: {p}" if label else p for label, sample in outside for p in sample]
+    if not outside:
+        return []
+    named = [label for label, _ in outside if label]
+    lead = f"{', '.join(named)} {'lies' if len(named) == 1 else 'lie'} outside the training ranges: " if named else ""
+    lines = "; ".join(f"{label}: {', '.join(sample)}" if label else "; ".join(sample) for label, sample in outside)
+    raise ValueError(f"{lead}{lines} (the model was not trained there; {hint} to predict anyway)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -233,23 +235,34 @@ class Predictor:
             ground_accelerations: [n, T] m/s² (n records of one length), at step ``dt`` (s).
             structures: n mappings, each as the keywords of `predict`.
 
-        Every pair is checked before any is predicted: ValueError listing the pairs ("sample
-        i") outside the training ranges unless ``allow_extrapolation``.
+        Every pair is checked before any is predicted (`prepare`).
         """
-        from mcgru.units import G
-
-        records = [self.at_model_step(record, dt) for record in ground_accelerations]
-        if len(records) != len(structures):
-            raise ValueError(f"{len(records)} records but {len(structures)} structures: give one structure per record")
+        records, checked = self.prepare(ground_accelerations, dt, structures, allow_extrapolation=allow_extrapolation)
         if len({len(record) for record in records}) > 1:
             raise ValueError(f"the records differ in length ({sorted({len(r) for r in records})} steps at "
                              f"{self.dt} s): give records of one length")
+        return self.responses(np.stack(records), checked)
+
+    def prepare(self, ground_accelerations, dt: float | Sequence[float], structures: Sequence[Mapping[str, float]],
+                *, allow_extrapolation: bool = False, hint: str = EXTRAPOLATION_HINT,
+                label: str = "sample") -> tuple[list[np.ndarray], list[Structure]]:
+        """n records at the model's step [T_i] (m/s²) and n `Structure`, each record's PGA and
+        structure checked against the training ranges before any is returned: ValueError
+        listing the pairs outside them ("<label> i", counted from 0) unless
+        ``allow_extrapolation`` (then an `ExtrapolationWarning` each). ``dt``: one step (s)
+        for all records, or one each."""
+        from mcgru.units import G
+
+        steps = [dt] * len(ground_accelerations) if np.ndim(dt) == 0 else list(dt)
+        records = [self.at_model_step(record, step) for record, step in zip(ground_accelerations, steps, strict=True)]
+        if len(records) != len(structures):
+            raise ValueError(f"{len(records)} records but {len(structures)} structures: give one structure per record")
         checked = [self.structure(given) for given in structures]
         problems = [self.problems(s, float(np.abs(r).max()) / G) for s, r in zip(checked, records)]
-        labels = [f"sample {i}" for i in range(len(records))] if len(records) > 1 else None
-        for line in refuse_outside(problems, allow_extrapolation=allow_extrapolation, labels=labels):
-            warnings.warn(f"extrapolating: {line}", ExtrapolationWarning, stacklevel=2)
-        return self.responses(np.stack(records), checked)
+        labels = [f"{label} {i}" for i in range(len(records))] if len(records) > 1 else None
+        for line in refuse_outside(problems, allow_extrapolation=allow_extrapolation, hint=hint, labels=labels):
+            warnings.warn(f"extrapolating: {line}", ExtrapolationWarning, stacklevel=3)
+        return records, checked
 
 
 def load(run_id_or_checkpoint: str | Path, tracking_uri: str | None = None) -> Predictor:

@@ -22,7 +22,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-from mcgru import checkpoints, layout, memory, progress, tracking
+from mcgru import checkpoints, layout, memory, progress, serving, tracking
 from mcgru.config import Config, load_config, validate
 from mcgru.data import CaseDataModule
 from mcgru.evaluation import evaluate
@@ -243,5 +243,6 @@ def _finish(config: Config, store, run_id, checkpoint: ModelCheckpoint, log_chec
     if log_checkpoint:
         path = checkpoints.export(best, Path(checkpoint.dirpath) / "best.pt", metrics)
         client.log_artifact(run_id, str(path), Path(tracking.CHECKPOINT_ARTIFACT).parent.as_posix())
+        serving.log_model(client, run_id, path, test_dm)  # MLflow's pyfunc model, registered
     client.set_terminated(run_id, "FINISHED")
     return {**metrics, "run_id": run_id}

@@ -1,0 +1,158 @@
+"""The best model of a training in MLflow's own format: a pyfunc model that `mlflow models serve`,
+`mlflow.pyfunc.load_model` and the model registry use, registered as ``mcgru-<case>-<model>``.
+
+The model (`SurrogateModel`, a `mlflow.pyfunc.PythonModel` around `mcgru.prediction.Predictor`)
+holds one artifact, the run's ``best.pt`` (scalers and training ranges inside). Its signature:
+
+* input, one row per prediction: ``ground_acceleration`` (array of double, m/s², as recorded),
+  ``dt`` (s; another step than the model's 0.02 s is resampled to it) and the structure by the
+  simulator's inputs (double each, their units: ``mass`` and ``stiffness`` for the SDOF cases,
+  ``height`` and ``axial_ratio`` for the column);
+* param ``allow_extrapolation`` (boolean, default false): as `Predictor.predict`; every row is
+  checked against the training ranges before any is predicted;
+* output, one row per input row: one array column per response, named as `mcgru predict`'s CSV
+  columns (``displacement_m``), at the model's step, and that step ``dt`` (s).
+
+The model is logged with explicit `MlflowClient` calls (a LoggedModel linked to the run, never
+the global MLflow state, as everywhere in `mcgru.tracking`). A store without a model registry
+(a plain file store) gets the model without the registration, with a warning that says so.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import tempfile
+import warnings
+from pathlib import Path
+
+import mlflow
+import numpy as np
+import pandas as pd
+from mlflow.exceptions import MlflowException
+from mlflow.models import Model, ModelSignature
+from mlflow.types.schema import Array, ColSpec, ParamSchema, ParamSpec, Schema
+
+CHECKPOINT_KEY = "checkpoint"
+"""The pyfunc artifact holding the checkpoint."""
+GROUND, DT, ALLOW = "ground_acceleration", "dt", "allow_extrapolation"
+"""The input columns besides the structure's, and the param."""
+MODEL_NAME = "model"
+"""The LoggedModel's name in its run."""
+MODEL_CODE = Path(__file__).with_name("serving_model.py")
+"""The model's code (MLflow's models from code, instead of a pickled object)."""
+
+
+@contextlib.contextmanager
+def _quiet(*loggers: str):
+    """MLflow's INFO lines of a model's saving (validating the input example ...) left out."""
+    levels = {name: logging.getLogger(name).level for name in loggers}
+    for name in loggers:
+        logging.getLogger(name).setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        for name, level in levels.items():
+            logging.getLogger(name).setLevel(level)
+
+
+def registered_name(case: str, model: str) -> str:
+    """``mcgru-<case>-<model>``: the registered model of a case's network."""
+    return f"mcgru-{case}-{model}"
+
+
+class SurrogateModel(mlflow.pyfunc.PythonModel):
+    """A `Predictor` as a pyfunc model (the module docstring gives its input and output)."""
+
+    def load_context(self, context) -> None:
+        from mcgru.prediction import Predictor
+
+        self.predictor = Predictor.from_checkpoint(context.artifacts[CHECKPOINT_KEY])
+
+    def predict(self, context, model_input: pd.DataFrame, params: dict | None = None) -> pd.DataFrame:
+        """Responses of every row (the range check of every row first); a bad row is
+        MLflow's INVALID_PARAMETER_VALUE (HTTP 400) with the one-line reason."""
+        try:
+            return self._predict(model_input, bool((params or {}).get(ALLOW, False)))
+        except ValueError as err:
+            raise MlflowException.invalid_parameter_value(str(err)) from None
+
+    def _predict(self, model_input: pd.DataFrame, allow: bool) -> pd.DataFrame:
+        from mcgru.cli.data import response_columns
+
+        predictor = self.predictor
+        records, structures = predictor.prepare(
+            [np.asarray(g, dtype=float) for g in model_input[GROUND]], [float(dt) for dt in model_input[DT]],
+            model_input[list(predictor.signature.input_names)].to_dict("records"),
+            allow_extrapolation=allow, hint=f"pass the param {ALLOW}=true", label="row")
+        responses: list = [None] * len(records)
+        for length in {len(r) for r in records}:  # one batch per record length
+            rows = [i for i, r in enumerate(records) if len(r) == length]
+            for i, history in zip(rows, predictor.responses(np.stack([records[i] for i in rows]),
+                                                            [structures[i] for i in rows])):
+                responses[i] = history  # [T, R]
+        columns = response_columns(predictor.signature)
+        return pd.DataFrame({**{c: [h[:, r].tolist() for h in responses] for r, c in enumerate(columns)},
+                             DT: [predictor.dt] * len(responses)})
+
+
+def model_signature(predictor) -> ModelSignature:
+    """The pyfunc signature of a predictor's model (the module docstring)."""
+    from mcgru.cli.data import response_columns
+
+    inputs = Schema([ColSpec(Array("double"), GROUND), ColSpec("double", DT),
+                     *[ColSpec("double", name) for name in predictor.signature.input_names]])
+    outputs = Schema([*[ColSpec(Array("double"), c) for c in response_columns(predictor.signature)],
+                      ColSpec("double", DT)])
+    return ModelSignature(inputs, outputs, params=ParamSchema([ParamSpec(ALLOW, "boolean", False)]))
+
+
+def input_example(predictor, dm) -> pd.DataFrame:
+    """One row: the first test sample's record of ``dm`` (a set-up datamodule) scaled to the
+    smallest training PGA, under its first training structure (within the training ranges)."""
+    from mcgru.units import G
+
+    ground = dm.fitted_scalers.denormalize("ground_motion", dm.dataset("test")[0]["ground_motion"][:, 0]).numpy()
+    ground = ground * (predictor.ranges["pga"][0] * G / np.abs(ground).max())
+    structure = dm.structure_table("train")[0]
+    return pd.DataFrame({GROUND: [ground.astype(float).tolist()], DT: [predictor.dt],
+                         **{name: [structure[name]] for name in predictor.signature.input_names}})
+
+
+def log_model(client, run_id: str, checkpoint: str | Path, dm) -> str:
+    """Log ``checkpoint`` (the run's ``best.pt``) as the run's pyfunc model with its signature
+    and an input example (`input_example` of ``dm``), and register it as
+    `registered_name`; returns the model's URI (``models:/<name>/<version>``, or
+    ``models:/<model id>`` where the store has no registry, with a warning)."""
+    import mcgru
+    from mcgru.prediction import Predictor
+
+    predictor = Predictor.from_checkpoint(checkpoint)
+    experiment_id = client.get_run(run_id).info.experiment_id
+    logged = client.create_logged_model(experiment_id, name=MODEL_NAME, source_run_id=run_id,
+                                        tags={"case": predictor.case, "model": predictor.model})
+    with tempfile.TemporaryDirectory(prefix="mcgru-model-") as tmp, _quiet("mlflow.pyfunc", "mlflow.models"):
+        path = Path(tmp) / MODEL_NAME
+        mlflow.pyfunc.save_model(
+            path, python_model=str(MODEL_CODE), artifacts={CHECKPOINT_KEY: str(checkpoint)},
+            signature=model_signature(predictor), input_example=input_example(predictor, dm),
+            mlflow_model=Model(artifact_path=logged.artifact_location, run_id=run_id, model_id=logged.model_id),
+            pip_requirements=[f"mcgru=={mcgru.__version__}", f"mlflow=={mlflow.__version__}"])
+        client.log_model_artifacts(logged.model_id, str(path))
+    client.finalize_logged_model(logged.model_id, "READY")
+    client.log_outputs(run_id, [mlflow.entities.LoggedModelOutput(logged.model_id, step=0)])
+    name = registered_name(predictor.case, predictor.model)
+    try:
+        try:
+            client.create_registered_model(name)
+        except MlflowException as err:
+            if err.error_code not in ("RESOURCE_ALREADY_EXISTS", "ALREADY_EXISTS"):
+                raise
+        # the storage location, not models:/<id>, which MLflow's registry resolves in the global store
+        version = client.create_model_version(name, logged.artifact_location, run_id=run_id,
+                                              model_id=logged.model_id)
+    except MlflowException as err:
+        warnings.warn(f"the model of run {run_id} is logged (models:/{logged.model_id}) but not registered as "
+                      f"{name}: {str(err).splitlines()[0]}", RuntimeWarning, stacklevel=2)
+        return f"models:/{logged.model_id}"
+    return f"models:/{name}/{version.version}"
