@@ -175,7 +175,13 @@ def _predict(args) -> int:
             except ValueError as err:
                 raise ValueError(f"{row.label}: {err}" if batch else str(err)) from None
     checked = [structures[tuple(sorted(row.given.items()))] for row in rows]
-    records = {record: load_record(record)[0] for record in dict.fromkeys(row.record for row in rows)}  # [T] at 1 g, DT
+    records = {}  # [T] m/s² at 1 g, prepared at DT: each record once
+    for row in rows:
+        if row.record not in records:
+            try:
+                records[row.record] = load_record(row.record)[0]
+            except ValueError as err:
+                raise ValueError(f"{row.label}: {err}" if batch else str(err)) from None
     problems = [predictor.problems(s, row.pga) for s, row in zip(checked, rows)]
     for line in refuse_outside(problems, allow_extrapolation=args.allow_extrapolation, hint=ALLOW_HINT,
                                labels=[row.label for row in rows] if batch else None):
