@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import tempfile
 import warnings
 from pathlib import Path
@@ -44,16 +45,26 @@ MODEL_CODE = Path(__file__).with_name("serving_model.py")
 
 
 @contextlib.contextmanager
-def _quiet(*loggers: str):
-    """MLflow's INFO lines of a model's saving (validating the input example ...) left out."""
-    levels = {name: logging.getLogger(name).level for name in loggers}
-    for name in loggers:
-        logging.getLogger(name).setLevel(logging.WARNING)
+def _quiet_saving():
+    """A model's saving without MLflow's INFO lines (validating the input example ...) and its
+    progress bar of copying the local checkpoint into the model."""
+    from mlflow.environment_variables import MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR
+
+    loggers = {name: logging.getLogger(name) for name in ("mlflow.pyfunc", "mlflow.models")}
+    levels = {name: logger.level for name, logger in loggers.items()}
+    bar = os.environ.get(MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR.name)
+    os.environ[MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR.name] = "false"
+    for logger in loggers.values():
+        logger.setLevel(logging.WARNING)
     try:
         yield
     finally:
-        for name, level in levels.items():
-            logging.getLogger(name).setLevel(level)
+        for name, logger in loggers.items():
+            logger.setLevel(levels[name])
+        if bar is None:
+            os.environ.pop(MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR.name, None)
+        else:
+            os.environ[MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR.name] = bar
 
 
 def registered_name(case: str, model: str) -> str:
@@ -131,7 +142,7 @@ def log_model(client, run_id: str, checkpoint: str | Path, dm) -> str:
     experiment_id = client.get_run(run_id).info.experiment_id
     logged = client.create_logged_model(experiment_id, name=MODEL_NAME, source_run_id=run_id,
                                         tags={"case": predictor.case, "model": predictor.model})
-    with tempfile.TemporaryDirectory(prefix="mcgru-model-") as tmp, _quiet("mlflow.pyfunc", "mlflow.models"):
+    with tempfile.TemporaryDirectory(prefix="mcgru-model-") as tmp, _quiet_saving():
         path = Path(tmp) / MODEL_NAME
         mlflow.pyfunc.save_model(
             path, python_model=str(MODEL_CODE), artifacts={CHECKPOINT_KEY: str(checkpoint)},
