@@ -124,7 +124,7 @@ def test_load_by_run_id_or_checkpoint_predicts_as_mcgru_predict(trained, store, 
     np.testing.assert_array_equal(by_file, by_run)
     assert predictor.signature.response_names == ("displacement",)
     assert set(predictor.ranges) == {"inputs", "features", "pga"} and predictor.dt == 0.02
-    with pytest.raises(ValueError, match=f"no run with that id in {re.escape(uri)}"):
+    with pytest.raises(ValueError, match=f"no run '0123456789abcdef' in {re.escape(uri)}"):
         mcgru.load("0123456789abcdef", tracking_uri=uri)
 
 
