@@ -48,8 +48,11 @@ def _env() -> dict:
     return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 
 
-def _trials(url: str, name: str) -> list[optuna.trial.FrozenTrial]:
-    return optuna.load_study(study_name=name, storage=url).get_trials(deepcopy=False)
+def _trials(storage, name: str) -> list[optuna.trial.FrozenTrial]:
+    """The trials of study ``name`` in ``storage`` (a URL, or one storage reused while polling:
+    each URL opens an engine and its connections, and a poll every 0.2 s ran PostgreSQL out of
+    its 100 clients on a slow machine)."""
+    return optuna.load_study(study_name=name, storage=storage).get_trials(deepcopy=False)
 
 
 def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial_only(
@@ -72,6 +75,7 @@ def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial
         return subprocess.Popen(command, env=_env(), stdout=open(tmp_path / f"{name}.log", "w"),
                                 stderr=subprocess.STDOUT, cwd=tmp_path)
 
+    polled = optuna.storages.RDBStorage(postgres)  # its tables made before the processes start
     first, second = start("first"), start("second")
     processes = [first, second]
     try:
@@ -81,8 +85,8 @@ def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial
         while killed is None:
             assert time.monotonic() < deadline, "the first process never ran a trial"
             assert first.poll() is None, (tmp_path / "first.log").read_text()
-            with_first = [t for t in _trials(postgres, "shared") if t.user_attrs.get("worker") == worker
-                          and t.state == TrialState.RUNNING] if _has_study(postgres) else []
+            with_first = [t for t in _trials(polled, "shared") if t.user_attrs.get("worker") == worker
+                          and t.state == TrialState.RUNNING] if _has_study(polled) else []
             if with_first:
                 time.sleep(1.0)  # well inside its training
                 first.send_signal(signal.SIGKILL)
@@ -121,8 +125,8 @@ def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial
           f"{dict(sorted(state_counts(trials).items()))}, killed trial {killed}")
 
 
-def _has_study(url: str) -> bool:
-    return "shared" in optuna.get_all_study_names(url)
+def _has_study(storage) -> bool:
+    return "shared" in optuna.get_all_study_names(storage)
 
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
