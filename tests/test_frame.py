@@ -175,14 +175,14 @@ def test_pushover_strength_matches_the_plastic_mechanism(frame):
 
 
 def test_small_transient_matches_modal_superposition(ops):
-    """A 0.002 g record (the uncracked, elastic range) on the unloaded frame against modal
+    """A 0.02 g record (the uncracked, elastic range: roof 6 mm) on the unloaded frame against modal
     superposition of the matrix model's modes (scipy lsim per mode, Rayleigh damping 5 % on
     modes 1 and 2): every floor's history with R² ≥ 0.99."""
     from mcgru import groundmotions
 
     frame = FRAMES[0]
     dt = groundmotions.DT
-    record = groundmotions.load_set("farfield").acceleration[0, :500] * 0.002 * G
+    record = groundmotions.load_set("farfield").acceleration[0, :500] * 0.02  # at PGA 1 g: 0.02 g
     floors, status, _ = fm.transient(ops, record, dt, *frame, time_limit_s=60, collapse_drift=0.1, gravity=False)
     assert status == "ok"
 
