@@ -38,6 +38,7 @@ BUILT_IN = {
     "linear": "mcgru.simulate.linear",
     "bouc_wen": "mcgru.simulate.bouc_wen",
     "column": "mcgru.simulate.column",
+    "frame": "mcgru.simulate.frame",
 }
 """The simulators of the paper's cases: name (a case config's ``simulator.name``) -> module
 publishing ``SIMULATOR``."""

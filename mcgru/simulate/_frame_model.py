@@ -41,7 +41,9 @@ N_INTEGRATION_POINTS = 4
 0.5 m for the beams), the order of their plastic-hinge lengths; the remaining mismatch is
 regularised in the core's crushing strain (`regularised_crushing_strain`)."""
 ELEMENT_ITERATIONS, ELEMENT_TOLERANCE = 50, 1e-12
-CORE_FIBRES = 20
+CORE_FIBRES = 10
+"""Fibre layers through the core's depth (and along each side cover): 20 change the peak floor
+displacements by 0.2 % and cost 37 % more time per analysis."""
 GRAVITY_STEPS = 10
 DAMPING_RATIO = 0.05
 SUBSTEPS = 2
