@@ -201,3 +201,92 @@ def test_small_transient_matches_modal_superposition(ops):
         r2 = 1 - residual / np.sum((reference[:, floor] - reference[:, floor].mean()) ** 2)
         assert r2 >= 0.99, (floor, r2)
     assert np.abs(reference).max() > 1e-4  # the record moved the frame
+
+
+# --- the simulator's statuses and the case's commands ------------------------------------------
+
+def _pulse(n_steps, pga_g, period_s=0.6, dt=0.02):
+    """One full sine acceleration pulse then rest, peak ``pga_g`` (m/s²)."""
+    t = np.arange(n_steps) * dt
+    return np.where(t < period_s, np.sin(2 * np.pi * t / period_s), 0.0) * pga_g * G
+
+
+def test_statuses_through_the_runner():
+    """ok, collapsed (history up to the first step past the inter-storey collapse drift, NaN
+    after), failed (unreachable tolerance) and timeout (no time), each once per row."""
+    from mcgru.simulate import frame
+
+    structure = dict(storey_height=[3.5, 3.5], floor_mass=[5e4, 5e4], column_depth=[0.5, 0.5])
+    records = np.stack([_pulse(150, 0.05), _pulse(150, 20.0)])
+    results = {row: (floors, status) for row, floors, status, _ in
+               frame.simulate_iter(records, 0.02, **structure, workers=2, collapse_drift=0.05)}
+    assert [results[row][1] for row in (0, 1)] == ["ok", "collapsed"]
+    ok, collapsed = results[0][0], results[1][0]
+    assert ok.shape == (150, 3) and np.all(np.isfinite(ok)) and 0 < np.abs(ok).max() < 0.05
+    last = np.where(np.isfinite(collapsed[:, 0]))[0][-1]
+    assert np.all(np.isnan(collapsed[last + 1:])) and last + 1 < 150
+    drifts = np.abs(np.diff(collapsed[:last + 1], axis=1, prepend=0.0)).max(axis=1) / 3.5
+    assert drifts[-1] > 0.05 >= drifts[-2]
+    one = {k: v[:1] for k, v in structure.items()}
+    for options, expected in (({"tolerance": 1e-300}, "failed"), ({"time_limit_s": 0.0}, "timeout")):
+        [(_, floors, status, reason)] = list(frame.simulate_iter(records[:1], 0.02, **one, workers=1, **options))
+        assert status == expected and reason and np.all(np.isnan(floors))
+
+
+def test_bad_input_is_refused_before_any_analysis():
+    from mcgru.simulate import frame
+
+    with pytest.raises(ValueError, match="column_depth"):
+        frame.simulate_iter(np.zeros((1, 10)), 0.02, storey_height=3.5, floor_mass=5e4, column_depth=3.0)
+    with pytest.raises(ValueError, match="geometric_transformation"):
+        frame.features(3.5, 5e4, 0.5, geometric_transformation="corotational")
+
+
+@pytest.fixture(scope="module")
+def smoke_build(tmp_path_factory):
+    """`mcgru data frame --preset smoke` into a folder of its own: (folder, exit code, printed)."""
+    import contextlib
+    import io
+
+    from mcgru.cli import main
+
+    root = tmp_path_factory.mktemp("frame")
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = main(["data", "frame", "--preset", "smoke", "--data-dir", str(root / "data")])
+    return root, code, printed.getvalue()
+
+
+def test_smoke_build_prints_the_status_counts_of_every_structure(smoke_build):
+    """The summary has one row per structure with its count of each status (the smoke preset:
+    train/12 x 2 records, val/1 and test/2 x 1, at 0.2 g: all ok)."""
+    root, code, printed = smoke_build
+    assert code == 0 and list((root / "data").glob("frame-smoke-*.h5"))
+    lines = printed.splitlines()
+    header = next(line.split() for line in lines if line.startswith("split structure"))
+    names = header[header.index("n"):header.index("n") + 6]  # after the 3 inputs (value and unit each)
+    assert names == ["n", "ok", "trunc", "coll", "fail", "tout"]
+    counts = {}
+    for line in lines:
+        fields = line.split()
+        if fields and fields[0] in ("train", "val", "test") and len(fields) > 10 and "/" in fields[1]:
+            values = dict(zip(names, fields[5:11]))  # split, structure, 3 input values, the counts
+            counts[fields[1]] = tuple(int(values[key]) for key in ("n", "ok", "coll", "fail", "tout"))
+    assert counts == {"train/12": (2, 2, 0, 0, 0), "val/1": (1, 1, 0, 0, 0), "test/2": (1, 1, 0, 0, 0)}
+
+
+def test_smoke_training_scores_every_floor(smoke_build, one_thread):
+    from mlflow.tracking import MlflowClient
+
+    from mcgru.cli import main
+
+    root, code, _ = smoke_build
+    assert code == 0
+    uri = f"sqlite:///{root}/mlflow.db"
+    assert main(["train", "frame", "--preset", "smoke", "--set", f"data.data_dir={root / 'data'}",
+                 "--set", f"tracking.tracking_uri={uri}"]) == 0
+    client = MlflowClient(uri)
+    [run] = client.search_runs([client.get_experiment_by_name("mcgru").experiment_id])
+    assert run.info.status == "FINISHED"
+    for floor in (1, 2, 3):
+        assert math.isfinite(run.data.metrics[f"test/floor_{floor}/mae"])
