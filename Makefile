@@ -19,6 +19,8 @@ RUNS    ?=
 VENV    ?= .venv
 # the home's store folder, <MCGRU_HOME or the project root>/mlruns (mcgru.home), whatever folder make runs in
 STORE_DIR = $(shell $(PY) -c 'from mcgru import home; print(home.store_folder())')
+# make ui: the local store the UI serves (default: mcgru's own, as `mcgru train` uses it)
+UI_STORE ?=
 # make server: the shared MLflow tracking server (README "Beyond one machine")
 SERVER_STORE     ?= sqlite:///$(STORE_DIR)/mlflow.db
 SERVER_ARTIFACTS ?= $(STORE_DIR)/artifacts
@@ -33,6 +35,7 @@ TORCH_SPEC ?= torch==2.13.0
 PY    := $(VENV)/bin/python
 MCGRU := $(VENV)/bin/mcgru
 STAMP := $(VENV)/.installed
+TEST_STAMP := $(VENV)/.installed-test
 
 TRAIN_FLAGS = --model $(MODEL) --preset $(PRESET) \
 	$(if $(DEVICES),--devices $(DEVICES)) $(if $(STRATEGY),--strategy $(STRATEGY)) \
@@ -45,19 +48,26 @@ help: ## list the targets
 	@awk 'BEGIN {FS = ":.*## "} /^[a-z-]+:.*## / {printf "  make %-10s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
 	@echo "  variables: CASE=linear|bouc_wen|column MODEL=mcgru|gru|lstm|gru_static|lstm_static PRESET=paper|quick|smoke"
 
+# $(STAMP): mcgru and what it needs to run (data, train, compare, tune, ui, server, bench);
+# $(TEST_STAMP): its test extras on top (test, test-slow, ui-check, gpu-check). Each is redone
+# when pyproject.toml changes, and only then.
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@$(PY) -m pip install -q --upgrade pip
 	@$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q "$(TORCH_SPEC)"
+	$(PY) -m pip install -q -e .
+	@touch $@
+
+$(TEST_STAMP): $(STAMP)
 	$(PY) -m pip install -q -e ".[test]"
 	@touch $@
 
-venv: $(STAMP) ## create .venv and install mcgru with its test extras (idempotent)
+venv: $(TEST_STAMP) ## create .venv and install mcgru with its test extras (idempotent)
 
-test: $(STAMP) ## run the test suite (fast presets; well inside CI's time)
+test: $(TEST_STAMP) ## run the test suite (fast presets; well inside CI's time)
 	$(PY) -m pytest -m "not slow" -q
 
-test-slow: $(STAMP) ## run the paper-scale checks marked slow
+test-slow: $(TEST_STAMP) ## run the paper-scale checks marked slow
 	$(PY) -m pytest -m slow -q
 
 data: $(STAMP) ## build (or find) the cached dataset: make data CASE=bouc_wen PRESET=paper
@@ -73,15 +83,11 @@ tune: $(STAMP) ## Optuna study, 2 workers for 1 h 55 min on the quick preset: ma
 	$(MCGRU) tune $(CASE) --model $(MODEL) --preset $(TUNE_PRESET) $(if $(TRIALS),--trials $(TRIALS)) \
 		$(if $(TIMEOUT),--timeout $(TIMEOUT)) --workers $(WORKERS)
 
-ui: $(STAMP) ## open the MLflow UI on 127.0.0.1 over ./mlruns
-	@$(PY) -c 'from mcgru import tracking; from mcgru.config import TrackingConfig; \
-		store = tracking.Store.from_config(TrackingConfig()); \
-		print("open", tracking.ui_url(store.tracking_uri, store.experiment_id("mcgru")), "(model-training mode)")'
-	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db \
-		--default-artifact-root ./mlruns/artifacts --host 127.0.0.1 --port 5000
+ui: $(STAMP) ## the MLflow UI on 127.0.0.1:5000 over mcgru's store, or UI_STORE=sqlite:///... as train prints
+	@$(PY) -c 'import sys; from mcgru import terminal; terminal.serve_ui(sys.argv[1] or None)' "$(UI_STORE)"
 
 .PHONY: ui-check
-ui-check: $(STAMP) ## the MLflow UI in headless Chromium (a smoke comparison) -> screenshots in ui-check/
+ui-check: $(TEST_STAMP) ## the MLflow UI in headless Chromium (a smoke comparison) -> screenshots in ui-check/
 	MCGRU_UI_SCREENSHOTS=ui-check $(PY) -m pytest -q -s tests/test_ui.py
 
 server: $(STAMP) ## MLflow tracking server: SERVER_HOST=0.0.0.0 SERVER_PORT= SERVER_STORE= SERVER_ARTIFACTS=
@@ -91,7 +97,7 @@ server: $(STAMP) ## MLflow tracking server: SERVER_HOST=0.0.0.0 SERVER_PORT= SER
 bench: $(STAMP) ## speed benchmarks: MC-GRU vs GRU training step, surrogate vs simulator per response -> bench.json
 	$(MCGRU) bench --out bench.json
 
-gpu-check: $(STAMP) ## on a CUDA machine: the fused scan against the CPU scan, bf16 + DDP, then bench -> gpu-check/
+gpu-check: $(TEST_STAMP) ## on a CUDA machine: the fused scan against the CPU scan, bf16 + DDP, then bench -> gpu-check/
 	PYTHON=$(PY) bash scripts/gpu_check.sh gpu-check
 
 clean: ## remove caches of the tests (keeps data/, mlruns/ and .venv)

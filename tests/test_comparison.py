@@ -145,6 +145,9 @@ def test_compare_runs_builds_the_same_comparison_from_existing_runs_without_trai
     assert main(["compare", "--runs", *ids, *sets]) == 0
     printed = capsys.readouterr()
     assert "MAE (mm)" in printed.out and "compare/mae_ranking.png" in printed.err
+    assert [line for line in printed.out.splitlines() if line.startswith("scoring ")] == [
+        f"scoring {m} (run {i}) on the test records of the fixed structure baseline (table2/53) ({n} of 3)"
+        for n, (m, i) in enumerate(zip(MODELS, ids), 1)]
     after = {r.info.run_id: r for r in client.search_runs([experiment])}
     [new] = set(after) - set(before)  # one run more, the comparison: nothing was trained
     parent = after[new]
@@ -192,7 +195,7 @@ def synthetic_evaluation(offset: float, steps: int = 60) -> Evaluation:
     target[np.arange(steps)[None, :] >= valid[:, None]] = np.nan
     prediction = np.nan_to_num(target) + offset * (1 + structure_id[:, None]) * 1e-4
     return Evaluation(metrics={}, prediction=prediction[..., None], target=target[..., None], valid_steps=valid,
-                      truncation_displacement=np.full(6, np.inf), status=np.zeros(6, int),
+                      drift_length=np.zeros((6, 0)), truncation_drift=np.full(6, np.inf), status=np.zeros(6, int),
                       ci=np.linspace(0.9, 1.0, 6) - offset / 10, structure_id=structure_id,
                       record_id=record_id, pga=np.full(6, 0.5), signature=SDOF)
 

@@ -7,12 +7,12 @@ import sys
 
 from mcgru.cli import _common
 from mcgru.data.cases import CASES
-from mcgru.models import MODELS
+from mcgru.models import MODEL_NAMES
 
 
 def register(subparsers) -> None:
     compare = subparsers.add_parser(
-        "compare", help="GRU/LSTM on the fixed structure vs MC-GRU (paper Tables 6, 12)",
+        "compare",
         description="Train gru/lstm on the case's fixed structure and mcgru (and, with --models, "
                     "gru_static, lstm_static) on the training structures; score all on the fixed structure's "
                     "test records; one parent MLflow run with a child per model, holding the "
@@ -20,7 +20,7 @@ def register(subparsers) -> None:
                     "instead (their checkpoints, scored on the same records; nothing is trained).")
     compare.add_argument("case", nargs="?", choices=CASES, help="required unless --runs is given")
     _common.config_arguments(compare)
-    compare.add_argument("--models", nargs="+", choices=tuple(MODELS),
+    compare.add_argument("--models", nargs="+", choices=MODEL_NAMES,
                          help="default: the paper's gru lstm mcgru (Tables 6, 12)")
     compare.add_argument("--fixed-structure", help="default: the case's first (baseline); with "
                          "--runs the one the fixed-structure runs were trained on")
@@ -48,10 +48,11 @@ def _compare(args) -> int:
                         fixed_structure=args.fixed_structure, config_files=args.config_files,
                         print_only=args.print_config)
     if table is not None:
-        from mcgru import tracking
+        from mcgru import terminal, tracking
 
         print(table.drop(columns="run id").to_string(index=False, float_format=lambda v: f"{v:.4g}"))
         url = tracking.ui_url(table.attrs["tracking_uri"], table.attrs["experiment_id"], table.attrs["run_id"],
                               "artifacts/compare/mae_ranking.png")
-        print(f"comparison run {table.attrs['run_id']}; in the MLflow UI (make ui): {url}", file=sys.stderr)
+        print(f"comparison run {table.attrs['run_id']}; in the MLflow UI "
+              f"({terminal.ui_hint(table.attrs['tracking_uri'])}): {url}", file=sys.stderr)
     return 0
