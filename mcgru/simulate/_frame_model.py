@@ -102,6 +102,14 @@ class FrameDesign:
                              cover=self.cover)
 
     @property
+    def beam_confinement(self) -> ColumnSection:
+        """The section Mander's model confines the beams' core by: a square of the beam's width
+        with its hoops and bars (the narrow side sets the confinement of a rectangular core)."""
+        return ColumnSection(width=self.beam_width, depth=self.beam_width, bar_diameter=self.beam_bar_diameter,
+                             hoop_diameter=self.hoop_diameter, hoop_spacing=self.hoop_spacing,
+                             transverse_steel_ratio=self.transverse_steel_ratio, cover=self.cover)
+
+    @property
     def beam_bar_area(self) -> float:
         return math.pi * self.beam_bar_diameter**2 / 4
 
@@ -202,7 +210,7 @@ def build(ops, storey_height: float, floor_mass: float, column_depth: float, des
     _materials(ops, (1, 2, 3), column, storey_height, column.bar_diameter, design)
     _rectangle(ops, 1, (1, 2, 3), column.width, column.depth, design.cover + design.hoop_diameter / 2,
                column_bars(column))
-    _materials(ops, (4, 5, 6), column, design.bay_width, design.beam_bar_diameter, design)
+    _materials(ops, (4, 5, 6), design.beam_confinement, design.bay_width, design.beam_bar_diameter, design)
     _rectangle(ops, 2, (4, 5, 6), design.beam_width, design.beam_depth, design.cover + design.hoop_diameter / 2,
                beam_bars(design))
     ops.geomTransf(TRANSFORMATIONS[geometric_transformation], 1)
