@@ -249,7 +249,7 @@ def build(ops, storey_height: float, floor_mass: float, column_depth: float, des
 
 def periods(ops, n_modes: int = N_STOREYS) -> np.ndarray:
     """Periods (s) of the first ``n_modes`` modes of the built model's current tangent."""
-    eigenvalues = np.asarray(ops.eigen("-fullGenLapack", n_modes), dtype=np.float64)
+    eigenvalues = np.asarray(ops.eigen(n_modes), dtype=np.float64)
     return 2 * np.pi / np.sqrt(eigenvalues)
 
 
