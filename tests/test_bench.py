@@ -29,7 +29,7 @@ def test_quick_bench_writes_positive_timings(tmp_path, capsys):
         assert row["flops"] == bench.training_flops(sizes["batch"], sizes["steps"], sizes["hidden"], sizes["layers"])
         for name in ("mcgru", "mcgru_loop", "gru"):
             assert row[f"{name}_peak_fraction"] == row["flops"] / row[f"{name}_s"] / row["sgemm_peak_flops"]
-    assert set(results["inference"]) == {"linear", "bouc_wen", "column"}
+    assert set(results["inference"]) == {"linear", "bouc_wen", "column", "frame"}
     for case, entry in results["inference"].items():
         assert entry["status"] == "ok", (case, entry.get("reason"))
         assert entry["surrogate_s_per_response"] > 0 and entry["simulator_s_per_response"] > 0

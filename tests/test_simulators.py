@@ -63,7 +63,7 @@ def test_the_paper_cases_declare_what_eq_4_feeds_the_network():
 
 
 @pytest.mark.parametrize("name, message", [
-    ("frame", "unknown simulator 'frame'; valid choices: linear, bouc_wen, column"),
+    ("tower", "unknown simulator 'tower'; valid choices: linear, bouc_wen, column, frame"),
     ("no_such_package.frames:SIMULATOR", "simulator 'no_such_package.frames:SIMULATOR' cannot be loaded: "
      "ModuleNotFoundError: No module named 'no_such_package'"),
     ("mcgru.simulate.linear:NOTHING", "cannot be loaded: AttributeError"),
@@ -82,7 +82,7 @@ def test_simulators_are_found_by_import_path_and_entry_point(monkeypatch):
                                           group=simulate.ENTRY_POINT_GROUP)
     monkeypatch.setattr(simulate, "entry_points", lambda: {"frames": point})
     assert simulate.get("frames") is simulate.get("bouc_wen")
-    assert simulate.names() == ("linear", "bouc_wen", "column", "frames")
+    assert simulate.names() == ("linear", "bouc_wen", "column", "frame", "frames")
 
 
 def test_inter_storey_drifts_are_the_floor_differences_over_their_storey_heights():

@@ -224,8 +224,8 @@ def test_print_config_shows_the_merged_config_and_runs_nothing(tmp_path, capsys)
 
 
 def test_unknown_case_and_model_list_the_valid_choices():
-    with pytest.raises(ValueError, match="valid: linear, bouc_wen, column"):
-        load_config("frame", "mcgru")
+    with pytest.raises(ValueError, match="valid: linear, bouc_wen, column, frame"):
+        load_config("tower", "mcgru")
     with pytest.raises(ValueError, match="valid: mcgru, gru, lstm, gru_static, lstm_static"):
         load_config("linear", "transformer")
 
