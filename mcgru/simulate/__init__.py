@@ -5,13 +5,15 @@ per row in, response histories out, SI units throughout.
 - `mcgru.simulate.bouc_wen`: Bouc-Wen hysteretic SDOF, paper eq. (11)-(12), RK4 with sub-steps.
 - `mcgru.simulate.column`: OpenSees RC column (Ang et al. 1981 No. 3), run in worker processes
   (`mcgru.simulate.runner`, the runner of every simulator whose analyses are processes).
+- `mcgru.simulate.frame`: OpenSees 3-storey RC moment frame (case 4, not in the paper; docs/frame.md),
+  the same runner.
 
 Each module publishes a `Simulator` as ``SIMULATOR``: what it takes and gives by name and unit
 (`mcgru.simulate.signature`: inputs, network features, responses, drift) and its functions. `get`
 finds one by the name a case config gives: a built-in (`BUILT_IN`), one that an installed package
 registers under the entry-point group `ENTRY_POINT_GROUP`, or an import path
 ``package.module:NAME`` (docs/adding-a-case.md); only that module is imported (so OpenSees loads
-only with the column). Inputs are validated by `mcgru.simulate._inputs.check_batch`.
+only with the column and the frame). Inputs are validated by `mcgru.simulate._inputs.check_batch`.
 """
 
 from __future__ import annotations
@@ -40,8 +42,8 @@ BUILT_IN = {
     "column": "mcgru.simulate.column",
     "frame": "mcgru.simulate.frame",
 }
-"""The simulators of the paper's cases: name (a case config's ``simulator.name``) -> module
-publishing ``SIMULATOR``."""
+"""The built-in simulators (the paper's cases and the frame): name (a case config's
+``simulator.name``) -> module publishing ``SIMULATOR``."""
 
 ENTRY_POINT_GROUP = "mcgru.simulators"
 """Entry-point group under which an installed package registers its simulators

@@ -149,7 +149,8 @@ def _materials(ops, tags: tuple[int, int, int], section: ColumnSection, length: 
     ops.uniaxialMaterial("Concrete04", core, -fcc, -eps_cc, -regularised_crushing_strain(length, section, bar_diameter),
                          ec, ft, etu, beta)
     ops.uniaxialMaterial("Concrete04", cover, -section.fc, -section.eps_c0, -section.eps_spall, ec, ft, etu, beta)
-    ops.uniaxialMaterial("Steel02", steel, section.fy, section.steel_modulus, section.hardening_ratio, 18.0, 0.925, 0.15)
+    ops.uniaxialMaterial("Steel02", steel, section.fy, section.steel_modulus, section.hardening_ratio,
+                         18.0, 0.925, 0.15)
 
 
 def _rectangle(ops, tag: int, materials: tuple[int, int, int], width: float, depth: float, core_edge: float,
