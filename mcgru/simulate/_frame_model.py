@@ -92,6 +92,8 @@ class FrameDesign:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
                     math.isfinite(value) and value > 0):
                 raise ValueError(f"frame design {field.name} must be a finite number > 0, got {value!r}")
+        if not isinstance(self.beam_bars, int):
+            raise ValueError(f"frame design beam_bars must be a whole number of bars, got {self.beam_bars!r}")
 
     def column_section(self, column_depth: float) -> ColumnSection:
         """The column's square section with the materials of `ColumnSection`'s defaults."""
