@@ -42,11 +42,11 @@ TRAIN_FLAGS = --model $(MODEL) --preset $(PRESET) \
 	$(if $(TUNED),--tuned $(filter-out 1,$(TUNED))) $(foreach s,$(SET),--set $(s))
 
 .DEFAULT_GOAL := help
-.PHONY: help venv test test-slow data train compare tune ui server bench gpu-check clean
+.PHONY: help venv test test-long test-slow data train compare tune ui server bench gpu-check clean
 
 help: ## list the targets
 	@awk 'BEGIN {FS = ":.*## "} /^[a-z-]+:.*## / {printf "  make %-10s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
-	@echo "  variables: CASE=linear|bouc_wen|column MODEL=mcgru|gru|lstm|gru_static|lstm_static PRESET=paper|quick|smoke"
+	@echo "  variables: CASE=linear|bouc_wen|column|frame MODEL=mcgru|gru|lstm|gru_static|lstm_static PRESET=paper|quick|smoke"
 
 # $(STAMP): mcgru and what it needs to run (data, train, compare, tune, ui, server, bench);
 # $(TEST_STAMP): its test extras on top (test, test-slow, ui-check, gpu-check). Each is redone
@@ -65,7 +65,10 @@ $(TEST_STAMP): $(STAMP)
 venv: $(TEST_STAMP) ## create .venv and install mcgru with its test extras (idempotent)
 
 test: $(TEST_STAMP) ## run the test suite (fast presets; well inside CI's time)
-	$(PY) -m pytest -m "not slow" -q
+	$(PY) -m pytest -m "not slow and not long" -q
+
+test-long: $(TEST_STAMP) ## the robustness tests marked long (concurrency, signals, the UI, two nodes); CI runs them after make test
+	$(PY) -m pytest -m long -q
 
 test-slow: $(TEST_STAMP) ## run the paper-scale checks marked slow
 	$(PY) -m pytest -m slow -q

@@ -167,6 +167,7 @@ def test_a_two_worker_tuning_smoke_logs_its_trials_over_http(server, data_dir, t
     assert _served_file(root, best.info.run_id, "checkpoint/best.pt").stat().st_size > 0
 
 
+@pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
 def test_two_nodes_one_process_each_give_one_run_testing_every_sample_once(server, tmp_path):
     """torchrun on localhost as two nodes (--node-rank 0 and 1), gloo, each node with its own
     data and checkpoint folders (no shared file system): one MLflow run, opened and tested by

@@ -65,6 +65,7 @@ def wait_until(condition, commands, what: str, timeout: float = 180.0) -> None:
         time.sleep(0.1)
 
 
+@pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
 def test_three_builds_of_one_dataset_give_one_build_and_two_readers(tmp_path, smoke_data):
     """5 times over (side by side, in 5 data directories), 3 `mcgru data` processes start on an
     empty data directory while this test holds the dataset's lock, so that all three surely
@@ -134,6 +135,7 @@ def _statuses(root: Path) -> list[str]:
     return sorted(r.info.status for r in client.search_runs(experiments))
 
 
+@pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
 def test_three_trainings_started_together_on_a_new_store_all_finish(tmp_path, smoke_data):
     """3 `mcgru train` at once against an MLflow store that does not exist yet (its table
     migrations raced without the store's lock: 'duplicate column name: step', 2 of 2 tries)."""
@@ -146,6 +148,7 @@ def test_three_trainings_started_together_on_a_new_store_all_finish(tmp_path, sm
     assert sum(c.stderr().count("Creating initial MLflow database tables") for c in commands) == 1
 
 
+@pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
 def test_sigterm_and_ctrl_c_stop_a_training_with_143_and_130_after_marking_it(tmp_path, smoke_data):
     """A long smoke training gets SIGTERM (or SIGINT, as Ctrl-C sends it) once it has saved an
     epoch: the run is KILLED and the command exits 128 + the signal's number (it exited 0 on
@@ -166,6 +169,7 @@ def test_sigterm_and_ctrl_c_stop_a_training_with_143_and_130_after_marking_it(tm
         assert f"stopped by {sig.name} and marked KILLED" in command.stderr().splitlines()[-1]
 
 
+@pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
 def test_sigterm_to_every_rank_of_a_ddp_training_stops_all_of_them_with_143(tmp_path, smoke_data):
     """2 DDP processes (gloo, Lightning's ddp: the command runs again for rank 1), both sent
     SIGTERM as a scheduler or `pkill` does (the process group): every rank stops at the same

@@ -245,7 +245,7 @@ def test_bad_input_is_refused_before_any_work(tmp_path):
 
 
 # s: here spawned workers take ~30 s to start their first trial, smoke trials ~3-10 s
-TIMEOUT_S, SECOND_TIMEOUT_S, MIN_TRIAL_S = 60, 20, 5
+TIMEOUT_S, SECOND_TIMEOUT_S, MIN_TRIAL_S = 35, 20, 5
 
 
 def _timed_call(command: list[str]) -> dict:

@@ -128,6 +128,7 @@ def visible_text(expression: str) -> str:
     return f"document.body.innerText.includes({expression!r})"
 
 
+@pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
 def test_the_ui_shows_the_experiment_a_run_and_the_comparison_in_model_training_mode(
         comparison, ui, chromium, screenshots):
     started = time.monotonic()
