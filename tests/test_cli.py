@@ -61,7 +61,7 @@ def test_the_training_commands_parsers_import_no_torch():
 
 
 @pytest.mark.parametrize("given, wrong, choices", [
-    (["frame", "--model", "mcgru"], "'frame'", CASES),
+    (["tower", "--model", "mcgru"], "'tower'", CASES),
     (["linear", "--model", "gruu"], "'gruu'", MODEL_NAMES),
     (["linear", "--model", "mcgru", "--preset", "smok"], "'smok'", PRESETS),
 ])
