@@ -28,8 +28,9 @@ from mcgru.units import common_unit, display  # noqa: E402
 
 def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame:
     """One row per test structure: its label, inputs and features, n_samples, mse (unit²), mae
-    (unit), r2 (over the valid steps of every response), ci_mean (the mean of its samples' CI),
-    rank_mae; where the case has a truncation drift also the outcomes: n_collapsed,
+    (unit), r2 (over the valid steps of every response), with several responses also
+    ``<response>/mae`` and ``<response>/r2`` of each (over its valid steps), ci_mean (the mean
+    of its samples' CI), rank_mae; where the case has a truncation drift also the outcomes: n_collapsed,
     n_truncated (drift past the truncation drift, collapses included) and the exceedance
     flagging (`mcgru.evaluation.exceedance_scores`: exceed_tp / fp / fn / tn, precision, recall).
 
@@ -51,6 +52,11 @@ def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame
                "mae": float(mean_absolute_error(prediction, target)),
                "r2": float(r2_score(prediction, target)),
                "ci_mean": float(np.nanmean(evaluation.ci[mask]))}
+        if len(evaluation.signature.responses) > 1:
+            for r, name in enumerate(evaluation.signature.response_names):
+                one = np.isfinite(evaluation.target[mask][..., r])
+                p, t = (torch.from_numpy(a[mask][..., r][one]).double() for a in (evaluation.prediction, evaluation.target))
+                row |= {f"{name}/mae": float(mean_absolute_error(p, t)), f"{name}/r2": float(r2_score(p, t))}
         if outcomes:
             row["n_collapsed"] = int(np.sum(evaluation.status[mask] == STATUS.index("collapsed")))
             row["n_truncated"] = int(evaluation.exceeded[mask].sum())

@@ -17,10 +17,10 @@ from torchmetrics.functional import mean_absolute_error, mean_squared_error, pea
 
 from mcgru import reports, resources
 from mcgru.data import CaseDataModule, build_dataset, cache, cases
-from mcgru.evaluation import evaluate
+from mcgru.evaluation import Evaluation, evaluate
 from mcgru.lightning_module import SurrogateModule
 from mcgru.metrics import SubsetR2, masked_pearson, r2_score
-from mcgru.simulate import column
+from mcgru.simulate import Feature, Input, Response, Signature, column
 
 
 @pytest.fixture(scope="module")
@@ -138,6 +138,32 @@ def test_masked_scores_equal_the_scores_of_the_valid_steps_by_hand():
         assert row.mae == pytest.approx(np.abs(error).mean(), rel=1e-5)
         assert row.n_truncated == exceeded[rows].sum() and row.n_collapsed == 0
         assert row.exceed_tp + row.exceed_fn == exceeded[rows].sum()
+
+
+def test_the_subset_table_scores_every_response_of_every_structure_on_its_valid_steps():
+    """Two floors, two structures, histories cut at different steps: each structure's
+    <floor>/mae and <floor>/r2 are numpy's over that floor's valid steps."""
+    rng = np.random.default_rng(1)
+    n, steps = 4, 30
+    target = np.cumsum(rng.standard_normal((n, steps, 2)), axis=1) * 1e-3
+    prediction = target + 2e-4 * rng.standard_normal((n, steps, 2))
+    valid, structure = np.array([30, 12, 30, 21]), np.array([0, 0, 1, 1])
+    target[np.arange(steps)[None, :] >= valid[:, None]] = np.nan
+    two_floors = Signature("toy", inputs=(Input("h", "m"),), features=(Feature("h", "m"),),
+                           responses=(Response("floor_1", "m"), Response("floor_2", "m")))
+    evaluation = Evaluation(metrics={}, prediction=prediction, target=target, valid_steps=valid,
+                            drift_length=np.zeros((n, 0)), truncation_drift=np.full(n, np.inf),
+                            status=np.zeros(n, int), ci=np.ones(n), structure_id=structure,
+                            record_id=np.arange(n), pga=np.full(n, 0.5), signature=two_floors)
+    table = reports.subset_table(evaluation, [{"structure_id": 0, "name": "a"}, {"structure_id": 1, "name": "b"}])
+    for row in table.to_dict("records"):
+        for floor in (0, 1):
+            t = target[structure == row["structure_id"]][..., floor]
+            p = prediction[structure == row["structure_id"]][..., floor][np.isfinite(t)]
+            t = t[np.isfinite(t)]
+            assert row[f"floor_{floor + 1}/mae"] == pytest.approx(np.abs(p - t).mean(), rel=1e-12)
+            assert row[f"floor_{floor + 1}/r2"] == pytest.approx(1 - np.sum((p - t) ** 2) / np.sum((t - t.mean()) ** 2),
+                                                                rel=1e-12)
 
 
 def test_sdof_scores_are_those_of_every_step(tmp_path):
