@@ -42,10 +42,12 @@ class Interrupted(KeyboardInterrupt):
     `exit_code` is 128 + the signal's number (130, 143): what the command line exits with.
     """
 
-    def __init__(self, run_id: str, signum: int):
+    def __init__(self, run_id: str | None, signum: int):
         self.run_id, self.signum, self.exit_code = run_id, signum, 128 + signum
-        super().__init__(f"run {run_id} stopped by {signal.Signals(signum).name} and marked KILLED; "
-                         f"continue it with --resume {run_id}")
+        name = signal.Signals(signum).name
+        super().__init__(f"run {run_id} stopped by {name} and marked KILLED; continue it with --resume {run_id}"
+                         if run_id is not None else  # a rank > 0 of a distributed fit: rank 0 has the run
+                         f"this process of a distributed fit stopped by {name}; rank 0 marks its run KILLED")
 
 
 class StopOnSignal(pl.Callback):
