@@ -55,6 +55,7 @@ def _trials(storage, name: str) -> list[optuna.trial.FrozenTrial]:
     return optuna.load_study(study_name=name, storage=storage).get_trials(deepcopy=False)
 
 
+@pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
 def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial_only(
         postgres, tmp_path):
     """Two `mcgru tune --trials 5` processes (as on two machines) on one PostgreSQL study; the
