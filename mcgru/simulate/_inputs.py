@@ -61,3 +61,18 @@ def check_batch(
             raise ValueError(f"{name} must be > 0, got min {arr.min()!r}")
         checked[name] = arr
     return ag, float(dt_arr), checked
+
+
+def check_analysis_options(time_limit_s, collapse_drift, tolerance, workers) -> dict[str, float]:
+    """The options of the OpenSees simulators' analyses, checked (ValueError naming the option):
+    {time_limit_s (s, >= 0), collapse_drift (drift ratio, > 0), tolerance (m, > 0)} as floats;
+    ``workers`` must be None (all cores) or an integer >= 1."""
+    if not (time_limit_s >= 0):
+        raise ValueError(f"time_limit_s must be >= 0 (s), got {time_limit_s!r}")
+    if not (collapse_drift > 0):
+        raise ValueError(f"collapse_drift must be > 0 (drift ratio, e.g. 0.10), got {collapse_drift!r}")
+    if not (tolerance > 0):
+        raise ValueError(f"tolerance must be > 0 (m), got {tolerance!r}")
+    if workers is not None and (int(workers) != workers or workers < 1):
+        raise ValueError(f"workers must be None (all cores) or an integer >= 1, got {workers!r}")
+    return dict(time_limit_s=float(time_limit_s), collapse_drift=float(collapse_drift), tolerance=float(tolerance))

@@ -42,7 +42,7 @@ import numpy as np
 
 from mcgru.simulate import Drift, Feature, Input, Response, Simulator, runner
 from mcgru.simulate import _column_model as model
-from mcgru.simulate._inputs import check_batch
+from mcgru.simulate._inputs import check_analysis_options, check_batch
 
 TRANSFORMATIONS = tuple(model.TRANSFORMATIONS)
 MODEL_OPTIONS = ("section", "geometric_transformation")
@@ -146,17 +146,8 @@ def _check_inputs(ground_acceleration, dt, height, axial_ratio, time_limit_s, co
     ag, dt, params = check_batch(ground_acceleration, dt, height=height, axial_ratio=axial_ratio)
     if np.any(params["axial_ratio"] >= 1):
         raise ValueError(f"axial_ratio must lie in (0, 1), got max {params['axial_ratio'].max()!r}")
-    if not (time_limit_s >= 0):
-        raise ValueError(f"time_limit_s must be >= 0 (s), got {time_limit_s!r}")
-    if not (collapse_drift > 0):
-        raise ValueError(f"collapse_drift must be > 0 (drift ratio, e.g. 0.10), got {collapse_drift!r}")
-    if not (tolerance > 0):
-        raise ValueError(f"tolerance must be > 0 (m), got {tolerance!r}")
-    if workers is not None and (int(workers) != workers or workers < 1):
-        raise ValueError(f"workers must be None (all cores) or an integer >= 1, got {workers!r}")
     section, geometric_transformation = _model_options(section, geometric_transformation)
-    options = dict(time_limit_s=float(time_limit_s), collapse_drift=float(collapse_drift),
-                   tolerance=float(tolerance), section=section,
+    options = dict(check_analysis_options(time_limit_s, collapse_drift, tolerance, workers), section=section,
                    geometric_transformation=geometric_transformation)
     return ag, dt, params["height"], params["axial_ratio"], options
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from mcgru.simulate import Drift, Feature, Input, Response, Simulator, runner
 from mcgru.simulate import _frame_model as model
-from mcgru.simulate._inputs import check_batch
+from mcgru.simulate._inputs import check_analysis_options, check_batch
 
 FrameDesign = model.FrameDesign
 MODEL_OPTIONS = ("section", "geometric_transformation")
@@ -116,17 +116,9 @@ def simulate_iter(ground_acceleration, dt: float, storey_height, floor_mass, col
     for item in INPUTS:
         for value in structure[item.name]:
             item.check(value)
-    if not (time_limit_s >= 0):
-        raise ValueError(f"time_limit_s must be >= 0 (s), got {time_limit_s!r}")
-    if not (collapse_drift > 0):
-        raise ValueError(f"collapse_drift must be > 0 (drift ratio, e.g. 0.10), got {collapse_drift!r}")
-    if not (tolerance > 0):
-        raise ValueError(f"tolerance must be > 0 (m), got {tolerance!r}")
-    if workers is not None and (int(workers) != workers or workers < 1):
-        raise ValueError(f"workers must be None (all cores) or an integer >= 1, got {workers!r}")
     design, transformation = _model_options(section, geometric_transformation)
-    options = dict(time_limit_s=float(time_limit_s), collapse_drift=float(collapse_drift), tolerance=float(tolerance),
-                   design=design, geometric_transformation=transformation)
+    options = dict(check_analysis_options(time_limit_s, collapse_drift, tolerance, workers), design=design,
+                   geometric_transformation=transformation)
     return runner.run(_analysis, ag, dt, structure, options, time_limit_s=options["time_limit_s"], workers=workers,
                       scheduler=scheduler, init=_quiet)
 
