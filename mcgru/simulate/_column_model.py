@@ -68,6 +68,21 @@ def _silence_exit_message() -> None:
     os.close(devnull)
 
 
+def from_settings(cls, settings, default, kind: str):
+    """The dataclass ``cls`` from a mapping of field overrides (a structure source's YAML
+    ``section``), ``settings`` itself when it is one, ``default`` when None; ValueError naming
+    the unknown fields (``kind`` in the message) and the valid ones."""
+    if settings is None:
+        return default
+    if isinstance(settings, cls):
+        return settings
+    names = [field.name for field in dataclasses.fields(cls)]
+    unknown = sorted(set(settings) - set(names))
+    if unknown:
+        raise ValueError(f"unknown {kind} setting(s) {', '.join(unknown)}; valid: {', '.join(names)}")
+    return cls(**settings)
+
+
 @dataclasses.dataclass(frozen=True)
 class ColumnSection:
     """Ang et al. (1981) No. 3 (paper Section 3.3); lengths m, stresses Pa.
@@ -116,15 +131,7 @@ class ColumnSection:
         Raises:
             ValueError: an unknown field (listing the valid ones) or a value that is not > 0.
         """
-        if settings is None:
-            return SECTION
-        if isinstance(settings, cls):
-            return settings
-        names = [field.name for field in dataclasses.fields(cls)]
-        unknown = sorted(set(settings) - set(names))
-        if unknown:
-            raise ValueError(f"unknown section setting(s) {', '.join(unknown)}; valid: {', '.join(names)}")
-        return cls(**settings)
+        return from_settings(cls, settings, SECTION, "section")
 
     @property
     def gross_area(self) -> float:

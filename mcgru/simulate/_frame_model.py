@@ -76,15 +76,7 @@ class FrameDesign:
     @classmethod
     def from_settings(cls, settings: dict | FrameDesign | None) -> FrameDesign:
         """A design from a mapping of field overrides (the structure source's ``section``)."""
-        if settings is None:
-            return DESIGN
-        if isinstance(settings, cls):
-            return settings
-        names = [field.name for field in dataclasses.fields(cls)]
-        unknown = sorted(set(settings) - set(names))
-        if unknown:
-            raise ValueError(f"unknown frame design setting(s) {', '.join(unknown)}; valid: {', '.join(names)}")
-        return cls(**settings)
+        return column_model.from_settings(cls, settings, DESIGN, "frame design")
 
     def __post_init__(self):
         for field in dataclasses.fields(self):
