@@ -123,25 +123,33 @@ def mlflow_server(root: Path) -> Iterator[str]:
     command = make_server_command(SERVER_STORE=f"sqlite:///{root}/mlflow.db",
                                   SERVER_ARTIFACTS=str(root / "artifacts"), SERVER_HOST="127.0.0.1",
                                   SERVER_PORT=str(port), SERVER_OPTS="--workers 1")
-    log = open(root / "server.log", "w")
-    server = subprocess.Popen(
-        ["bash", "-c", f"exec {command}"], cwd=root,
-        stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-        # no GenAI job runner (its consumer processes): tracking needs none of it
-        env={**os.environ, "MLFLOW_TRACKING_URI": "", "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})
+    # no GenAI job runner (its consumer processes): tracking needs none of it
+    environment = {**os.environ, "MLFLOW_TRACKING_URI": "", "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+    with serving(["bash", "-c", f"exec {command}"], f"{url}/health", root / "server.log", "mlflow server",
+                 cwd=root, env=environment, start_s=120):
+        yield url
+
+
+@contextlib.contextmanager
+def serving(command: list[str], ready_url: str, log_path: Path, what: str, *, cwd: Path, env: dict,
+            start_s: float) -> Iterator[None]:
+    """Run a server ``command`` in a session of its own (its output in ``log_path``) until
+    ``ready_url`` answers 200, within ``start_s`` seconds (RuntimeError naming ``what`` with its
+    log otherwise); stop its process group after (SIGTERM, then SIGKILL after 30 s)."""
+    log = open(log_path, "w")
+    server = subprocess.Popen(command, cwd=cwd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                              env=env)
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + start_s
         while True:
-            try:
-                with urllib.request.urlopen(f"{url}/health", timeout=2) as response:
+            with contextlib.suppress(OSError):
+                with urllib.request.urlopen(ready_url, timeout=2) as response:
                     if response.status == 200:
                         break
-            except OSError:
-                pass
             if server.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"mlflow server did not start: {(root / 'server.log').read_text()}")
+                raise RuntimeError(f"{what} did not start: {log_path.read_text()}")
             time.sleep(0.5)
-        yield url
+        yield
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(server.pid, signal.SIGTERM)

@@ -9,10 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import signal
-import subprocess
 import sys
-import time
 import urllib.error
 import urllib.parse
 import urllib.request
@@ -25,7 +22,7 @@ from mlflow.models import Model
 
 import mcgru
 from mcgru.cli import main
-from servers import free_port
+from servers import free_port, serving
 
 
 def model_folder(version) -> Path:
@@ -38,34 +35,14 @@ def model_server(model_uri: str, tracking_uri: str, root: Path) -> Iterator[str]
     """`mlflow models serve -m MODEL_URI --env-manager local` on 127.0.0.1 and a free port, the
     registry read from ``tracking_uri``; yields its URL; stopped (its process group) after."""
     port = free_port()
-    log = open(root / "serve.log", "w")
     bin_dir = str(Path(sys.executable).parent)  # mlflow runs uvicorn from PATH
-    server = subprocess.Popen(
-        [sys.executable, "-m", "mlflow", "models", "serve", "-m", model_uri, "--env-manager", "local",
-         "--host", "127.0.0.1", "--port", str(port)], cwd=root, stdout=log, stderr=subprocess.STDOUT,
-        start_new_session=True,
-        env={**os.environ, "MLFLOW_TRACKING_URI": tracking_uri, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"})
     url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 180
-        while True:
-            with contextlib.suppress(OSError):
-                with urllib.request.urlopen(f"{url}/ping", timeout=2) as response:
-                    if response.status == 200:
-                        break
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"mlflow models serve did not start: {(root / 'serve.log').read_text()}")
-            time.sleep(0.5)
+    with serving([sys.executable, "-m", "mlflow", "models", "serve", "-m", model_uri, "--env-manager", "local",
+                  "--host", "127.0.0.1", "--port", str(port)], f"{url}/ping", root / "serve.log",
+                 "mlflow models serve", cwd=root, start_s=180,
+                 env={**os.environ, "MLFLOW_TRACKING_URI": tracking_uri,
+                      "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}):
         yield url
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(server.pid, signal.SIGTERM)
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(server.pid, signal.SIGKILL)
-            server.wait()
-        log.close()
 
 
 def post(url: str, body: dict) -> tuple[int, dict]:
