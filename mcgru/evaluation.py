@@ -15,7 +15,7 @@ import lightning.pytorch as pl
 import numpy as np
 import torch
 
-from mcgru.metrics import exceedance_scores, r2_score, response_key
+from mcgru.metrics import exceedance_scores, masked_pearson, r2_score, response_key
 from mcgru.simulate import Signature
 
 
@@ -75,8 +75,17 @@ class Evaluation:
             scores.update(exceedance_scores(evaluation.exceeded, evaluation.predicted_exceeded, prefix))
         return evaluation
 
+    def response_ci(self, response: int) -> np.ndarray:
+        """[N] correlation index of one response of each sample over its valid steps (CI of
+        that response alone; `ci` takes every response of a sample together)."""
+        target = torch.from_numpy(self.target[..., response:response + 1])  # [N, T, 1]
+        prediction = torch.from_numpy(self.prediction[..., response:response + 1])
+        valid = torch.isfinite(target)
+        return masked_pearson(prediction, target.nan_to_num(), valid).numpy()
+
     def response_scores(self, prefix: str) -> dict[str, float]:
-        """MSE, MAE and R² of each response over the valid steps: `<prefix>/<response>/<name>`."""
+        """MSE, MAE, R² and the CI's mean of each response over the valid steps:
+        `<prefix>/<response>/<name>`."""
         scores = {}
         for r, name in enumerate(self.signature.response_names):
             target = self.target[..., r]
@@ -85,7 +94,8 @@ class Evaluation:
             error = prediction - target
             scores |= {response_key(prefix, name, "mse"): float(error.square().mean()),
                        response_key(prefix, name, "mae"): float(error.abs().mean()),
-                       response_key(prefix, name, "r2"): float(r2_score(prediction, target))}
+                       response_key(prefix, name, "r2"): float(r2_score(prediction, target)),
+                       response_key(prefix, name, "ci_mean"): float(np.nanmean(self.response_ci(r)))}
         return scores
 
     @property

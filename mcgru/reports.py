@@ -29,16 +29,17 @@ from mcgru.units import common_unit, display  # noqa: E402
 def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame:
     """One row per test structure: its label, inputs and features, n_samples, mse (unit²), mae
     (unit), r2 (over the valid steps of every response), with several responses also
-    ``<response>/mae`` and ``<response>/r2`` of each (over its valid steps), ci_mean (the mean
-    of its samples' CI), rank_mae; where the case has a truncation drift also the outcomes: n_collapsed,
-    n_truncated (drift past the truncation drift, collapses included) and the exceedance
-    flagging (`mcgru.evaluation.exceedance_scores`: exceed_tp / fp / fn / tn, precision, recall).
+    ``<response>/mae``, ``<response>/r2`` and ``<response>/ci_mean`` of each (over its valid
+    steps), ci_mean (the mean of its samples' CI, all responses together), rank_mae; where the
+    case has a truncation drift also the outcomes: n_collapsed, n_truncated (drift past the
+    truncation drift, collapses included) and the exceedance flagging (`mcgru.evaluation.exceedance_scores`: exceed_tp / fp / fn / tn, precision, recall).
 
     Args:
         structures: `dm.structure_table("test")` rows (structure_id, name, label, inputs,
             features), one per structure.
     """
     outcomes = evaluation.truncates
+    response_ci = [evaluation.response_ci(r) for r in range(len(evaluation.signature.responses))]
     rows = []
     for structure in structures:
         mask = evaluation.structure_id == structure["structure_id"]
@@ -56,7 +57,8 @@ def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame
             for r, name in enumerate(evaluation.signature.response_names):
                 one = np.isfinite(evaluation.target[mask][..., r])
                 p, t = (torch.from_numpy(a[mask][..., r][one]).double() for a in (evaluation.prediction, evaluation.target))
-                row |= {f"{name}/mae": float(mean_absolute_error(p, t)), f"{name}/r2": float(r2_score(p, t))}
+                row |= {f"{name}/mae": float(mean_absolute_error(p, t)), f"{name}/r2": float(r2_score(p, t)),
+                        f"{name}/ci_mean": float(np.nanmean(response_ci[r][mask]))}
         if outcomes:
             row["n_collapsed"] = int(np.sum(evaluation.status[mask] == STATUS.index("collapsed")))
             row["n_truncated"] = int(evaluation.exceeded[mask].sum())

@@ -142,7 +142,8 @@ def test_masked_scores_equal_the_scores_of_the_valid_steps_by_hand():
 
 def test_the_subset_table_scores_every_response_of_every_structure_on_its_valid_steps():
     """Two floors, two structures, histories cut at different steps: each structure's
-    <floor>/mae and <floor>/r2 are numpy's over that floor's valid steps."""
+    <floor>/mae and <floor>/r2 are numpy's over that floor's valid steps, and <floor>/ci_mean is
+    the mean of np.corrcoef's per sample over its valid steps."""
     rng = np.random.default_rng(1)
     n, steps = 4, 30
     target = np.cumsum(rng.standard_normal((n, steps, 2)), axis=1) * 1e-3
@@ -164,6 +165,9 @@ def test_the_subset_table_scores_every_response_of_every_structure_on_its_valid_
             assert row[f"floor_{floor + 1}/mae"] == pytest.approx(np.abs(p - t).mean(), rel=1e-12)
             assert row[f"floor_{floor + 1}/r2"] == pytest.approx(1 - np.sum((p - t) ** 2) / np.sum((t - t.mean()) ** 2),
                                                                 rel=1e-12)
+            ci = [np.corrcoef(prediction[i, :valid[i], floor], target[i, :valid[i], floor])[0, 1]
+                  for i in np.flatnonzero(structure == row["structure_id"])]
+            assert row[f"floor_{floor + 1}/ci_mean"] == pytest.approx(np.mean(ci), rel=1e-12)
 
 
 def test_sdof_scores_are_those_of_every_step(tmp_path):
