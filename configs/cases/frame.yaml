@@ -18,7 +18,7 @@ fixed_structures:           # the GRU/LSTM baselines: one in-range test frame
   baseline: test/2
 chunk_size: 8
 presets:
-  paper:                    # 960 / 192 / 144 analyses: ~20 min on 2 cores, computed (docs/frame.md, "Cost")
+  paper:                    # 960 / 192 / 144 analyses: 37m50s from empty on shared cores, ~22.5 min idle (docs/frame.md, "Cost")
     structures: {train: all, val: all, test: all}
     records: {train: all, val: all, test: all}
   quick:                    # 48 / 12 / 72 analyses: built in 2 min 52 s on 2 shared cores
