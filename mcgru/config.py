@@ -35,7 +35,7 @@ from typing import Any, ClassVar, Literal, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationError, create_model, field_validator
 
-from mcgru import home, resources
+from mcgru import home, masking, resources
 from mcgru.data.cases import CASES, GROUND_MOTION_SETS, PRESETS, fixed_structure_names
 from mcgru.simulate.signature import SCALINGS
 from mcgru.models import MODEL_NAMES
@@ -201,12 +201,17 @@ class Config(Section):
         return self.model.model_dump(exclude={"name"})
 
     def to_dict(self) -> dict:
-        """Plain containers (what `config.yaml` of a run holds, what a checkpoint stores)."""
+        """Plain containers, secrets included: what the commands use (`public_dict` is what they show)."""
         return self.model_dump()
 
+    def public_dict(self) -> dict:
+        """`to_dict` with every credential masked (`mcgru.masking`): what a run's `config.yaml`
+        holds, what a checkpoint stores, what ``--print-config`` prints."""
+        return masking.masked_values(self.to_dict())
+
     def flat(self) -> dict[str, Any]:
-        """``{"optim.lr": 1e-3, ...}``: the MLflow params."""
-        return flatten(self.to_dict())
+        """``{"optim.lr": 1e-3, ...}`` of `public_dict`: the MLflow params."""
+        return flatten(self.public_dict())
 
 
 def section(schema: type[Section], raw: dict) -> Section:
@@ -401,5 +406,5 @@ def flatten(config: dict, prefix: str = "") -> dict[str, Any]:
 
 
 def print_config(config: Config) -> str:
-    """The merged, validated config as YAML (``--print-config``)."""
-    return yaml.safe_dump(config.to_dict(), sort_keys=False)
+    """The merged, validated config as YAML, credentials masked (``--print-config``)."""
+    return yaml.safe_dump(config.public_dict(), sort_keys=False)

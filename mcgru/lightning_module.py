@@ -101,11 +101,12 @@ class SurrogateModule(pl.LightningModule):
 
     @classmethod
     def from_config(cls, config) -> SurrogateModule:
-        """The module of a `mcgru.config.Config` (sized by its case's signature)."""
+        """The module of a `mcgru.config.Config` (sized by its case's signature), which keeps the
+        config's `public_dict` (credentials masked: a checkpoint is a run's artifact)."""
         return cls(config.model, config.optim, sign_flip=config.data.sign_flip,
                    train_window=config.data.train_window, train_window_epochs=config.data.train_window_epochs,
                    max_epochs=config.trainer.max_epochs,
-                   config=config.to_dict(), signature=cases.signature(config.case))
+                   config=config.public_dict(), signature=cases.signature(config.case))
 
     def setup(self, stage: str) -> None:
         """Take the datamodule's scalers (and, when fitting, its training ranges)."""

@@ -11,9 +11,9 @@ import optuna
 import pandas as pd
 import yaml
 
-from mcgru import terminal
+from mcgru import masking, terminal
 from mcgru.config import merge, nest
-from mcgru.tuning.storage import default_storage, load_study, public_url
+from mcgru.tuning.storage import default_storage, load_study
 
 
 def write_tuned_config(study: optuna.Study, path: str | Path, storage: str, *, fidelity: str = "",
@@ -27,7 +27,7 @@ def write_tuned_config(study: optuna.Study, path: str | Path, storage: str, *, f
     path.parent.mkdir(parents=True, exist_ok=True)
     when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     header = (
-        f"# Tuned by `mcgru tune`: study {study.study_name!r} ({public_url(storage)}),\n"
+        f"# Tuned by `mcgru tune`: study {study.study_name!r} ({masking.masked(storage)}),\n"
         f"# case {case}, model {model}, preset {preset}\n"
         + (f"# trials trained on: {fidelity}\n" if fidelity else "")
         + (f"# budget: {budget}\n" if budget else "")
@@ -77,7 +77,7 @@ def summary_table(study_name: str, storage: str | None = None, top: int = 10) ->
         rows.append(row)
     counts = state_counts(trials)
     head = (
-        f"study {study_name!r} ({public_url(storage)}), {metric} "
+        f"study {study_name!r} ({masking.masked(storage)}), {metric} "
         f"({study.direction.name.lower()}): {len(trials)} trials "
         + ", ".join(f"{n} {s}" for s, n in sorted(counts.items()))
     )

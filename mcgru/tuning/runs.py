@@ -13,9 +13,8 @@ from mlflow.exceptions import MlflowException
 from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
 from optuna.trial import TrialState
 
-from mcgru import descriptions, tracking
+from mcgru import descriptions, masking, tracking
 from mcgru.config import Config, TrackingConfig
-from mcgru.tuning.storage import public_url
 
 PARENT_RUNS_ATTR = "mlflow_parent_runs"
 _log = logging.getLogger("mcgru.tuning")
@@ -86,7 +85,7 @@ def mark_stale_trial(job, study: optuna.Study, trial: optuna.trial.FrozenTrial) 
 
 def parent_run(study: optuna.Study, storage, config: Config, tags: dict[str, str]) -> str:
     """The study's MLflow parent run in this config's tracking store: the one recorded on the
-    study (user attribute `PARENT_RUNS_ATTR`: tracking URI -> run id), else a new one, made
+    study (user attribute `PARENT_RUNS_ATTR`: tracking URI, credentials masked -> run id), else a new one, made
     under the study's "parent" lock of `storage` (a `StudyStorage`), so processes started
     together on several machines share one parent."""
     with storage.lock(storage.get_study_id_from_name(study.study_name), "parent"):
@@ -97,7 +96,8 @@ def _parent_run(study: optuna.Study, config: Config, tags: dict[str, str]) -> st
     store = tracking.Store.from_config(config)
     client = store.client()
     parents = dict(study.user_attrs.get(PARENT_RUNS_ATTR, {}))
-    run_id = parents.get(store.tracking_uri)
+    key = masking.masked(store.tracking_uri)  # the study's attributes are readable by all its users
+    run_id = parents.get(key)
     if run_id is not None:
         try:
             if client.get_run(run_id).info.lifecycle_stage == "active":
@@ -105,11 +105,10 @@ def _parent_run(study: optuna.Study, config: Config, tags: dict[str, str]) -> st
                 return run_id
         except MlflowException as err:  # the store was replaced: start a new parent
             _log.warning("parent run %s not found (%s): starting a new one", run_id, err)
-    run_id = client.create_run(
-        store.experiment_id(config.tracking.experiment),
-        run_name=f"study-{study.study_name}", tags=tags,
-    ).info.run_id
-    study.set_user_attr(PARENT_RUNS_ATTR, {**parents, store.tracking_uri: run_id})
+    experiment_id = store.experiment_id(config.tracking.experiment)
+    with tracking.server_access(store.tracking_uri):  # a user who may not write there
+        run_id = client.create_run(experiment_id, run_name=f"study-{study.study_name}", tags=tags).info.run_id
+    study.set_user_attr(PARENT_RUNS_ATTR, {**parents, key: run_id})
     return run_id
 
 
@@ -137,7 +136,7 @@ def study_tags(study: optuna.Study, storage: str) -> dict[str, str]:
     attrs = study.user_attrs
     return {
         "case": attrs["case"], "model": attrs["model"], "preset": attrs["preset"],
-        "optuna.study": study.study_name, "optuna.storage": public_url(storage),
+        "optuna.study": study.study_name, "optuna.storage": masking.masked(storage),
         "optuna.metric": attrs["metric"], "optuna.direction": study.direction.name.lower(),
         descriptions.RUN_TYPE_TAG: "study",
         descriptions.NOTE_TAG: descriptions.study_run(

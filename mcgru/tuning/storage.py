@@ -39,7 +39,7 @@ import optuna
 import sqlalchemy
 from sqlalchemy.engine import make_url
 
-from mcgru import home, locking
+from mcgru import home, locking, masking
 
 HEARTBEAT_S = 60
 """Default heartbeat interval of a running trial (s); a trial silent for 3 x this is FAIL."""
@@ -181,7 +181,7 @@ def open_storage(url: str, *, budget: int | None = None, deadline: float | None 
     """
     dialect = make_url(url).get_backend_name()
     if dialect not in DIALECTS:
-        raise ValueError(f"storage {public_url(url)!r}: {dialect} is not supported; the study-wide "
+        raise ValueError(f"storage {masking.masked(url)!r}: {dialect} is not supported; the study-wide "
                          f"trial budget needs a lock that {' or '.join(DIALECTS)} provide here")
     if int(heartbeat_s) < 1:
         raise ValueError(f"heartbeat must be a whole number of seconds >= 1, got {heartbeat_s!r}")
@@ -217,11 +217,6 @@ def _creation_lock(url: str) -> Iterator[None]:
         engine.dispose()
 
 
-def public_url(url: str) -> str:
-    """`url` with any password masked (it goes into MLflow tags and printouts)."""
-    return make_url(url).render_as_string(hide_password=True)
-
-
 def default_study_name(case: str, model: str, preset: str) -> str:
     return f"{case}-{model}-{preset}"
 
@@ -239,6 +234,6 @@ def load_study(study_name: str, storage: str | None = None) -> optuna.Study:
     names = optuna.get_all_study_names(backend)
     if study_name not in names:
         raise ValueError(
-            f"no study {study_name!r} in storage {public_url(storage)!r}; existing: {names}"
+            f"no study {study_name!r} in storage {masking.masked(storage)!r}; existing: {names}"
         )
     return optuna.load_study(study_name=study_name, storage=backend)

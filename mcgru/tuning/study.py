@@ -20,14 +20,14 @@ import optuna
 import torch
 from optuna.trial import TrialState
 
-from mcgru import home, resources, tracking, training
+from mcgru import home, masking, resources, tracking, training
 from mcgru.tuning.objective import Job, Objective, worker_name
 from mcgru.tuning.plots import log_history, log_plots
 from mcgru.tuning.results import state_counts, write_tuned_config
 from mcgru.tuning.runs import best_trial, keep_best_checkpoint, mark_stale_trial, parent_run, study_tags
 from mcgru.tuning.space import load_search_space, make_pruner
 from mcgru.tuning.storage import (HEARTBEAT_S, MIN_TRIAL_S, TimeBudget, TrialBudgetSpent, default_storage,
-                                  default_study_name, open_storage, public_url, share_deadline, time_budget_spent,
+                                  default_study_name, open_storage, share_deadline, time_budget_spent,
                                   utc_text)
 
 _log = logging.getLogger("mcgru.tuning")
@@ -311,7 +311,7 @@ def tune(
     if crashed or not unfinished:  # else other processes still run trials under this parent
         client.set_terminated(parent_run_id, status="FAILED" if crashed else "FINISHED")
     return StudyResult(
-        study_name=study_name, storage=public_url(storage), parent_run_id=parent_run_id,
+        study_name=study_name, storage=masking.masked(storage), parent_run_id=parent_run_id,
         n_trials=len(study.trials), added_trials=len(study.trials) - n_before,
         states=state_counts(study.trials),
         deadline=None if budget is None else utc_text(budget.deadline), stopped_by=stopped_by,
