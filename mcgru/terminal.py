@@ -4,7 +4,7 @@ none of its dependencies' chatter.
 `quiet()` is called once per process, at the command line's start and by `mcgru.training.train`
 (the tuner's worker processes, a user's own script): Lightning's banner ("GPU available ...")
 once per process instead of once per Trainer, its litlogger advertisement never, no "Downloading
-artifacts" bars from MLflow, and the one deprecation warning Lightning's own code raises on every
+artifacts" bars nor "View run at" addresses (credentials included) from MLflow, and the one deprecation warning Lightning's own code raises on every
 fit filtered. OpenSees' "Process 0 Terminating" is silenced where OpenSees is loaded
 (`mcgru.simulate._column_model.import_opensees`).
 
@@ -33,6 +33,10 @@ ADVERT = "💡 Tip: "
 """Lightning's advertisement of its cloud logger (each Trainer without a LitLogger): never shown."""
 ARTIFACT_BARS = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
 """MLflow's switch of its "Downloading artifacts" bars; off unless the user sets it."""
+RUN_ADDRESSES = "MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT"
+"""MLflow's switch of its "🏃 View run ... at: <tracking URI>/#/..." lines when a run of a tracking
+server ends, which print the URI's credentials too; off (suppressed) unless the user sets it:
+`mcgru.tracking.ui_hint` names the run's page, credentials masked."""
 DIMENSIONLESS = "-"
 """The unit of a dimensionless metric as printed: "(-)" after a value, as "R² (-)" heads the
 comparison table's column."""
@@ -68,6 +72,7 @@ def quiet() -> None:
         if _FILTER not in logger.filters:
             logger.addFilter(_FILTER)
     os.environ.setdefault(ARTIFACT_BARS, "false")  # read at each download; children inherit it
+    os.environ.setdefault(RUN_ADDRESSES, "true")  # read when a run ends
     # Lightning 2.6's CombinedLoader flattens the dataloaders of every fit and test with its own
     # `_tree_flatten`, which constructs torch's deprecated `LeafSpec` (torch 2.13 warns); no call
     # of mcgru's avoids it: that one warning of that one module is filtered, every other stays.
@@ -128,14 +133,14 @@ def serve_ui(tracking_uri: str | None = None) -> None:
     Raises:
         ValueError: ``tracking_uri`` is a tracking server's (it serves its own UI).
     """
-    from mcgru import tracking
+    from mcgru import masking, tracking
     from mcgru.config import TrackingConfig
 
     config = TrackingConfig(**({"tracking_uri": tracking_uri} if tracking_uri else {}))
-    if config.tracking_uri.startswith(("http://", "https://")):
-        raise ValueError(f"{config.tracking_uri} is a tracking server: open it, it serves its own UI")
+    if tracking.is_server(config.tracking_uri):
+        raise ValueError(f"{masking.masked(config.tracking_uri)} is a tracking server: open it, it serves its own UI")
     store = tracking.Store.from_config(config)
     print("open", tracking.ui_url(store.tracking_uri, store.experiment_id(config.experiment)),
-          f"(model-training mode) for {store.tracking_uri}", flush=True)
+          f"(model-training mode) for {masking.masked(store.tracking_uri)}", flush=True)
     mlflow = str(Path(sys.executable).with_name("mlflow"))
     os.execv(mlflow, [mlflow, *tracking.ui_arguments(store)])

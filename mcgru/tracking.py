@@ -14,10 +14,12 @@ MLflow's table migrations.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import dataclasses
 import datetime
 import functools
 import logging
+import os
 import shlex
 import subprocess
 import tempfile
@@ -32,7 +34,7 @@ from mlflow.tracking import MlflowClient
 from mlflow.utils.file_utils import local_file_uri_to_path
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_GIT_COMMIT
 
-from mcgru import descriptions, home, locking, reports
+from mcgru import descriptions, home, locking, masking, reports
 from mcgru.config import Config, TrackingConfig, validate
 from mcgru.evaluation import Evaluation
 
@@ -44,6 +46,7 @@ CONFIG_ARTIFACT = "config.yaml"
 TAG_CHECKPOINT_DIR = "mcgru.checkpoint_dir"
 UI_HOST, UI_PORT = "127.0.0.1", 5000
 _CREATED_STORES: set[str] = set()
+_ADMITTED: set[str] = set()  # the servers that accepted this process's credentials
 
 
 def create_store(tracking_uri: str) -> None:
@@ -57,6 +60,51 @@ def create_store(tracking_uri: str) -> None:
     with locking.exclusive(lock, f"the creation of the MLflow store {db}", level=logging.INFO):
         MlflowClient(tracking_uri)  # builds the store: creates and migrates its tables if needed
     _CREATED_STORES.add(tracking_uri)
+
+
+def is_server(tracking_uri: str) -> bool:
+    return tracking_uri.startswith(("http://", "https://"))
+
+
+def refusal(err: Exception, tracking_uri: str) -> str | None:
+    """One line for a tracking server's refusal of a request (HTTP 401: no or wrong credentials;
+    403: the user may not do that), naming the server and what to set; None for other errors."""
+    status = err.get_http_status_code() if isinstance(err, MlflowException) and is_server(tracking_uri) else None
+    server = f"the MLflow server at {masking.masked(tracking_uri)}"
+    if status == 401:
+        return (f"{server} refused the request (401, not authenticated): set MLFLOW_TRACKING_USERNAME and "
+                "MLFLOW_TRACKING_PASSWORD (or MLFLOW_TRACKING_TOKEN) to a user of that server")
+    if status == 403:
+        user = os.environ.get("MLFLOW_TRACKING_USERNAME", "this user")
+        return (f"{server} refused the request (403, permission denied) of {user!r}: its admin grants EDIT on "
+                "the experiment, or log to an experiment of your own (--set tracking.experiment=NAME)")
+    return None
+
+
+@contextlib.contextmanager
+def server_access(tracking_uri: str):
+    """Turn a tracking server's refusal inside (`refusal`) into a ValueError of one line."""
+    try:
+        yield
+    except MlflowException as err:
+        line = refusal(err, tracking_uri)
+        if line is None:
+            raise
+        raise ValueError(line) from None
+
+
+def check_access(tracking_uri: str) -> None:
+    """Make sure a tracking server accepts this process's credentials (one request, once per
+    process and server), before any work depends on it.
+
+    Raises:
+        ValueError: the server refused (`refusal`).
+    """
+    if not is_server(tracking_uri) or tracking_uri in _ADMITTED:
+        return
+    with server_access(tracking_uri):
+        MlflowClient(tracking_uri).search_experiments(max_results=1)
+    _ADMITTED.add(tracking_uri)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,8 +136,10 @@ class Store:
         return Path(self.tracking_uri[len(_SQLITE):]) if self.tracking_uri.startswith(_SQLITE) else None
 
     def client(self) -> MlflowClient:
-        """A client of the store, creating a new local store first (use it to write)."""
+        """A client of the store, creating a new local store first, or checking first that a
+        server accepts this process's credentials (`check_access`; use it to write)."""
         create_store(self.tracking_uri)
+        check_access(self.tracking_uri)
         return MlflowClient(self.tracking_uri)
 
     def find_run(self, run_id: str) -> mlflow.entities.Run:
@@ -98,17 +148,26 @@ class Store:
         Raises:
             ValueError: no such store or no such run, naming the store searched.
         """
+        uri = masking.masked(self.tracking_uri)
         if self.database is not None and not self.database.is_file():
-            raise ValueError(f"no run {run_id!r} in {self.tracking_uri}: no MLflow store is there (the home "
+            raise ValueError(f"no run {run_id!r} in {uri}: no MLflow store is there (the home "
                              f"is {home.root()}; set {home.HOME_ENV} or give the tracking URI)")
         try:
             return MlflowClient(self.tracking_uri).get_run(run_id)
-        except MlflowException:
-            raise ValueError(f"no run {run_id!r} in {self.tracking_uri}") from None
+        except MlflowException as err:
+            raise ValueError(refusal(err, self.tracking_uri) or f"no run {run_id!r} in {uri}") from None
 
     def experiment_id(self, name: str) -> str:
         """Id of experiment `name`, created with artifacts under `<artifact_root>/<name>`; given
-        the tags of `experiment_tags` that it lacks (experiments of an older mcgru too)."""
+        the tags of `experiment_tags` that it lacks (experiments of an older mcgru too).
+
+        Raises:
+            ValueError: a tracking server refused (`refusal`).
+        """
+        with server_access(self.tracking_uri):
+            return self._experiment_id(name)
+
+    def _experiment_id(self, name: str) -> str:
         client = self.client()
         experiment = client.get_experiment_by_name(name)
         if experiment is None:
@@ -136,14 +195,18 @@ def experiment_tags(name: str, experiment_id: str) -> dict[str, str]:
 def ui_url(tracking_uri: str, experiment_id: str, run_id: str | None = None, tab: str = "") -> str:
     """Address of an experiment's run list (or a run) in the MLflow UI, in model-training mode:
     the tracking server's, or `ui_command`'s (127.0.0.1:5000) for a local store."""
-    base = tracking_uri if tracking_uri.startswith(("http://", "https://")) else f"http://{UI_HOST}:{UI_PORT}"
+    if is_server(tracking_uri):  # without credentials: the browser asks for them
+        parts = urllib.parse.urlsplit(tracking_uri)
+        base = parts._replace(netloc=parts.netloc.rpartition("@")[2]).geturl()
+    else:
+        base = f"http://{UI_HOST}:{UI_PORT}"
     return f"{base.rstrip('/')}/#{descriptions.ui_path(experiment_id, run_id, tab)}"
 
 
 def ui_arguments(store: Store, host: str = UI_HOST, port: int = UI_PORT) -> list[str] | None:
     """The arguments of ``mlflow`` that serve the MLflow UI over a local store (``ui
     --backend-store-uri ...``), None for a tracking server (it serves its own UI)."""
-    if store.tracking_uri.startswith(("http://", "https://")):
+    if is_server(store.tracking_uri):
         return None
     artifacts = [] if store.artifact_root is None else ["--default-artifact-root", store.artifact_root]
     return ["ui", "--backend-store-uri", store.tracking_uri, *artifacts, "--host", host, "--port", str(port)]
@@ -158,10 +221,11 @@ def ui_command(store: Store, host: str = UI_HOST, port: int = UI_PORT) -> str | 
 
 def ui_hint(store: Store, experiment_id: str, run_id: str | None = None, tab: str = "") -> str:
     """One line for the end of a command: the store used, the page of the run (or experiment)
-    in the MLflow UI, and for a local store the command that serves that page."""
+    in the MLflow UI, and for a local store the command that serves that page (credentials masked)."""
     command = ui_command(store)
-    return (f"MLflow store {store.tracking_uri}; in the UI: {ui_url(store.tracking_uri, experiment_id, run_id, tab)}"
-            + (f" (serve it: {command})" if command else ""))
+    return masking.masked(
+        f"MLflow store {store.tracking_uri}; in the UI: {ui_url(store.tracking_uri, experiment_id, run_id, tab)}"
+        + (f" (serve it: {command})" if command else ""))
 
 
 def git_commit() -> str:
@@ -182,7 +246,8 @@ def run_name(config: Config) -> str:
 def open_run(store: Store, config: Config, *, name: str | None = None,
              parent_run_id: str | None = None, extra_tags: dict | None = None) -> str:
     """Create the run of one training (a child of `parent_run_id` if given), log the whole
-    flattened config as params and the resolved config as `config.yaml`; returns the run id."""
+    flattened config as params and the resolved config as `config.yaml`, credentials masked in
+    both and in the tags (`mcgru.masking`); returns the run id."""
     client = store.client()
     tags = {MLFLOW_RUN_NAME: name or run_name(config), "case": config.case,
             "model": config.model.name, "preset": config.data.preset,
@@ -192,13 +257,15 @@ def open_run(store: Store, config: Config, *, name: str | None = None,
     tags[MLFLOW_GIT_COMMIT] = tags["git_commit"]
     if parent_run_id is not None:
         tags[MLFLOW_PARENT_RUN_ID] = parent_run_id
-    run = client.create_run(store.experiment_id(config.tracking.experiment), tags=tags,
-                            run_name=tags[MLFLOW_RUN_NAME])
+    tags = {key: masking.masked(str(value)) for key, value in tags.items()}
+    experiment_id = store.experiment_id(config.tracking.experiment)
+    with server_access(store.tracking_uri):  # a user who may not write there
+        run = client.create_run(experiment_id, tags=tags, run_name=tags[MLFLOW_RUN_NAME])
     run_id = run.info.run_id
     params = [mlflow.entities.Param(k, str(v)) for k, v in config.flat().items()]
     for start in range(0, len(params), 100):
         client.log_batch(run_id, params=params[start:start + 100])
-    log_yaml(client, run_id, config.to_dict(), CONFIG_ARTIFACT)
+    log_yaml(client, run_id, config.public_dict(), CONFIG_ARTIFACT)
     return run_id
 
 
@@ -274,8 +341,8 @@ def download(store: Store, run_id: str, artifact_path: str) -> Path:
             run_id=run_id, artifact_path=artifact_path, tracking_uri=store.tracking_uri,
             dst_path=tempfile.mkdtemp(dir=_downloads().name)))
     except (MlflowException, OSError) as err:
-        raise ValueError(f"cannot read {artifact_path!r} of run {run_id!r} in "
-                         f"{store.tracking_uri}: {err}") from None
+        raise ValueError(masking.masked(f"cannot read {artifact_path!r} of run {run_id!r} in "
+                                        f"{store.tracking_uri}: {err}")) from None
 
 
 @functools.cache
@@ -287,5 +354,9 @@ def _downloads() -> tempfile.TemporaryDirectory:
 
 
 def run_config(store: Store, run_id: str) -> Config:
-    """The resolved config a run was trained with (validated)."""
-    return validate(yaml.safe_load(download(store, run_id, CONFIG_ARTIFACT).read_text()))
+    """The resolved config a run was trained with (validated), its tracking URI that of
+    ``store``: the logged one has its credentials masked (`Config.public_dict`), the store it was
+    read from is where the run is."""
+    config = validate(yaml.safe_load(download(store, run_id, CONFIG_ARTIFACT).read_text()))
+    config.tracking.tracking_uri = store.tracking_uri
+    return config

@@ -3,6 +3,7 @@
 A sub-command's handler receives the parsed `argparse.Namespace` and returns an exit code:
 0 done, 1 failed (e.g. a non-finite loss before any checkpoint), 2 refused (bad input, one line),
 130 / 143 stopped by SIGINT (Ctrl-C) / SIGTERM (a training's run is marked KILLED first).
+Errors and tracebacks are printed with credentials masked (`mcgru.masking`).
 Only the module of the command being run is imported, so `mcgru data` on a cached dataset does
 not pay for importing torch or Lightning, and `mcgru --help` (one line per command, from
 `COMMANDS`) imports none of them.
@@ -13,9 +14,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import traceback
 
 import mcgru
-from mcgru import terminal
+from mcgru import masking, terminal
 
 # sub-command -> (module under mcgru.cli that registers it, its line in `mcgru --help`)
 COMMANDS = {
@@ -29,6 +31,7 @@ COMMANDS = {
     "compare": ("compare", "GRU/LSTM on the fixed structure vs MC-GRU (paper Tables 6, 12)"),
     "tune": ("tune", "Optuna study of network size and training settings (MLflow parent + child runs)"),
     "bench": ("bench", "speed benchmarks: MC-GRU vs nn.GRU training step, surrogate vs simulators"),
+    "server": ("server", "the shared MLflow tracking server; authenticated beyond this machine"),
 }
 
 
@@ -46,17 +49,24 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _masked_traceback(kind, value, trace) -> None:
+    """`sys.excepthook` of the command line: the traceback, credentials masked (an MLflow
+    error names the URL it called, a password in it too)."""
+    print(masking.masked("".join(traceback.format_exception(kind, value, trace))), end="", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     terminal.quiet()  # the dependencies' banners, bars and warnings (mcgru.terminal)
+    sys.excepthook = _masked_traceback
     args = build_parser(argv[0] if argv else None).parse_args(argv)
     try:
         return int(args.handler(args) or 0)
     except (ValueError, KeyError, FileNotFoundError) as err:
-        print(f"mcgru {args.command}: error: {err}", file=sys.stderr)
+        print(masking.masked(f"mcgru {args.command}: error: {err}"), file=sys.stderr)
         return 2
     except KeyboardInterrupt as err:  # Ctrl-C, or a training's `Interrupted` (SIGINT, SIGTERM)
-        print(f"mcgru {args.command}: {err or 'interrupted'}", file=sys.stderr)
+        print(masking.masked(f"mcgru {args.command}: {err or 'interrupted'}"), file=sys.stderr)
         return getattr(err, "exit_code", 130)
 
 

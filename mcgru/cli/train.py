@@ -55,7 +55,7 @@ def _train(args) -> int:
 def _print_result(config, metrics: dict) -> None:
     """The run id, the metrics with their units, both copies of the checkpoint (the local file
     and the run's artifact) and the run's address in the MLflow UI of the store it went to."""
-    from mcgru import terminal, tracking
+    from mcgru import masking, terminal, tracking
     from mcgru.data.cases import signature
     from mcgru.training import exported_checkpoint
 
@@ -65,5 +65,5 @@ def _print_result(config, metrics: dict) -> None:
     scores = {key: value for key, value in metrics.items() if key != "run_id"}
     print("\n".join(terminal.metric_lines({"run_id": run_id, **scores}, signature(config.case))))
     print(f"{'checkpoint':18s} {exported_checkpoint(run.data.tags[tracking.TAG_CHECKPOINT_DIR])}")
-    print(f"{'run artifact':18s} {run.info.artifact_uri}/{tracking.CHECKPOINT_ARTIFACT}")
+    print(masking.masked(f"{'run artifact':18s} {run.info.artifact_uri}/{tracking.CHECKPOINT_ARTIFACT}"))
     print(tracking.ui_hint(store, run.info.experiment_id, run_id), file=sys.stderr)
