@@ -21,11 +21,15 @@ VENV    ?= .venv
 STORE_DIR = $(shell $(PY) -c 'from mcgru import home; print(home.store_folder())')
 # make ui: the local store the UI serves (default: mcgru's own, as `mcgru train` uses it)
 UI_STORE ?=
-# make server: the shared MLflow tracking server (README "Beyond one machine")
+# make server: the shared MLflow tracking server (README "Beyond one machine", mcgru.tracking_server);
+# on an address other than loopback it runs MLflow's basic-auth app, the admin's password from
+# $MLFLOW_AUTH_ADMIN_PASSWORD or SERVER_PASSWORD_FILE, or refuses to start unless SERVER_OPEN=1
 SERVER_STORE     ?= sqlite:///$(STORE_DIR)/mlflow.db
 SERVER_ARTIFACTS ?= $(STORE_DIR)/artifacts
 SERVER_HOST      ?= 127.0.0.1
 SERVER_PORT      ?= 5000
+SERVER_PASSWORD_FILE ?=
+SERVER_OPEN      ?=
 SERVER_OPTS      ?=
 PYTHON  ?= python3
 # torch is installed first and on its own: the CPU wheel on these machines' disk by default;
@@ -93,9 +97,11 @@ ui: $(STAMP) ## the MLflow UI on 127.0.0.1:5000 over mcgru's store, or UI_STORE=
 ui-check: $(TEST_STAMP) ## the MLflow UI in headless Chromium (a smoke comparison) -> screenshots in ui-check/
 	MCGRU_UI_SCREENSHOTS=ui-check $(PY) -m pytest -q -s tests/test_ui.py
 
-server: $(STAMP) ## MLflow tracking server: SERVER_HOST=0.0.0.0 SERVER_PORT= SERVER_STORE= SERVER_ARTIFACTS=
-	$(VENV)/bin/mlflow server --backend-store-uri $(SERVER_STORE) \
-		--artifacts-destination $(SERVER_ARTIFACTS) --host $(SERVER_HOST) --port $(SERVER_PORT) $(SERVER_OPTS)
+# the recipe is not echoed: SERVER_STORE may hold a database password
+server: $(STAMP) ## MLflow tracking server: SERVER_HOST=0.0.0.0 (needs MLFLOW_AUTH_ADMIN_PASSWORD, SERVER_PASSWORD_FILE= or SERVER_OPEN=1) SERVER_PORT= SERVER_STORE= SERVER_ARTIFACTS=
+	@$(MCGRU) server --backend-store-uri '$(SERVER_STORE)' --artifacts-destination '$(SERVER_ARTIFACTS)' \
+		--host $(SERVER_HOST) --port $(SERVER_PORT) $(if $(SERVER_PASSWORD_FILE),--password-file '$(SERVER_PASSWORD_FILE)') \
+		$(if $(filter-out 0,$(SERVER_OPEN)),--open) $(if $(SERVER_OPTS),-- $(SERVER_OPTS))
 
 bench: $(STAMP) ## speed benchmarks: MC-GRU vs GRU training step, surrogate vs simulator per response -> bench.json
 	$(MCGRU) bench --out bench.json

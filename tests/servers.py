@@ -159,3 +159,22 @@ def serving(command: list[str], ready_url: str, log_path: Path, what: str, *, cw
             os.killpg(server.pid, signal.SIGKILL)
             server.wait()
         log.close()
+
+
+@contextlib.contextmanager
+def basic_auth_server(root: Path, admin_password: str) -> Iterator[str]:
+    """`make server` with authentication (MLflow's basic-auth app: admin ``admin`` with
+    ``admin_password``, given in $MLFLOW_AUTH_ADMIN_PASSWORD) over an SQLite backend and an
+    artifact folder under `root`, on 127.0.0.1 and a free port, one worker; yields its http URL
+    (no credentials in it); stopped (SIGTERM, then SIGKILL) after."""
+    root.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    command = make_server_command(SERVER_STORE=f"sqlite:///{root}/mlflow.db",
+                                  SERVER_ARTIFACTS=str(root / "artifacts"), SERVER_HOST="127.0.0.1",
+                                  SERVER_PORT=str(port), SERVER_OPTS="--workers 1")
+    environment = {**os.environ, "MLFLOW_TRACKING_URI": "", "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false",
+                   "MLFLOW_AUTH_ADMIN_PASSWORD": admin_password}
+    with serving(["bash", "-c", f"exec {command}"], f"{url}/health", root / "server.log", "mlflow server (basic-auth)",
+                 cwd=root, env=environment, start_s=120):
+        yield url
