@@ -45,7 +45,8 @@ def test_every_command_shows_its_own_arguments(command, capsys):
     flags = {"train": ["--max-epochs", "--tuned", "--print-config"], "tune": ["--storage", "--trials"],
              "predict": ["--height", "--axial-ratio", "--mass", "--stiffness", "--input"],
              "simulate": ["--height", "--axial-ratio", "--mass", "--stiffness", "--input"],
-             "compare": ["--runs", "--models"], "data": ["--scheduler"]}.get(command, [])
+             "compare": ["--runs", "--models"], "data": ["--scheduler"],
+             "server": ["--host", "--password-file", "--open"]}.get(command, [])
     assert all(flag in shown for flag in flags), [flag for flag in flags if flag not in shown]
 
 

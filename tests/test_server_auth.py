@@ -120,8 +120,7 @@ def test_a_password_file_is_read_and_bad_settings_are_refused_in_one_line(tmp_pa
     messages = {}
     for case, kwargs in refused.items():
         with pytest.raises(ValueError) as error:
-            tracking_server.server_command(store.replace("mlflow.db", f"{len(messages)}/mlflow.db"), artifacts,
-                                           port=5000, **kwargs)
+            tracking_server.server_command(store, artifacts, port=5000, **kwargs)
         messages[case] = str(error.value)
     assert "leave out one of them" in messages["open and a password"]
     assert "has 5 characters" in messages["a short password"] and "12" in messages["a short password"]
