@@ -11,9 +11,13 @@ run's test metrics.
 
 from __future__ import annotations
 
+import contextlib
+import io
+import os
 from pathlib import Path
 
 import torch
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from mcgru.lightning_module import OLD_CHECKPOINT, SurrogateModule
 from mcgru.units import with_unit
@@ -79,13 +83,41 @@ def load(path: str | Path) -> SurrogateModule:
 
 
 def export(checkpoint: str | Path, out: str | Path, metrics: dict[str, float]) -> Path:
-    """Write ``out``: ``checkpoint`` without optimiser and loop states, with ``metrics``."""
+    """Write ``out`` (`save`): ``checkpoint`` without optimiser and loop states, with ``metrics``."""
     content = read(checkpoint)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({**{key: content[key] for key in EXPORTED_KEYS if key in content},
-                "metrics": {k: float(v) for k, v in metrics.items()}}, out)
-    return out
+    return save({**{key: content[key] for key in EXPORTED_KEYS if key in content},
+                 "metrics": {k: float(v) for k, v in metrics.items()}}, out)
+
+
+def save(content: dict, path: str | Path) -> Path:
+    """``torch.save`` to ``.<name>.tmp`` beside ``path``, then renamed over it: a write that fails
+    (a full disk, a read-only folder) leaves no half-written file and keeps an earlier one.
+
+    Raises:
+        OSError: one line naming ``path`` and why it could not be written.
+    """
+    path = Path(path)
+    temporary = path.with_name(f".{path.name}.tmp")
+    buffer = io.BytesIO()  # torch's own file writer fails with a RuntimeError, not an OSError
+    torch.save(content, buffer)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(temporary, "wb") as file:
+            file.write(buffer.getbuffer())
+        os.replace(temporary, path)
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            temporary.unlink()
+        raise OSError(err.errno, f"cannot write {path}: {err.strerror or err}") from None
+    return path
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint writes through `save` (Lightning's own goes through a temporary
+    file elsewhere, then a copy that a full disk can cut short: a half ``last.ckpt``)."""
+
+    def save_checkpoint(self, checkpoint: dict, path, storage_options=None) -> None:
+        save(checkpoint, path)
 
 
 RANGE_TOLERANCE = 1e-9

@@ -165,6 +165,7 @@ class TrackingConfig(Section):
     artifact_location: str | None = None  # None: <folder of the sqlite file>/artifacts
     checkpoint_dir: str | None = None  # None: <folder of the sqlite file (a server: <home>/mlruns)>/checkpoints
     experiment: str = "mcgru"
+    server_wait_s: float = Field(300.0, ge=0)  # how long a training retries a tracking server that does not answer: its run's opening, its final writes (mcgru.outbox), s
 
 
 @functools.cache

@@ -19,7 +19,6 @@ from __future__ import annotations
 import lightning.pytorch as pl
 import numpy as np
 import torch
-from lightning.pytorch.loggers import MLFlowLogger
 from torch import nn
 
 from mcgru.config import OptimConfig, section
@@ -29,6 +28,7 @@ from mcgru.evaluation import Evaluation
 from mcgru.metrics import (TRAIN_LOSS, VAL_LOSS, SubsetR2, val_r2_key, displacement_metrics, masked_pearson,
                            valid_steps)
 from mcgru.models import build_model
+from mcgru.outbox import BufferedLogger
 from mcgru.simulate import Signature
 
 STOP_REASON_TAG = "mcgru.stop_reason"
@@ -255,6 +255,7 @@ class StopOnNonFiniteLoss(pl.Callback):
                    f"{trainer.current_epoch}, batch {batch_idx}; training stopped, the best "
                    f"checkpoint so far is kept (lower optim.lr or set trainer.gradient_clip_val)")
         logger = trainer.logger
-        if trainer.is_global_zero and isinstance(logger, MLFlowLogger):
-            logger.experiment.set_tag(logger.run_id, STOP_REASON_TAG, message)
+        if trainer.is_global_zero and isinstance(logger, BufferedLogger):
+            logger.set_tag(STOP_REASON_TAG, message)
+            logger.flush()  # sent, or kept in the run's outbox, before this (spawned) process ends
         raise NonFiniteLossError(message)

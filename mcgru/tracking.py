@@ -42,6 +42,9 @@ PREDICTIONS_ARTIFACT = "test/predictions.npz"
 SUBSETS_ARTIFACT = "test/subsets.csv"
 CONFIG_ARTIFACT = "config.yaml"
 TAG_CHECKPOINT_DIR = "mcgru.checkpoint_dir"
+TAG_OPEN_TOKEN = "mcgru.open_token"
+TAG_PENDING = "mcgru.pending"
+"""Run tag of a run that is not complete: what it lacks and the command that logs it (`mcgru.outbox`)."""
 UI_HOST, UI_PORT = "127.0.0.1", 5000
 _CREATED_STORES: set[str] = set()
 
@@ -180,10 +183,15 @@ def run_name(config: Config) -> str:
 
 
 def open_run(store: Store, config: Config, *, name: str | None = None,
-             parent_run_id: str | None = None, extra_tags: dict | None = None) -> str:
+             parent_run_id: str | None = None, extra_tags: dict | None = None, token: str | None = None) -> str:
     """Create the run of one training (a child of `parent_run_id` if given), log the whole
-    flattened config as params and the resolved config as `config.yaml`; returns the run id."""
+    flattened config as params and the resolved config as `config.yaml`; returns the run id.
+
+    Safe to call again after a failure with the same ``token`` (any unique string, tag
+    `TAG_OPEN_TOKEN`): the run that an earlier call created is completed, not made twice (a
+    server that dies after creating the run and before answering)."""
     client = store.client()
+    experiment_id = store.experiment_id(config.tracking.experiment)
     tags = {MLFLOW_RUN_NAME: name or run_name(config), "case": config.case,
             "model": config.model.name, "preset": config.data.preset,
             "git_commit": git_commit(), descriptions.RUN_TYPE_TAG: "train",
@@ -192,8 +200,11 @@ def open_run(store: Store, config: Config, *, name: str | None = None,
     tags[MLFLOW_GIT_COMMIT] = tags["git_commit"]
     if parent_run_id is not None:
         tags[MLFLOW_PARENT_RUN_ID] = parent_run_id
-    run = client.create_run(store.experiment_id(config.tracking.experiment), tags=tags,
-                            run_name=tags[MLFLOW_RUN_NAME])
+    earlier = []
+    if token is not None:
+        tags[TAG_OPEN_TOKEN] = token
+        earlier = client.search_runs([experiment_id], f"tags.`{TAG_OPEN_TOKEN}` = '{token}'", max_results=1)
+    run = earlier[0] if earlier else client.create_run(experiment_id, tags=tags, run_name=tags[MLFLOW_RUN_NAME])
     run_id = run.info.run_id
     params = [mlflow.entities.Param(k, str(v)) for k, v in config.flat().items()]
     for start in range(0, len(params), 100):
@@ -220,6 +231,14 @@ def log_evaluation(client: MlflowClient, run_id: str, evaluation: Evaluation,
     ``predictions`` also `PREDICTIONS_ARTIFACT` (`save_predictions`). ``records``
     (`dm.record_table`) name the records in the figures."""
     log_metrics(client, run_id, evaluation.metrics)
+    log_evaluation_artifacts(client, run_id, evaluation, structures, folder=folder, predictions=predictions,
+                             records=records)
+
+
+def log_evaluation_artifacts(client: MlflowClient, run_id: str, evaluation: Evaluation,
+                             structures: list[dict], *, folder: str = "test", predictions: bool = False,
+                             records: list[dict] | None = None) -> None:
+    """The artifacts of `log_evaluation`, without its metrics."""
     table = reports.subset_table(evaluation, structures)
     client.log_table(run_id, data=table, artifact_file=f"{folder}/subsets.json")
     with tempfile.TemporaryDirectory() as tmp:

@@ -7,33 +7,46 @@ table and figures, the predictions and the exported checkpoint.
 Several processes (`strategy="ddp"`, whose launcher re-runs the calling script for the other
 devices; `trainer.num_nodes` > 1, one `torchrun` or SLURM task per node): global rank 0 alone
 opens, logs, tests and finishes the run; the other ranks only fit and return `{}`.
+A tracking server that goes away costs nothing (`mcgru.outbox`): the run's opening is retried,
+the epoch metrics are buffered, and the final writes (`FINAL_STEPS`) are retried for up to
+``tracking.server_wait_s``; what is still not logged then stays in the run's checkpoint folder,
+named in a message, until `sync` (`mcgru sync RUN_ID`) logs it.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import signal
 import sys
+import time
+import uuid
 import warnings
 from pathlib import Path
 
 import lightning.pytorch as pl
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
-from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
+import mlflow
+from mlflow.exceptions import MlflowException
 
-from mcgru import checkpoints, layout, memory, progress, serving, terminal, tracking
-from mcgru.config import Config, load_config, validate
+from mcgru import checkpoints, layout, memory, outbox, progress, serving, terminal, tracking
+from mcgru.config import Config, TrackingConfig, load_config, validate
 from mcgru.data import CaseDataModule
 from mcgru.evaluation import evaluate
 from mcgru.lightning_module import STOP_REASON_TAG, NonFiniteLossError, StopOnNonFiniteLoss, SurrogateModule
 from mcgru.metrics import VAL_LOSS
 
-__all__ = ["train", "load_config", "datamodule", "Interrupted"]
+__all__ = ["train", "sync", "load_config", "datamodule", "Interrupted"]
 
 LAST_CHECKPOINT = "last.ckpt"
 TAG_LAYOUT = "mcgru.layout"
 """Run tag: processes x samples each loads per step (their strategy, accelerator), `mcgru.layout`."""
+TEST_STEP, CHECKPOINT_STEP, MODEL_STEP, STATUS_STEP = (
+    "artifacts test/ (table, figures, predictions)", f"artifact {tracking.CHECKPOINT_ARTIFACT}",
+    "the MLflow model (logged and registered)", "status FINISHED")
+FINAL_STEPS = (TEST_STEP, CHECKPOINT_STEP, MODEL_STEP, STATUS_STEP)
+"""A run's writes after its test, in order (its metrics go first), as `mcgru.outbox.Outbox` names them."""
 
 
 class Interrupted(KeyboardInterrupt):
@@ -149,6 +162,7 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
     trainer = pl.Trainer(
         **{**config.trainer.trainer_kwargs(), **layout.trainer_layout(config.trainer, config.data.batch_size)},
         logger=False,
+        plugins=[checkpoints.AtomicCheckpointIO()],
         callbacks=[checkpoint, latest, EarlyStopping(VAL_LOSS, patience=config.trainer.patience),
                    StopOnNonFiniteLoss(), StopOnSignal(), memory.KeepFreedMemory(),
                    *progress.callbacks(bar=on_terminal, label=run_name),
@@ -163,8 +177,10 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
     # need its id.
     leader = trainer.global_rank == 0
     client = store.client()
+    retrying = functools.partial(outbox.retrying, tracking_uri=store.tracking_uri,
+                                 wait_s=config.tracking.server_wait_s)
     if resume_run_id is not None and leader and not continue_finished:
-        status = client.get_run(resume_run_id).info.status
+        status = retrying(lambda: client.get_run(resume_run_id).info.status, what=f"for run {resume_run_id}")
         if status == "FINISHED":
             raise ValueError(f"run {resume_run_id} is FINISHED: it was tested and its results are logged; "
                              "resuming would train on from its last epoch and test and log it again. Pass "
@@ -173,37 +189,69 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
     run_id = None
     if leader:
         dm.prepare_data()  # build (or find) the dataset before a run exists
-        if resume_run_id is not None:
-            run_id = resume_run_id
-            client.update_run(run_id, status="RUNNING")
-        else:
-            run_id = tracking.open_run(store, config, name=run_name, parent_run_id=parent_run_id)
-        checkpoint_dir = store.checkpoint_dir / run_id
-        checkpoint.dirpath = latest.dirpath = str(checkpoint_dir)
-        client.set_tag(run_id, tracking.TAG_CHECKPOINT_DIR, str(checkpoint_dir))
-        client.set_tag(run_id, TAG_LAYOUT, f"{trainer.world_size} x {dm.data.batch_size} samples "
-                                           f"({type(trainer.strategy).__name__}, {trainer.accelerator.__class__.__name__})")
-        trainer.logger = MLFlowLogger(experiment_name=config.tracking.experiment,
-                                      tracking_uri=store.tracking_uri, run_id=run_id)
+        layout_tag = (f"{trainer.world_size} x {dm.data.batch_size} samples "
+                      f"({type(trainer.strategy).__name__}, {trainer.accelerator.__class__.__name__})")
+        token = uuid.uuid4().hex  # the same in every attempt: one run, however often the opening is retried
+        run_id = retrying(lambda: _open(store, config, layout_tag, name=run_name, parent_run_id=parent_run_id,
+                                        resume_run_id=resume_run_id, token=token), what="the opening of a run")
+        checkpoint.dirpath = latest.dirpath = str(store.checkpoint_dir / run_id)
+        trainer.logger = outbox.BufferedLogger(store.tracking_uri, run_id, store.checkpoint_dir / run_id)
     # every rank loads the checkpoint it resumes from: across nodes its folder must be shared
-    resume_from = _last_checkpoint(client, resume_run_id) if resume_run_id is not None else None
+    resume_from = (retrying(lambda: _last_checkpoint(client, resume_run_id), what=f"for run {resume_run_id}")
+                   if resume_run_id is not None else None)
     module = SurrogateModule.from_config(config)
     try:
         trainer.fit(module, datamodule=dm, ckpt_path=resume_from)
     except BaseException as err:
         stopped = isinstance(err, NonFiniteLossError) or (  # spawned ranks' errors come wrapped
-            leader and isinstance(err, Exception) and STOP_REASON_TAG in client.get_run(run_id).data.tags)
+            leader and isinstance(err, Exception) and _stop_reason(client, run_id, checkpoint.dirpath) is not None)
         if not stopped:  # a non-finite loss goes on to test the best checkpoint so far
             if leader:
-                client.set_terminated(run_id, "FAILED" if isinstance(err, Exception) else "KILLED")
+                _mark_stopped(client, run_id, "FAILED" if isinstance(err, Exception) else "KILLED")
             signum = _signal_of(err)
             if signum is not None:
                 raise Interrupted(run_id, signum) from err
+            if isinstance(err, OSError) and not isinstance(err, ConnectionError) and leader:
+                raise OSError(err.errno, f"{err.strerror or err}; run {run_id} is marked FAILED: once the "
+                                         f"folder takes files again, continue it with --resume {run_id}") from None
             raise
     _leave_process_group()
     if not leader:
         return {}
     return _finish(config, store, run_id, checkpoint, log_checkpoint)
+
+
+def _open(store, config: Config, layout_tag: str, *, name, parent_run_id, resume_run_id, token) -> str:
+    """Open the run (`tracking.open_run`; reopen ``resume_run_id``) and tag its checkpoint folder
+    and layout; its id. Safe to call again after a failure (same ``token``)."""
+    client = store.client()
+    if resume_run_id is not None:
+        run_id = resume_run_id
+        client.update_run(run_id, status="RUNNING")
+    else:
+        run_id = tracking.open_run(store, config, name=name, parent_run_id=parent_run_id, token=token)
+    client.set_tag(run_id, tracking.TAG_CHECKPOINT_DIR, str(store.checkpoint_dir / run_id))
+    client.set_tag(run_id, TAG_LAYOUT, layout_tag)
+    return run_id
+
+
+def _stop_reason(client, run_id: str, folder) -> str | None:
+    """The run's `STOP_REASON_TAG`: from its outbox if the server has not taken it, else the server's."""
+    pending = outbox.Outbox.load(folder)
+    if pending is not None and STOP_REASON_TAG in pending.tags:
+        return pending.tags[STOP_REASON_TAG]
+    try:
+        return client.get_run(run_id).data.tags.get(STOP_REASON_TAG)
+    except MlflowException:  # the server away: the tag was sent (it would be in the outbox otherwise)
+        return None
+
+
+def _mark_stopped(client, run_id: str, status: str) -> None:
+    """Mark a stopped run (one attempt, with MLflow's own retries: the error goes on regardless)."""
+    try:
+        client.set_terminated(run_id, status)
+    except (MlflowException, OSError) as err:
+        print(f"run {run_id} could not be marked {status}: {outbox.first_line(err)}", file=sys.stderr)
 
 
 def _leave_process_group() -> None:
@@ -239,28 +287,153 @@ def _best_checkpoint(checkpoint: ModelCheckpoint) -> Path | None:
 
 
 def _finish(config: Config, store, run_id, checkpoint: ModelCheckpoint, log_checkpoint: bool) -> dict:
-    """Test the best checkpoint on this one process and log the results to the run."""
+    """Test the best checkpoint on this one process and log the results to the run (`_publish`)."""
     client = store.client()
-    stop_reason = client.get_run(run_id).data.tags.get(STOP_REASON_TAG)
+    stop_reason = _stop_reason(client, run_id, checkpoint.dirpath)
     best = _best_checkpoint(checkpoint)
     if best is None:
-        client.set_terminated(run_id, "FAILED")
+        _mark_stopped(client, run_id, "FAILED")
         raise FloatingPointError(stop_reason or f"run {run_id} wrote no best checkpoint")
     if stop_reason:
         warnings.warn(stop_reason, RuntimeWarning, stacklevel=3)
     module = checkpoints.load(best)
     test_dm = datamodule(config, scalers=module.scalers)
     evaluation = evaluate(module, test_dm, accelerator=config.trainer.accelerator)
-    tracking.delete_artifacts(client, run_id, "test")  # a continued run's results are replaced
-    tracking.log_evaluation(client, run_id, evaluation, test_dm.structure_table("test"),
-                            predictions=log_checkpoint, records=test_dm.record_table("test"))
-    history = client.get_metric_history(run_id, VAL_LOSS)
-    metrics = {VAL_LOSS: min((m.value for m in history if math.isfinite(m.value)), default=math.nan),
-               **evaluation.metrics,
-               "best_epoch": float(checkpoints.read(best)["epoch"])}
+    content = checkpoints.read(best)
+    best_score = float(content["callbacks"][checkpoint.state_key]["best_model_score"])  # min val/loss (inf: none finite)
+    metrics = {VAL_LOSS: best_score if math.isfinite(best_score) else math.nan, **evaluation.metrics,
+               "best_epoch": float(content["epoch"])}
+    folder = Path(checkpoint.dirpath)
     if log_checkpoint:
-        path = checkpoints.export(best, exported_checkpoint(checkpoint.dirpath), metrics)
-        client.log_artifact(run_id, str(path), Path(tracking.CHECKPOINT_ARTIFACT).parent.as_posix())
-        serving.log_model(client, run_id, path, test_dm)  # MLflow's pyfunc model, registered
-    client.set_terminated(run_id, "FINISHED")
+        checkpoints.export(best, exported_checkpoint(folder), metrics)
+    pending = outbox.Outbox.load(folder) or outbox.Outbox(run_id, store.tracking_uri)
+    timestamp = int(time.time() * 1000)
+    pending.metrics += [outbox.metric_entry(key, value, 0, timestamp) for key, value in evaluation.metrics.items()]
+    pending.steps = [step for step in FINAL_STEPS if log_checkpoint or step not in (CHECKPOINT_STEP, MODEL_STEP)]
+    pending.predictions = log_checkpoint
+    _publish(store, pending, folder, config.tracking.server_wait_s, _Results(module, test_dm, evaluation))
     return {**metrics, "run_id": run_id}
+
+
+class _Results:
+    """What the final steps log, made when a step needs it: the best checkpoint's module, its
+    test datamodule (set up) and its evaluation (`sync` makes them again from the checkpoint)."""
+
+    def __init__(self, module=None, dm=None, evaluation=None, *, folder: Path | None = None):
+        self._module, self._dm, self._evaluation, self.folder = module, dm, evaluation, folder
+
+    @functools.cached_property
+    def module(self):
+        return self._module if self._module is not None else checkpoints.load(_checkpoint_in(self.folder))
+
+    @functools.cached_property
+    def config(self) -> Config:
+        return validate(self.module.hparams.config)
+
+    @functools.cached_property
+    def dm(self):
+        if self._dm is not None:
+            return self._dm
+        dm = datamodule(self.config, scalers=self.module.scalers)
+        dm.prepare_data()
+        dm.setup("test")
+        return dm
+
+    @functools.cached_property
+    def evaluation(self):
+        if self._evaluation is not None:
+            return self._evaluation
+        return evaluate(self.module, self.dm, accelerator=self.config.trainer.accelerator)
+
+
+def _checkpoint_in(folder: Path) -> Path:
+    """The exported ``best.pt`` of a run's checkpoint folder, else its best Lightning checkpoint."""
+    exported = exported_checkpoint(folder)
+    found = [exported] if exported.is_file() else sorted(folder.glob("best-*.ckpt"), key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise ValueError(f"{folder} holds no checkpoint (best.pt or best-*.ckpt) of the run")
+    return found[-1]
+
+
+def _publish(store, pending: outbox.Outbox, folder: Path, wait_s: float, results: _Results) -> bool:
+    """Log ``pending`` to its run: its metrics and tags, then its `FINAL_STEPS` in order, each
+    retried for up to ``wait_s`` s while the tracking server does not answer
+    (`outbox.retrying`). Whatever fails then (or at once, a local store or a local file)
+    stays in ``folder``'s outbox; the run is marked FAILED with tag `tracking.TAG_PENDING` where
+    the store still answers, and a message says what is not logged and how to log it. Whether
+    everything is logged."""
+    client, run_id = store.client(), pending.run_id
+    exported = exported_checkpoint(folder)
+    actions = {
+        TEST_STEP: lambda: (tracking.delete_artifacts(client, run_id, "test"),  # a continued run's are replaced
+                            tracking.log_evaluation_artifacts(
+                                client, run_id, results.evaluation, results.dm.structure_table("test"),
+                                predictions=pending.predictions, records=results.dm.record_table("test"))),
+        CHECKPOINT_STEP: lambda: client.log_artifact(run_id, str(exported),
+                                                     Path(tracking.CHECKPOINT_ARTIFACT).parent.as_posix()),
+        MODEL_STEP: lambda: serving.log_model(client, run_id, exported, results.dm),  # pyfunc model, registered
+        STATUS_STEP: lambda: (client.delete_tag(run_id, tracking.TAG_PENDING)
+                              if tracking.TAG_PENDING in client.get_run(run_id).data.tags else None,
+                              client.set_terminated(run_id, "FINISHED")),
+    }
+    retrying = functools.partial(outbox.retrying, tracking_uri=store.tracking_uri, wait_s=wait_s)
+    try:
+        for start in range(0, len(pending.metrics), outbox.MAX_BATCH):
+            chunk = pending.metrics[start:start + outbox.MAX_BATCH]
+            retrying(lambda: client.log_batch(run_id, metrics=outbox.mlflow_metrics(chunk)), what="the run's metrics")
+        if pending.tags:
+            tags = [mlflow.entities.RunTag(k, v) for k, v in pending.tags.items()]
+            retrying(lambda: client.log_batch(run_id, tags=tags), what="the run's tags")
+        pending.metrics, pending.tags = [], {}
+        while pending.steps:
+            retrying(actions[pending.steps[0]], what=pending.steps[0])
+            pending.steps.pop(0)
+    except (OSError, MlflowException) as err:
+        command = outbox.sync_command(run_id, folder.parent)
+        try:
+            pending.save(folder)
+        except OSError as kept:
+            command = f"(nothing could be kept: {kept}) --resume {run_id} once there is space"
+        message = pending.report(folder, outbox.first_line(err), command)
+        if not isinstance(err, outbox.StoreUnavailable):  # the store answers: say so in the run itself
+            try:
+                client.set_tag(run_id, tracking.TAG_PENDING, message[:5000])
+                client.set_terminated(run_id, "FAILED")
+            except (OSError, MlflowException):
+                pass
+        print(message, file=sys.stderr)
+        return False
+    pending.save(folder)  # nothing pending: the file goes
+    return True
+
+
+def sync(run_id: str, checkpoint_root: str | Path | None = None, *, tracking_uri: str | None = None,
+         wait_s: float | None = None) -> bool:
+    """Log what run ``run_id`` could not (its outbox, `mcgru.outbox`), from its checkpoint folder
+    ``<checkpoint_root>/<run_id>`` (default: the store's, `tracking.Store`); the test artifacts
+    and the model are made again from the run's best checkpoint, as at the end of its training.
+
+    Args:
+        tracking_uri: the store, if it moved (default: the one the outbox names).
+        wait_s: how long to retry a server that does not answer (default: the run's
+            ``tracking.server_wait_s``).
+
+    Returns:
+        Whether everything is logged now (else the message says what is not, as `train` does).
+
+    Raises:
+        ValueError: no such folder, or nothing to log there.
+    """
+    root = Path(checkpoint_root) if checkpoint_root is not None else tracking.Store.from_config(
+        TrackingConfig(**({"tracking_uri": tracking_uri} if tracking_uri else {}))).checkpoint_dir
+    folder = root / run_id
+    pending = outbox.Outbox.load(folder)
+    if pending is None:
+        where = "no such folder" if not folder.is_dir() else f"no {outbox.OUTBOX_FILE} in it"
+        raise ValueError(f"run {run_id}: nothing to log from {folder} ({where}; --checkpoint-dir names "
+                         "the folder of the training's checkpoints)")
+    pending.tracking_uri = tracking_uri or pending.tracking_uri
+    results = _Results(folder=folder)
+    wait_s = results.config.tracking.server_wait_s if wait_s is None else wait_s
+    store = tracking.Store.from_config(TrackingConfig(tracking_uri=pending.tracking_uri, checkpoint_dir=str(root)))
+    return _publish(store, pending, folder, wait_s, results)

@@ -1,6 +1,6 @@
 """Real servers for the cluster tests, each started in a temporary directory and stopped after:
 a PostgreSQL cluster (Debian's `postgresql`: initdb, pg_ctl) and `make server` (`mlflow server`), both on
-127.0.0.1 and a free port. Nothing is mocked; a missing server binary skips its tests with a
+127.0.0.1 and a free port; `restartable_mlflow_server` is one that a test kills and starts again. Nothing is mocked; a missing server binary skips its tests with a
 message that names it."""
 
 from __future__ import annotations
@@ -112,22 +112,99 @@ def make_server_command(**variables: str) -> str:
     return result.stdout.strip()
 
 
-@contextlib.contextmanager
-def mlflow_server(root: Path) -> Iterator[str]:
-    """`make server` (`mlflow server`) over an SQLite backend and an artifact folder under
-    `root`, on 127.0.0.1 and a free port, one worker; yields its http URL; stopped (SIGTERM,
-    then SIGKILL) after."""
-    root.mkdir(parents=True, exist_ok=True)
-    port = free_port()
+def _mlflow_server_command(root: Path, port: int) -> tuple[list[str], str, dict]:
+    """The command line, http URL and environment of `make server` over an SQLite backend and
+    an artifact folder under `root`, on 127.0.0.1:`port`, one worker."""
     url = f"http://127.0.0.1:{port}"
     command = make_server_command(SERVER_STORE=f"sqlite:///{root}/mlflow.db",
                                   SERVER_ARTIFACTS=str(root / "artifacts"), SERVER_HOST="127.0.0.1",
                                   SERVER_PORT=str(port), SERVER_OPTS="--workers 1")
     # no GenAI job runner (its consumer processes): tracking needs none of it
     environment = {**os.environ, "MLFLOW_TRACKING_URI": "", "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
-    with serving(["bash", "-c", f"exec {command}"], f"{url}/health", root / "server.log", "mlflow server",
+    return ["bash", "-c", f"exec {command}"], url, environment
+
+
+@contextlib.contextmanager
+def mlflow_server(root: Path) -> Iterator[str]:
+    """`make server` (`mlflow server`) over an SQLite backend and an artifact folder under
+    `root`, on 127.0.0.1 and a free port, one worker; yields its http URL; stopped (SIGTERM,
+    then SIGKILL) after."""
+    root.mkdir(parents=True, exist_ok=True)
+    command, url, environment = _mlflow_server_command(root, free_port())
+    with serving(command, f"{url}/health", root / "server.log", "mlflow server",
                  cwd=root, env=environment, start_s=120):
         yield url
+
+
+class RestartableMlflowServer:
+    """`mlflow_server`'s server that a test kills (SIGKILL, no goodbye) and starts again on the
+    same port, backend and artifact folder, as a crash and a restart would: `kill`, `start`,
+    `restarts` (starts after the first), `url`."""
+
+    def __init__(self, root: Path):
+        root.mkdir(parents=True, exist_ok=True)
+        self.root, self.restarts = root, -1
+        self.command, self.url, self.environment = _mlflow_server_command(root, free_port())
+        self.process: subprocess.Popen | None = None
+
+    def start(self, *, wait: bool = True) -> None:
+        """Start the server (its output appended to `server.log`); with ``wait``, until it answers."""
+        with open(self.root / "server.log", "a") as log:
+            self.process = subprocess.Popen(self.command, cwd=self.root, stdout=log, stderr=subprocess.STDOUT,
+                                            start_new_session=True, env=self.environment)
+        self.restarts += 1
+        if wait:
+            self.wait()
+
+    def wait(self, start_s: float = 120) -> None:
+        """Until the started server answers ``/health`` (RuntimeError with its log otherwise)."""
+        _wait_ready(self.process, f"{self.url}/health", self.root / "server.log", "mlflow server", start_s)
+
+    def kill(self) -> None:
+        """SIGKILL the server's process group and reap it."""
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.process.pid, signal.SIGKILL)
+        self.process.wait()
+
+    def stop(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            _stop(self.process)
+
+
+@contextlib.contextmanager
+def restartable_mlflow_server(root: Path) -> Iterator[RestartableMlflowServer]:
+    """A started `RestartableMlflowServer` over `root`, stopped after."""
+    server = RestartableMlflowServer(root)
+    try:
+        server.start()
+        yield server
+    finally:
+        server.stop()
+
+
+def _wait_ready(server: subprocess.Popen, ready_url: str, log_path: Path, what: str, start_s: float) -> None:
+    """Until ``ready_url`` answers 200, within ``start_s`` seconds (RuntimeError naming ``what``
+    with its log otherwise, also when the server exits)."""
+    deadline = time.monotonic() + start_s
+    while True:
+        with contextlib.suppress(OSError):
+            with urllib.request.urlopen(ready_url, timeout=2) as response:
+                if response.status == 200:
+                    return
+        if server.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"{what} did not start: {log_path.read_text()}")
+        time.sleep(0.5)
+
+
+def _stop(server: subprocess.Popen) -> None:
+    """Stop a server's process group: SIGTERM, then SIGKILL after 30 s."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(server.pid, signal.SIGTERM)
+    try:
+        server.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(server.pid, signal.SIGKILL)
+        server.wait()
 
 
 @contextlib.contextmanager
@@ -140,22 +217,8 @@ def serving(command: list[str], ready_url: str, log_path: Path, what: str, *, cw
     server = subprocess.Popen(command, cwd=cwd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
                               env=env)
     try:
-        deadline = time.monotonic() + start_s
-        while True:
-            with contextlib.suppress(OSError):
-                with urllib.request.urlopen(ready_url, timeout=2) as response:
-                    if response.status == 200:
-                        break
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"{what} did not start: {log_path.read_text()}")
-            time.sleep(0.5)
+        _wait_ready(server, ready_url, log_path, what, start_s)
         yield
     finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(server.pid, signal.SIGTERM)
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(server.pid, signal.SIGKILL)
-            server.wait()
+        _stop(server)
         log.close()

@@ -1,7 +1,8 @@
 """`mcgru` command line: one sub-command module per concern, each exposing `register(subparsers)`.
 
 A sub-command's handler receives the parsed `argparse.Namespace` and returns an exit code:
-0 done, 1 failed (e.g. a non-finite loss before any checkpoint), 2 refused (bad input, one line),
+0 done, 1 failed (e.g. a non-finite loss before any checkpoint, a file that cannot be written, one
+line; a training whose results are not all logged, `mcgru sync`), 2 refused (bad input, one line),
 130 / 143 stopped by SIGINT (Ctrl-C) / SIGTERM (a training's run is marked KILLED first).
 Only the module of the command being run is imported, so `mcgru data` on a cached dataset does
 not pay for importing torch or Lightning, and `mcgru --help` (one line per command, from
@@ -25,6 +26,7 @@ COMMANDS = {
     "column": ("column", "RC column (case 3): properties table, cyclic pushover"),
     "train": ("train", "train a model and log one MLflow run"),
     "evaluate": ("evaluate", "re-evaluate a trained model on a test set"),
+    "sync": ("sync", "log what a training could not log to its MLflow store (a server away, a full disk)"),
     "predict": ("predict", "predict the responses of a structure under your own .AT2 record"),
     "compare": ("compare", "GRU/LSTM on the fixed structure vs MC-GRU (paper Tables 6, 12)"),
     "tune": ("tune", "Optuna study of network size and training settings (MLflow parent + child runs)"),
@@ -55,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, KeyError, FileNotFoundError) as err:
         print(f"mcgru {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # a file that cannot be written (a full disk, a read-only folder), a server away
+        print(f"mcgru {args.command}: error: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt as err:  # Ctrl-C, or a training's `Interrupted` (SIGINT, SIGTERM)
         print(f"mcgru {args.command}: {err or 'interrupted'}", file=sys.stderr)
         return getattr(err, "exit_code", 130)

@@ -47,23 +47,26 @@ def _train(args) -> int:
     except FloatingPointError as err:  # non-finite loss before any checkpoint
         print(f"mcgru train: error: {err}", file=sys.stderr)
         return 1
-    if metrics:  # {} on DDP ranks > 0
-        _print_result(config, metrics)
-    return 0
+    return _print_result(config, metrics) if metrics else 0  # {} on DDP ranks > 0
 
 
-def _print_result(config, metrics: dict) -> None:
+def _print_result(config, metrics: dict) -> int:
     """The run id, the metrics with their units, both copies of the checkpoint (the local file
-    and the run's artifact) and the run's address in the MLflow UI of the store it went to."""
-    from mcgru import terminal, tracking
+    and the run's artifact) and the run's address in the MLflow UI of the store it went to;
+    0, or 1 where the run is not complete in its store (the training said what it lacks)."""
+    from mcgru import outbox, terminal, tracking
     from mcgru.data.cases import signature
     from mcgru.training import exported_checkpoint
 
     run_id = metrics["run_id"]
     store = tracking.Store.from_config(config)
-    run = store.client().get_run(run_id)
     scores = {key: value for key, value in metrics.items() if key != "run_id"}
     print("\n".join(terminal.metric_lines({"run_id": run_id, **scores}, signature(config.case))))
-    print(f"{'checkpoint':18s} {exported_checkpoint(run.data.tags[tracking.TAG_CHECKPOINT_DIR])}")
+    print(f"{'checkpoint':18s} {exported_checkpoint(store.checkpoint_dir / run_id)}")
+    if outbox.Outbox.load(store.checkpoint_dir / run_id) is not None:  # the message above says what and why
+        print(f"{'run artifact':18s} not logged yet")
+        return 1
+    run = store.client().get_run(run_id)
     print(f"{'run artifact':18s} {run.info.artifact_uri}/{tracking.CHECKPOINT_ARTIFACT}")
     print(tracking.ui_hint(store, run.info.experiment_id, run_id), file=sys.stderr)
+    return 0
