@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 import threading
 import time
@@ -179,6 +180,17 @@ def sync_command(run_id: str, checkpoint_root: str | Path) -> str:
     return shlex.join(["mcgru", "sync", run_id, "--checkpoint-dir", str(checkpoint_root)])
 
 
+QUIETED_LOGGERS = ("mlflow.store.db.utils",)
+"""MLflow loggers that log a failed database write with its traceback before raising it: not
+shown for the sender's writes, which it keeps and sends again."""
+SENDER_PREFIX = "mcgru-sender-"
+
+
+class _SenderErrors(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.threadName.startswith(SENDER_PREFIX)
+
+
 class BufferedLogger(Logger):
     """The run's Lightning logger: epoch metrics (and tags) go to run ``run_id`` from a thread of
     its own, in order, each batch with MLflow's own retries; a batch that fails stays queued
@@ -241,7 +253,7 @@ class BufferedLogger(Logger):
             self._tags.update(tags)
             self._failed = False  # `flush` waits for the attempt that includes these
             if self._thread is None:
-                self._thread = threading.Thread(target=self._send, name=f"mlflow-{self.run_id}", daemon=True)
+                self._thread = threading.Thread(target=self._send, name=SENDER_PREFIX + self.run_id, daemon=True)
                 self._thread.start()
             self._wake.notify_all()
 
@@ -278,6 +290,9 @@ class BufferedLogger(Logger):
         from mlflow.entities import RunTag
         from mlflow.tracking import MlflowClient
 
+        for name in QUIETED_LOGGERS:
+            if not any(isinstance(f, _SenderErrors) for f in logging.getLogger(name).filters):
+                logging.getLogger(name).addFilter(_SenderErrors())
         client = MlflowClient(self.tracking_uri)
         backoff = FIRST_BACKOFF_S
         while True:
