@@ -147,6 +147,7 @@ class Outbox:
             return
         temporary = path.with_name(path.name + ".tmp")
         try:
+            path.parent.mkdir(parents=True, exist_ok=True)
             temporary.write_text(json.dumps(dataclasses.asdict(self)))
             os.replace(temporary, path)
         except OSError as err:
@@ -262,12 +263,14 @@ class BufferedLogger(Logger):
         """Wait until the queue is sent or an attempt to send it has failed (the queue is then in
         the outbox file)."""
         with self._wake:
-            while (self._metrics or self._tags) and not self._failed and self._thread is not None:
+            while (self._metrics or self._tags) and not self._failed and self._thread is not None \
+                    and self._thread.is_alive():
                 self._wake.wait(1.0)
 
     @rank_zero_only
     def finalize(self, status: str) -> None:
-        """Stop the sender (see the class) and leave what is unsent in the outbox."""
+        """Stop the sender (see the class) and leave what is unsent in the outbox (and in
+        `pending`, where the file cannot be written)."""
         with self._wake:
             self._stopping = True
             self._wake.notify_all()
@@ -277,14 +280,19 @@ class BufferedLogger(Logger):
             self._keep()
 
     def pending(self) -> tuple[list[list], dict[str, str]]:
+        """The metrics and tags not sent yet."""
         with self._wake:
             return list(self._metrics), dict(self._tags)
 
     def _keep(self) -> None:
-        """The unsent queue into the outbox file (the caller holds the lock)."""
+        """The unsent queue into the outbox file (the caller holds the lock); a file that cannot
+        be written leaves the queue in memory only (`pending`)."""
         outbox = Outbox.load(self.folder) or Outbox(self.run_id, self.tracking_uri)
         outbox.metrics, outbox.tags = list(self._metrics), dict(self._tags)
-        outbox.save(self.folder)
+        try:
+            outbox.save(self.folder)
+        except OSError as err:
+            self.last_error = err
 
     def _send(self) -> None:
         from mlflow.entities import RunTag
@@ -311,10 +319,7 @@ class BufferedLogger(Logger):
                     self._wake.notify_all()
                     if self._stopping:
                         return
-                    try:
-                        self._keep()
-                    except OSError:
-                        pass  # the queue stays in memory; finalize writes it or says why not
+                    self._keep()
                     self._wake.wait(backoff)
                 backoff = min(2 * backoff, MAX_BACKOFF_S)
                 continue

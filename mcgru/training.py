@@ -212,13 +212,26 @@ def train(config: Config | dict, *, extra_callbacks=(), parent_run_id: str | Non
             if signum is not None:
                 raise Interrupted(run_id, signum) from err
             if isinstance(err, OSError) and not isinstance(err, ConnectionError) and leader:
-                raise OSError(err.errno, f"{err.strerror or err}; run {run_id} is marked FAILED: once the "
-                                         f"folder takes files again, continue it with --resume {run_id}") from None
+                raise _write_failed(err, run_id) from None
             raise
     _leave_process_group()
     if not leader:
         return {}
-    return _finish(config, store, run_id, checkpoint, log_checkpoint)
+    try:
+        return _finish(config, store, run_id, checkpoint, log_checkpoint, trainer.logger)
+    except OSError as err:  # a local file (best.pt, a figure); the run's writes say what failed themselves
+        if isinstance(err, ConnectionError):
+            raise
+        _mark_stopped(client, run_id, "FAILED")
+        raise _write_failed(err, run_id) from None
+
+
+def _write_failed(err: OSError, run_id: str) -> OSError:
+    """A failed file write (named by `checkpoints.save`) in one line, with the run's state and
+    how to go on."""
+    what = f"{err.strerror}: {err.filename}" if err.filename and err.strerror else (err.strerror or str(err))
+    return OSError(f"{what}; run {run_id} is marked FAILED: once the folder takes files again, continue "
+                   f"it with --resume {run_id}")
 
 
 def _open(store, config: Config, layout_tag: str, *, name, parent_run_id, resume_run_id, token) -> str:
@@ -286,8 +299,11 @@ def _best_checkpoint(checkpoint: ModelCheckpoint) -> Path | None:
     return found[-1] if found else None
 
 
-def _finish(config: Config, store, run_id, checkpoint: ModelCheckpoint, log_checkpoint: bool) -> dict:
-    """Test the best checkpoint on this one process and log the results to the run (`_publish`)."""
+def _finish(config: Config, store, run_id, checkpoint: ModelCheckpoint, log_checkpoint: bool,
+            logger: outbox.BufferedLogger) -> dict:
+    """Test the best checkpoint on this one process and log the results to the run (`_publish`),
+    after what the fit's ``logger`` did not send (its outbox; its memory, where that file could
+    not be written)."""
     client = store.client()
     stop_reason = _stop_reason(client, run_id, checkpoint.dirpath)
     best = _best_checkpoint(checkpoint)
@@ -307,6 +323,8 @@ def _finish(config: Config, store, run_id, checkpoint: ModelCheckpoint, log_chec
     if log_checkpoint:
         checkpoints.export(best, exported_checkpoint(folder), metrics)
     pending = outbox.Outbox.load(folder) or outbox.Outbox(run_id, store.tracking_uri)
+    if not (pending.metrics or pending.tags):
+        pending.metrics, pending.tags = logger.pending()  # ddp_spawn: this copy never sent any: none
     timestamp = int(time.time() * 1000)
     pending.metrics += [outbox.metric_entry(key, value, 0, timestamp) for key, value in evaluation.metrics.items()]
     pending.steps = [step for step in FINAL_STEPS if log_checkpoint or step not in (CHECKPOINT_STEP, MODEL_STEP)]
