@@ -216,7 +216,6 @@ class BufferedLogger(Logger):
         self._thread: threading.Thread | None = None
         self._stopping = False
         self._failed = False  # the last attempt failed
-        self.last_error: BaseException | None = None
 
     def __getstate__(self) -> dict:  # ddp_spawn pickles the trainer: no thread, lock or queue
         return {key: value for key, value in self.__dict__.items() if not key.startswith("_")}
@@ -291,8 +290,8 @@ class BufferedLogger(Logger):
         outbox.metrics, outbox.tags = list(self._metrics), dict(self._tags)
         try:
             outbox.save(self.folder)
-        except OSError as err:
-            self.last_error = err
+        except OSError:
+            pass  # a full disk: the queue stays in memory, for this process to send (`pending`)
 
     def _send(self) -> None:
         from mlflow.entities import RunTag
@@ -313,9 +312,9 @@ class BufferedLogger(Logger):
             try:
                 client.log_batch(self.run_id, metrics=mlflow_metrics(metrics),
                                  tags=[RunTag(k, v) for k, v in tags.items()])
-            except Exception as err:  # the server away, a full disk of a local store ...
+            except Exception:  # the server away, a full disk of a local store ...
                 with self._wake:
-                    self.last_error, self._failed = err, True
+                    self._failed = True
                     self._wake.notify_all()
                     if self._stopping:
                         return
@@ -328,7 +327,7 @@ class BufferedLogger(Logger):
                 for key, value in tags.items():
                     if self._tags.get(key) == value:
                         del self._tags[key]
-                self._failed, self.last_error = False, None
+                self._failed = False
                 if not (self._metrics or self._tags):
                     self._keep()  # nothing pending any more: no outbox file left behind
                 self._wake.notify_all()
