@@ -34,6 +34,8 @@ from pathlib import Path
 from lightning.pytorch.loggers.logger import Logger
 from lightning.pytorch.utilities import rank_zero_only
 
+from mcgru import masking
+
 OUTBOX_FILE = "outbox.json"
 """The pending writes of a run, in its checkpoint folder."""
 FIRST_BACKOFF_S, MAX_BACKOFF_S = 1.0, 10.0
@@ -79,8 +81,9 @@ def retrying(step: Callable[[], object], *, tracking_uri: str, wait_s: float, wh
                 raise
             left = deadline - time.monotonic()
             if left <= 0:
-                raise StoreUnavailable(f"the MLflow server {tracking_uri} did not answer {what} within "
-                                       f"{wait_s:g} s (tracking.server_wait_s): {first_line(err)}") from err
+                raise StoreUnavailable(masking.masked(
+                    f"the MLflow server {tracking_uri} did not answer {what} within "
+                    f"{wait_s:g} s (tracking.server_wait_s): {first_line(err)}")) from err
             time.sleep(min(backoff, left))
             backoff = min(2 * backoff, MAX_BACKOFF_S)
 
@@ -139,8 +142,8 @@ class Outbox:
             raise ValueError(f"{path} is not an mcgru outbox ({first_line(err)})") from None
 
     def save(self, folder: str | Path) -> None:
-        """Write it (temporary file, then rename: a failed write leaves the previous one), or
-        remove the file when nothing is pending."""
+        """Write it, the store's credentials masked (temporary file, then rename: a failed
+        write leaves the previous one), or remove the file when nothing is pending."""
         path = self.path(folder)
         if self.empty:
             path.unlink(missing_ok=True)
@@ -148,7 +151,7 @@ class Outbox:
         temporary = path.with_name(path.name + ".tmp")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            temporary.write_text(json.dumps(dataclasses.asdict(self)))
+            temporary.write_text(json.dumps(dataclasses.asdict(self) | {"tracking_uri": masking.masked(self.tracking_uri)}))
             os.replace(temporary, path)
         except OSError as err:
             temporary.unlink(missing_ok=True)
@@ -171,7 +174,7 @@ class Outbox:
             lines.append(f"  not done: {', '.join(self.steps)}")
         lines += [f"  kept in {Path(folder)} ({OUTBOX_FILE}, the checkpoints)",
                   f"  log them once the store is back: {command}"]
-        return "\n".join(lines)
+        return masking.masked("\n".join(lines))
 
 
 def sync_command(run_id: str, checkpoint_root: str | Path) -> str:

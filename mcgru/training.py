@@ -30,7 +30,7 @@ from lightning.pytorch.utilities.exceptions import SIGTERMException
 import mlflow
 from mlflow.exceptions import MlflowException
 
-from mcgru import checkpoints, layout, memory, outbox, progress, serving, terminal, tracking
+from mcgru import checkpoints, layout, masking, memory, outbox, progress, serving, terminal, tracking
 from mcgru.config import Config, TrackingConfig, load_config, validate
 from mcgru.data import CaseDataModule
 from mcgru.evaluation import evaluate
@@ -440,7 +440,8 @@ def sync(run_id: str, checkpoint_root: str | Path | None = None, *, tracking_uri
         Whether everything is logged now (else the message says what is not, as `train` does).
 
     Raises:
-        ValueError: no such folder, or nothing to log there.
+        ValueError: no such folder, or nothing to log there, or the outbox's store has masked
+            credentials and ``tracking_uri`` is not given.
     """
     root = Path(checkpoint_root) if checkpoint_root is not None else tracking.Store.from_config(
         TrackingConfig(**({"tracking_uri": tracking_uri} if tracking_uri else {}))).checkpoint_dir
@@ -450,6 +451,9 @@ def sync(run_id: str, checkpoint_root: str | Path | None = None, *, tracking_uri
         where = "no such folder" if not folder.is_dir() else f"no {outbox.OUTBOX_FILE} in it"
         raise ValueError(f"run {run_id}: nothing to log from {folder} ({where}; --checkpoint-dir names "
                          "the folder of the training's checkpoints)")
+    if tracking_uri is None and masking.MASK in pending.tracking_uri:
+        raise ValueError(f"run {run_id}: its outbox names the store with its credentials masked "
+                         f"({pending.tracking_uri}); give it again: --tracking-uri URI")
     pending.tracking_uri = tracking_uri or pending.tracking_uri
     results = _Results(folder=folder)
     wait_s = results.config.tracking.server_wait_s if wait_s is None else wait_s
