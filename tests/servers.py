@@ -63,36 +63,75 @@ def postgres_server(database: str = "optuna") -> Iterator[str]:
     """A PostgreSQL server in a temporary directory, on 127.0.0.1 only, trusting local TCP
     logins of user `mcgru`; yields the SQLAlchemy URL of database `database`; stopped and
     removed after."""
+    with restartable_postgres_server(database) as server:
+        yield server.url
+
+
+class PostgresServer:
+    """A running PostgreSQL cluster of `restartable_postgres_server`: its URL, and a crash
+    (`kill`: SIGKILL of the postmaster) and a `start` again on the same data folder and port."""
+
+    def __init__(self, bindir: Path, root: Path, database: str):
+        self.bindir, self.root, self.data, self.log = bindir, root, root / "data", root / "server.log"
+        self.port = free_port()
+        self.url = f"postgresql+psycopg2://mcgru@127.0.0.1:{self.port}/{database}"
+        self.as_user = _server_user()
+        self.running = False
+
+    def run(self, *command, check: bool = True) -> subprocess.CompletedProcess:
+        result = subprocess.run([str(self.bindir / command[0]), *map(str, command[1:])], cwd=self.root,
+                                capture_output=True, text=True, timeout=120, **self.as_user)
+        if check and result.returncode != 0:
+            raise RuntimeError(f"{command[0]} failed ({result.returncode}): {result.stderr}"
+                               f"{self.log.read_text() if self.log.exists() else ''}")
+        return result
+
+    def start(self, within_s: float = 60) -> None:
+        """Start the server (pg_ctl start), trying again for up to `within_s` s while the
+        backends of a killed postmaster still hold its shared memory."""
+        deadline = time.monotonic() + within_s
+        while True:
+            result = self.run("pg_ctl", "-D", self.data, "-l", self.log, "-w", "-t", "60", "-o",
+                              f"-c listen_addresses=127.0.0.1 -c port={self.port} "
+                              f"-c unix_socket_directories={self.root} -c fsync=off -c max_connections=100",
+                              "start", check=time.monotonic() > deadline)
+            if result.returncode == 0:
+                self.running = True
+                return
+            time.sleep(0.5)
+
+    def kill(self) -> int:
+        """SIGKILL the postmaster (as a crash would: no shutdown, its clients' connections
+        cut); returns its pid."""
+        pid = int((self.data / "postmaster.pid").read_text().split()[0])
+        os.kill(pid, signal.SIGKILL)
+        self.running = False
+        return pid
+
+    def stop(self) -> None:
+        self.run("pg_ctl", "-D", self.data, "-m", "fast", "-w", "-t", "60", "stop")
+        self.running = False
+
+
+@contextlib.contextmanager
+def restartable_postgres_server(database: str = "optuna") -> Iterator[PostgresServer]:
+    """`postgres_server` as a `PostgresServer` that a test may kill and start again."""
     bindir = postgres_bindir()
     if not isinstance(bindir, Path):
         pytest.skip(f"PostgreSQL server binary {bindir!r} not found (Debian: apt-get install -y "
                     "postgresql; .ci/run installs it)")
-    as_user = _server_user()
     root = Path(tempfile.mkdtemp(prefix="mcgru-postgres-"))
-    if as_user:
-        os.chown(root, as_user["user"], as_user["group"])
-    data, log = root / "data", root / "server.log"
-    port = free_port()
-
-    def run(*command):
-        result = subprocess.run([str(bindir / command[0]), *map(str, command[1:])], cwd=root,
-                                capture_output=True, text=True, timeout=120, **as_user)
-        if result.returncode != 0:
-            raise RuntimeError(f"{command[0]} failed ({result.returncode}): {result.stderr}"
-                               f"{log.read_text() if log.exists() else ''}")
-
-    started = False
+    server = PostgresServer(bindir, root, database)
+    if server.as_user:
+        os.chown(root, server.as_user["user"], server.as_user["group"])
     try:
-        run("initdb", "-D", data, "-U", "mcgru", "--auth=trust", "-E", "UTF8", "--no-sync")
-        run("pg_ctl", "-D", data, "-l", log, "-w", "-t", "60", "-o",
-            f"-c listen_addresses=127.0.0.1 -c port={port} -c unix_socket_directories={root} "
-            "-c fsync=off -c max_connections=100", "start")
-        started = True
-        run("createdb", "-h", "127.0.0.1", "-p", port, "-U", "mcgru", database)
-        yield f"postgresql+psycopg2://mcgru@127.0.0.1:{port}/{database}"
+        server.run("initdb", "-D", server.data, "-U", "mcgru", "--auth=trust", "-E", "UTF8", "--no-sync")
+        server.start()
+        server.run("createdb", "-h", "127.0.0.1", "-p", server.port, "-U", "mcgru", database)
+        yield server
     finally:
-        if started:
-            run("pg_ctl", "-D", data, "-m", "fast", "-w", "-t", "60", "stop")
+        if server.running:
+            server.stop()
         shutil.rmtree(root, ignore_errors=True)
 
 

@@ -1,7 +1,8 @@
 """Optuna across machines, on a real PostgreSQL server this module starts (tests/servers.py):
 independent `mcgru tune` processes share one study and its --trials budget; a process killed
-mid-trial loses that trial only (FAIL, its MLflow run FAILED) and a restarted one goes on; the
-budget holds when processes race for the last trials (SQLite and PostgreSQL)."""
+mid-trial loses that trial only (FAIL, its MLflow run FAILED) and a restarted one goes on; a
+study outlives a crash and restart of its PostgreSQL server; the budget holds when processes
+race for the last trials (SQLite and PostgreSQL)."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ from mcgru import tuning
 from mcgru.data import build_dataset
 from mcgru.tuning.results import state_counts
 from budget_race import race_for_trials
-from servers import postgres_server
+from servers import postgres_server, restartable_postgres_server
 
 SPACE = """
 defaults:
@@ -126,8 +127,70 @@ def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial
           f"{dict(sorted(state_counts(trials).items()))}, killed trial {killed}")
 
 
-def _has_study(storage) -> bool:
-    return "shared" in optuna.get_all_study_names(storage)
+def _has_study(storage, name: str = "shared") -> bool:
+    return name in optuna.get_all_study_names(storage)
+
+
+RESTART_TRIALS = 4
+OUTAGE_S = 3 * HEARTBEAT_S + 2  # longer than the grace period: every heartbeat of it is missed
+
+
+@pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
+def test_a_study_of_two_processes_outlives_a_restart_of_its_postgresql_server(tmp_path):
+    """Two `mcgru tune --trials 4` processes on one PostgreSQL study; while both run a trial the
+    server is SIGKILLed, left down for longer than the heartbeat's grace period, and started
+    again on the same data folder and port: both processes wait for it and go on, the trials
+    that ran through it complete, and the study ends with exactly 4 trials, none left RUNNING."""
+    space = tmp_path / "space.yaml"
+    space.write_text(SPACE)
+    tracking_uri = f"sqlite:///{tmp_path}/mlruns/mlflow.db"
+    build_dataset("linear", "smoke", data_dir=tmp_path / "data", progress=False)
+    with restartable_postgres_server() as server:  # its own: the module's server is not killed
+        command = [
+            sys.executable, "-m", "mcgru", "tune", "linear", "--model", "mcgru", "--preset", "smoke",
+            "--trials", str(RESTART_TRIALS), "--storage", server.url, "--study", "restarted",
+            "--search-space", str(space), "--tuned-dir", str(tmp_path / "tuned"),
+            "--heartbeat", str(HEARTBEAT_S), "--storage-wait", "120",
+            "--set", f"tracking.tracking_uri={tracking_uri}", "--set", f"data.data_dir={tmp_path / 'data'}",
+        ]
+        logs = {name: tmp_path / f"{name}.log" for name in ("first", "second")}
+        polled = tuning.open_storage(server.url)  # its tables made before the processes start
+        processes = [subprocess.Popen(command, env=_env(), stdout=open(log, "w"), stderr=subprocess.STDOUT,
+                                      cwd=tmp_path) for log in logs.values()]
+        try:
+            deadline = time.monotonic() + 240
+            while True:  # until both processes run a trial
+                assert time.monotonic() < deadline, "the two processes never ran trials together"
+                for process, log in zip(processes, logs.values()):
+                    assert process.poll() is None, log.read_text()
+                running = ([t for t in _trials(polled, "restarted") if t.state == TrialState.RUNNING]
+                           if _has_study(polled, "restarted") else [])
+                if len({t.user_attrs.get("worker") for t in running} - {None}) == 2:
+                    break
+                time.sleep(0.2)
+            server.kill()
+            time.sleep(OUTAGE_S)
+            server.start()
+            for process, (name, log) in zip(processes, logs.items()):
+                assert process.wait(timeout=300) == 0, log.read_text()
+        finally:
+            for process in processes:
+                if process.poll() is None:
+                    process.kill()
+                    process.wait()
+        trials = _trials(polled, "restarted")
+
+    states = {t.number: t.state.name for t in trials}
+    through = sorted(t.number for t in running)
+    print(f"\nPostgreSQL restart: 1 restart survived ({OUTAGE_S} s down), --trials {RESTART_TRIALS} "
+          f"requested, {len(trials)} stored, states {dict(sorted(state_counts(trials).items()))}, "
+          f"trials running through the restart {through}")
+    assert sorted(states) == list(range(RESTART_TRIALS))  # exactly --trials, none added by a retry
+    assert set(states.values()) == {"COMPLETE"}  # no pruner: those running at the crash finished too
+    assert len({t.user_attrs["worker"] for t in trials}) == 2
+    for log in logs.values():  # each process felt the crash and waited for the server
+        text = log.read_text()
+        assert "is unreachable" in text and "is back after" in text, text
 
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])

@@ -66,6 +66,11 @@ def register(subparsers) -> None:
         help="running trials' heartbeat (default 60); a trial silent for 3 x this (its process "
         "killed, its machine lost) is marked FAIL",
     )
+    parser.add_argument(
+        "--storage-wait", type=float, default=300, metavar="SECONDS",
+        help="how long a PostgreSQL --storage may be away (a restart, a network blip) before a "
+        "storage call fails (default 300); running trials wait for it and go on",
+    )
     parser.set_defaults(handler=run)
 
 
@@ -100,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         args.case, args.model, n_trials=args.trials, timeout_s=_seconds(args.timeout),
         workers=args.workers, preset=args.preset, storage=args.storage, study_name=study_name,
         overrides=args.overrides, search_space=args.search_space, tuned_dir=args.tuned_dir,
-        heartbeat_s=args.heartbeat, min_trial_s=args.min_trial_time,
+        heartbeat_s=args.heartbeat, min_trial_s=args.min_trial_time, storage_wait_s=args.storage_wait,
     )
     print(tuning.summary_table(result.study_name, args.storage, top=args.top))
     states = result.states

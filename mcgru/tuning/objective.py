@@ -37,6 +37,7 @@ class Job:
     deadline: float | None  # the study's time budget's end (Unix time, s); None: no limit
     min_trial_s: float  # no trial starts with less than this left before `deadline` (s)
     heartbeat_s: int  # heartbeat interval of running trials (s)
+    storage_wait_s: float  # how long a storage call waits for a PostgreSQL server that went away (s)
 
 
 def worker_name() -> str:

@@ -21,13 +21,24 @@ machine stops at one deadline; under that lock no trial is created once less tha
 Trials send a heartbeat every `heartbeat_s` seconds; one whose heartbeat is older than
 ``3 * heartbeat_s`` (its process was killed, or its machine lost) is marked FAIL by the next
 process that starts a trial or a `tune` call, and its MLflow run FAILED (`on_stale`).
+
+A PostgreSQL server that goes away (a restart, a crash, a network blip) stops nothing: every
+storage call that finds it unreachable is retried with backoff (0.5 s doubling to 5 s) for up
+to `wait_s` seconds (`STORAGE_WAIT_S`), on a fresh connection, so running trials wait and go
+on (their reports, heartbeats and final states included) and no process marks another's trial
+FAIL for a heartbeat the server could not receive: a trial's heartbeat counts as fresh for
+``3 * heartbeat_s`` after the server (re)started (`pg_postmaster_start_time`). Only a server
+away longer than `wait_s` fails the call (one line naming the storage).
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime
+import functools
+import itertools
 import logging
+import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -51,6 +62,10 @@ _KEYS = {"trials": TRIALS_KEY, "parent": PARENT_KEY}
 DIALECTS = ("sqlite", "postgresql")
 MIN_TRIAL_S = 60.0
 """Default least time left before the deadline for a trial to start (s)."""
+STORAGE_WAIT_S = 300.0
+"""Default time (s) a storage call waits for an unreachable PostgreSQL server before it fails."""
+RETRY_DELAYS_S = (0.5, 1.0, 2.0, 4.0, 5.0)
+"""Waits (s) between the tries of a storage call while its server is away; the last repeats."""
 DEADLINE_ATTR = "deadline"  # study user attr: the time budget's end, ISO 8601 UTC
 TIMEOUT_ATTR = "timeout_s"  # study user attr: the length of that budget (s)
 
@@ -73,21 +88,113 @@ def utc_text(when: float) -> str:
     return datetime.datetime.fromtimestamp(when, datetime.timezone.utc).isoformat()
 
 
+class StorageUnreachable(ConnectionError):
+    """The storage's database server stayed unreachable for longer than the call could wait."""
+
+
+def _server_away(err: BaseException) -> bool:
+    """Whether `err` (raised by a storage call) says the database server cannot be reached:
+    SQLAlchemy's OperationalError / InterfaceError (refused, closed or reset connections, a
+    server shutting down), also as the cause of Optuna's StorageInternalError."""
+    if isinstance(err, optuna.exceptions.StorageInternalError):
+        err = err.__cause__
+    return isinstance(err, (sqlalchemy.exc.OperationalError, sqlalchemy.exc.InterfaceError)) or (
+        isinstance(err, sqlalchemy.exc.DBAPIError) and err.connection_invalidated)
+
+
+def _retried(method: Callable) -> Callable:
+    """`method` of a `StudyStorage`, retried while the PostgreSQL server is away (the outermost
+    storage call of a thread retries; the calls it makes go through once each)."""
+
+    @functools.wraps(method)
+    def call(self, *args, **kwargs):
+        if self.engine.name != "postgresql" or getattr(self._retrying, "active", False):
+            return method(self, *args, **kwargs)
+        self._retrying.active = True
+        try:
+            return self._with_retries(method, args, kwargs)
+        finally:
+            self._retrying.active = False
+
+    return call
+
+
 class StudyStorage(optuna.storages.RDBStorage):
     """An `RDBStorage` that creates a study's new trials only while the study holds fewer
     than `budget` trials (None: no limit) and at least `min_trial_s` (s) are left before
-    `deadline` (Unix time, s; None: no limit), checked and done under `lock(study_id, "trials")`.
+    `deadline` (Unix time, s; None: no limit), checked and done under `lock(study_id, "trials")`;
+    on PostgreSQL it waits up to `wait_s` (s) for a server that went away (module docstring).
 
     Trials taken from the queue (WAITING, e.g. `study.enqueue_trial`) were counted when they
     were enqueued and run without a new check of either budget.
     """
 
     def __init__(self, url: str, *, budget: int | None = None, deadline: float | None = None,
-                 min_trial_s: float = MIN_TRIAL_S, **kwargs: Any):
+                 min_trial_s: float = MIN_TRIAL_S, wait_s: float = STORAGE_WAIT_S, **kwargs: Any):
         self.budget = budget
         self.deadline = deadline
         self.min_trial_s = min_trial_s
+        self.wait_s = wait_s
+        self._retrying = threading.local()
         super().__init__(url, **kwargs)
+
+    def __getstate__(self) -> dict[Any, Any]:
+        state = super().__getstate__()
+        del state["_retrying"]  # thread-local: made anew where the storage is unpickled
+        return state
+
+    def __setstate__(self, state: dict[Any, Any]) -> None:
+        super().__setstate__(state)
+        self._retrying = threading.local()
+
+    def _with_retries(self, method: Callable, args: tuple, kwargs: dict):
+        """`method(self, *args, **kwargs)`, tried again on a fresh session while the server is
+        away, for up to `wait_s` seconds."""
+        give_up = time.monotonic() + self.wait_s
+        where = self.engine.url.render_as_string(hide_password=True)
+        for attempt in itertools.count():
+            self._retrying.attempt = attempt
+            try:
+                result = method(self, *args, **kwargs)
+            except Exception as err:
+                if not _server_away(err):
+                    raise
+                delay = RETRY_DELAYS_S[min(attempt, len(RETRY_DELAYS_S) - 1)]
+                if time.monotonic() + delay > give_up:
+                    raise StorageUnreachable(
+                        f"the Optuna storage {where} stayed unreachable "
+                        f"for {self.wait_s:g} s ({type(err).__name__}); the study goes on when the same "
+                        "command is run again with the server back") from err
+                if attempt == 0:
+                    _log.warning("the Optuna storage %s is unreachable (%s): retrying for up to %g s",
+                                 where, _first_line(err), self.wait_s)
+                self.scoped_session.remove()  # the next try starts on a fresh connection
+                time.sleep(delay)
+            else:
+                if attempt:
+                    _log.warning("the Optuna storage %s is back after %d retries", where, attempt)
+                return result
+
+    def set_trial_state_values(self, trial_id: int, state: optuna.trial.TrialState,
+                               values=None) -> bool:
+        try:
+            return super().set_trial_state_values(trial_id, state, values)
+        except optuna.exceptions.UpdateFinishedTrialError:
+            # a retry whose first try did commit, its answer lost with the server
+            if getattr(self._retrying, "attempt", 0) and self.get_trial(trial_id).state == state:
+                return True
+            raise
+
+    def _get_stale_trial_ids(self, study_id: int) -> list[int]:
+        # No heartbeat reached a server that was down: within the grace period after it
+        # (re)started, no trial is stale (their heartbeats resume within one interval).
+        if self.engine.name == "postgresql":
+            with self.engine.connect() as connection:
+                up_s = connection.execute(sqlalchemy.text(
+                    "SELECT EXTRACT(EPOCH FROM now() - pg_postmaster_start_time())")).scalar_one()
+            if float(up_s) <= (self.grace_period or 2 * self.heartbeat_interval):
+                return []
+        return super()._get_stale_trial_ids(study_id)
 
     def _create_new_trial(self, study_id: int, template_trial=None):
         # Every trial creation comes here: RDBStorage.create_new_trial and Optuna's cache in
@@ -119,17 +226,42 @@ class StudyStorage(optuna.storages.RDBStorage):
             yield
 
 
+RETRIED_METHODS = (
+    "create_new_study", "delete_study", "set_study_user_attr", "set_study_system_attr",
+    "get_study_id_from_name", "get_study_name_from_id", "get_study_directions", "get_study_user_attrs",
+    "get_study_system_attrs", "get_all_studies", "_create_new_trial", "_set_trial_param", "get_trial_param",
+    "get_trial_id_from_study_id_trial_number", "_get_best_trial_id", "set_trial_state_values",
+    "set_trial_intermediate_value", "set_trial_user_attr", "set_trial_system_attr", "get_trial_user_attrs",
+    "get_trial_system_attrs", "get_trial", "_get_trials", "record_heartbeat", "_get_stale_trial_ids",
+)
+"""The storage calls that wait for a server that went away: every one that Optuna's study,
+its cache (`_CachedStorage`) and its heartbeat thread make, and those mcgru makes itself."""
+for _name in RETRIED_METHODS:
+    setattr(StudyStorage, _name, _retried(getattr(StudyStorage, _name)))
+del _name
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(getattr(err, "orig", None) or err.__cause__ or err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
 @contextlib.contextmanager
 def _advisory_lock(engine: sqlalchemy.Engine, key: int, sub_key: int) -> Iterator[None]:
-    """PostgreSQL session advisory lock (`key`, `sub_key`), held on a connection of its own."""
+    """PostgreSQL session advisory lock (`key`, `sub_key`), held on a connection of its own
+    (a lock whose connection the server lost is released by the server: nothing to undo)."""
     with engine.connect() as connection:
         connection.execute(sqlalchemy.text("SELECT pg_advisory_lock(:k, :s)"), {"k": key, "s": sub_key})
         connection.commit()
         try:
             yield
         finally:
-            connection.execute(sqlalchemy.text("SELECT pg_advisory_unlock(:k, :s)"), {"k": key, "s": sub_key})
-            connection.commit()
+            try:
+                connection.execute(sqlalchemy.text("SELECT pg_advisory_unlock(:k, :s)"), {"k": key, "s": sub_key})
+                connection.commit()
+            except Exception as err:
+                if not _server_away(err):
+                    raise
 
 
 @dataclass(frozen=True)
@@ -161,7 +293,7 @@ def share_deadline(storage: StudyStorage, study_id: int, timeout_s: float,
 
 def open_storage(url: str, *, budget: int | None = None, deadline: float | None = None,
                  min_trial_s: float = MIN_TRIAL_S, heartbeat_s: int = HEARTBEAT_S,
-                 on_stale: Callable | None = None) -> StudyStorage:
+                 on_stale: Callable | None = None, wait_s: float = STORAGE_WAIT_S) -> StudyStorage:
     """The Optuna storage of `url` (a `StudyStorage`), its tables created when new.
 
     A new database's tables are created by one process at a time: under the lock `<db>.lock`
@@ -175,6 +307,7 @@ def open_storage(url: str, *, budget: int | None = None, deadline: float | None 
         heartbeat_s: heartbeat interval of running trials (s); grace ``3 * heartbeat_s``.
         on_stale: called as ``on_stale(study, frozen_trial)`` for each trial this process marks
             FAIL because its heartbeat stopped.
+        wait_s: how long a storage call waits for a PostgreSQL server that went away (s).
 
     Raises:
         ValueError: a database other than SQLite or PostgreSQL.
@@ -185,6 +318,8 @@ def open_storage(url: str, *, budget: int | None = None, deadline: float | None 
                          f"trial budget needs a lock that {' or '.join(DIALECTS)} provide here")
     if int(heartbeat_s) < 1:
         raise ValueError(f"heartbeat must be a whole number of seconds >= 1, got {heartbeat_s!r}")
+    if not wait_s >= 0:
+        raise ValueError(f"the storage wait must be a number of seconds >= 0, got {wait_s!r}")
     engine_kwargs: dict[str, Any] = {}
     lock = contextlib.nullcontext()
     if dialect == "sqlite":
@@ -201,7 +336,7 @@ def open_storage(url: str, *, budget: int | None = None, deadline: float | None 
     with lock, warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         return StudyStorage(
-            url, budget=budget, deadline=deadline, min_trial_s=min_trial_s,
+            url, budget=budget, deadline=deadline, min_trial_s=min_trial_s, wait_s=float(wait_s),
             engine_kwargs=engine_kwargs, heartbeat_interval=int(heartbeat_s),
             grace_period=GRACE_FACTOR * int(heartbeat_s), heartbeat_stale_trial_callback=on_stale,
         )

@@ -26,7 +26,7 @@ from mcgru.tuning.plots import log_history, log_plots
 from mcgru.tuning.results import state_counts, write_tuned_config
 from mcgru.tuning.runs import best_trial, keep_best_checkpoint, mark_stale_trial, parent_run, study_tags
 from mcgru.tuning.space import load_search_space, make_pruner
-from mcgru.tuning.storage import (HEARTBEAT_S, MIN_TRIAL_S, TimeBudget, TrialBudgetSpent, default_storage,
+from mcgru.tuning.storage import (HEARTBEAT_S, MIN_TRIAL_S, STORAGE_WAIT_S, TimeBudget, TrialBudgetSpent, default_storage,
                                   default_study_name, open_storage, public_url, share_deadline, time_budget_spent,
                                   utc_text)
 
@@ -54,7 +54,8 @@ def _open(job: Job, budgets: bool = False):
     one that creates no trial once `job`'s trial or time budget is spent."""
     return open_storage(job.storage, budget=job.n_trials if budgets else None,
                         deadline=job.deadline if budgets else None, min_trial_s=job.min_trial_s,
-                        heartbeat_s=job.heartbeat_s, on_stale=functools.partial(mark_stale_trial, job))
+                        heartbeat_s=job.heartbeat_s, on_stale=functools.partial(mark_stale_trial, job),
+                        wait_s=job.storage_wait_s)
 
 
 def _worker(job: Job, seed: int) -> None:
@@ -185,6 +186,7 @@ def tune(
     tuned_dir: str | Path | None = None,
     heartbeat_s: int = HEARTBEAT_S,
     min_trial_s: float = MIN_TRIAL_S,
+    storage_wait_s: float = STORAGE_WAIT_S,
 ) -> StudyResult:
     """Run trials of the study `study_name` (default `<case>-<model>-<preset>`) by `workers`
     processes on this machine until the study holds `n_trials` trials, counted over every
@@ -200,6 +202,8 @@ def tune(
     the deadline. At least one of `n_trials` and `timeout_s` is needed (None: no limit).
     `overrides` ("key=value") apply to every trial's config before the trial's parameters.
     `heartbeat_s`: running trials' heartbeat (s); one silent for 3 x that is marked FAIL.
+    `storage_wait_s`: how long a PostgreSQL storage may be away (a restart) before a storage
+    call fails (s); running trials wait for it and go on (`mcgru.tuning.storage`).
     Raises `ValueError` for bad arguments, before any training.
     """
     if n_trials is None and timeout_s is None:
@@ -215,6 +219,8 @@ def tune(
         raise ValueError(f"workers must be >= 1, got {workers}")
     if int(heartbeat_s) < 1:
         raise ValueError(f"heartbeat_s must be >= 1, got {heartbeat_s}")
+    if not (math.isfinite(storage_wait_s) and storage_wait_s >= 0):
+        raise ValueError(f"storage_wait_s (--storage-wait) must be a number of seconds >= 0, got {storage_wait_s}")
     overrides = tuple(overrides)
     storage = default_storage(storage)
     space = load_search_space(model, search_space)
@@ -232,7 +238,7 @@ def tune(
     study_name = study_name or default_study_name(case, model, preset)
     if not study_name or set(study_name) & set("'\"\\"):
         raise ValueError(f"study name {study_name!r} must be non-empty, without quotes or '\\'")
-    backend = open_storage(storage, heartbeat_s=heartbeat_s)
+    backend = open_storage(storage, heartbeat_s=heartbeat_s, wait_s=storage_wait_s)
     study = optuna.create_study(
         study_name=study_name, storage=backend, direction=space.direction, load_if_exists=True,
     )
@@ -268,7 +274,7 @@ def tune(
         study_name=study_name, storage=storage, config=config.to_dict(), parent_run_id=parent_run_id,
         threads=1, n_trials=None if n_trials is None else int(n_trials),
         deadline=None if budget is None else budget.deadline, min_trial_s=float(min_trial_s),
-        heartbeat_s=int(heartbeat_s),
+        heartbeat_s=int(heartbeat_s), storage_wait_s=float(storage_wait_s),
     )
     study = optuna.load_study(study_name=study_name, storage=_open(job))
     _fail_stale_trials(study)  # those of a killed process: FAIL now, not when a trial starts
