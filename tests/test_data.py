@@ -7,9 +7,14 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import pickle
 import re
+import resource
 import shutil
+import signal
+import subprocess
+import sys
 
 import h5py
 import numpy as np
@@ -325,6 +330,76 @@ def test_interrupted_build_resumes_to_the_same_data(tmp_path, monkeypatch, inter
         for split in cases.SPLITS:
             for name in ("cells", "responses", "status"):
                 np.testing.assert_array_equal(a[split][name][...], b[split][name][...])
+
+
+def _mcgru_data(data_dir, file_size_limit: int | None = None) -> subprocess.CompletedProcess:
+    """`mcgru data linear --preset smoke --data-dir DATA_DIR` in a process of its own whose
+    files may not grow past `file_size_limit` bytes (RLIMIT_FSIZE with SIGXFSZ ignored: a write
+    past it fails with EFBIG, as one on a full disk fails with ENOSPC; no privileges needed)."""
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (file_size_limit, file_size_limit))
+
+    return subprocess.run(
+        [sys.executable, "-m", "mcgru", "data", "linear", "--preset", "smoke", "--data-dir", str(data_dir)],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"},
+        preexec_fn=limit if file_size_limit else None)
+
+
+@pytest.mark.parametrize("file_size_limit, failing, parts_kept", [
+    (10_000, "a part of the dataset", 0),  # the first saved part (~24 kB) is too large
+    (80_000, "the dataset", 5),  # every part fits, the HDF5 file (~150 kB) does not
+])
+def test_a_build_on_a_full_disk_says_which_file_marks_nothing_and_resumes(
+        smoke_dir, tmp_path, monkeypatch, file_size_limit, failing, parts_kept):
+    finished = build_dataset("linear", "smoke", data_dir=smoke_dir)
+    data_dir = tmp_path / "data"
+    failed = _mcgru_data(data_dir, file_size_limit)
+    assert failed.returncode == 1 and "Traceback" not in failed.stderr, failed.stderr
+    line = failed.stderr.strip().splitlines()[-1]
+    assert line.startswith(f"mcgru data: error: cannot write {failing} {data_dir}/") and "File too large" in line
+    assert "run it again" in line and (finished.name in line if failing == "the dataset" else "/part-00000.npz" in line)
+    # nothing looks complete: no dataset under its name, no marker, no summary, no partial file left
+    assert cache.find_dataset("linear", "smoke", data_dir=data_dir) is None
+    assert sorted(p.name for p in data_dir.iterdir() if not p.name.startswith(("linear-smoke.lock", "."))) == [
+        finished.name + ".parts"]
+    assert len(list((data_dir / (finished.name + ".parts")).iterdir())) == parts_kept
+
+    simulated_rows = []
+    original = linear.simulate
+
+    def counting(ground, *args, **kwargs):
+        simulated_rows.append(len(ground))
+        return original(ground, *args, **kwargs)
+
+    monkeypatch.setattr(linear, "simulate", counting)
+    resumed = build_dataset("linear", "smoke", data_dir=data_dir, progress=False)  # space is back
+    assert sum(simulated_rows) == 20 - 4 * parts_kept  # the saved parts are not simulated again
+    assert resumed.name == finished.name and cache.verify(resumed) is None
+    assert cache.find_dataset("linear", "smoke", data_dir=data_dir) == resumed
+    assert {**cache.load_summary(resumed), "file": None} == {**cache.load_summary(finished), "file": None}
+    with h5py.File(finished) as a, h5py.File(resumed) as b:
+        for split in cases.SPLITS:
+            np.testing.assert_array_equal(a[split]["responses"][...], b[split]["responses"][...])
+
+
+def test_an_unwritable_data_folder_is_one_line_naming_it_for_data_and_train(tmp_path, capsys):
+    """The data folder lies under a regular file (as root, a read-only folder would still be
+    written): `mcgru data` and the dataset build of `mcgru train` fail in one line naming it,
+    before a run is opened."""
+    (tmp_path / "file").write_text("not a folder")
+    data_dir = tmp_path / "file" / "sub"
+    expected = f"cannot write the data folder {data_dir}: Not a directory"
+    assert main(["data", "linear", "--preset", "smoke", "--data-dir", str(data_dir)]) == 1
+    assert capsys.readouterr().err.strip() == f"mcgru data: error: {expected}"
+    store = tmp_path / "mlruns" / "mlflow.db"
+    assert main(["train", "linear", "--preset", "smoke", "--set", f"data.data_dir={data_dir}",
+                 "--set", f"tracking.tracking_uri=sqlite:///{store}"]) == 1
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"mcgru train: error: {expected}"
+    from mlflow import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{store}")
+    assert not client.search_runs([e.experiment_id for e in client.search_experiments()])  # no run opened
 
 
 def test_failed_analyses_are_recorded_and_excluded_not_zero_filled(tmp_path, monkeypatch, caplog):

@@ -1,7 +1,8 @@
 """`mcgru` command line: one sub-command module per concern, each exposing `register(subparsers)`.
 
 A sub-command's handler receives the parsed `argparse.Namespace` and returns an exit code:
-0 done, 1 failed (e.g. a non-finite loss before any checkpoint), 2 refused (bad input, one line),
+0 done, 1 failed (e.g. a non-finite loss before any checkpoint; a file that cannot be written, a
+full disk, a server away: one line naming the path or the address), 2 refused (bad input, one line),
 130 / 143 stopped by SIGINT (Ctrl-C) / SIGTERM (a training's run is marked KILLED first).
 Only the module of the command being run is imported, so `mcgru data` on a cached dataset does
 not pay for importing torch or Lightning, and `mcgru --help` (one line per command, from
@@ -55,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, KeyError, FileNotFoundError) as err:
         print(f"mcgru {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # mcgru's own say which file or server (mcgru.data.cache.paths.WriteError)
+        print(f"mcgru {args.command}: error: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt as err:  # Ctrl-C, or a training's `Interrupted` (SIGINT, SIGTERM)
         print(f"mcgru {args.command}: {err or 'interrupted'}", file=sys.stderr)
         return getattr(err, "exit_code", 130)

@@ -12,10 +12,16 @@ exception) leaves those parts, and the next call simulates only what is missing.
 independent analysis, so the result equals an uninterrupted build (bit for bit for the SDOF
 simulators; the column's OpenSees results depend in their last bits on what the worker process
 analysed before, in the local pool as on a Dask cluster: README "Beyond one machine"). The HDF5 file is
-written to ``<file>.tmp`` and renamed when complete, so a final name never holds a partial file.
+composed in memory, written to ``<file>.tmp`` and renamed when complete, so a final name never
+holds a partial file.
 No branch on a case here: each simulator meets the contract of `mcgru.simulate.Simulator`, and
 what it takes and gives (features, responses, drift) comes from its declaration. A dataset of an
 older format is not read: its request is built anew, saying so.
+
+A write that fails (a full disk, a file-size limit, an unwritable data folder) raises one
+`WriteError` line naming the file, marks nothing complete (the ``.inputs`` marker, by which
+`find_dataset` finds a dataset, is written last, after the verified file and its summary) and
+keeps every part saved before it: the same call, once there is space, goes on from there.
 """
 
 from __future__ import annotations
@@ -23,7 +29,9 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import shutil
+import zipfile
 from pathlib import Path
 
 import h5py
@@ -34,7 +42,7 @@ from mcgru.data import cases
 from mcgru.data.cache.hashing import dataset_digest, input_key
 from mcgru.data.cache.layout import (CONTENT_DIGEST_ATTR, FORMAT_VERSION, KEPT_STATUS, STATUS,
                                      content_digest, valid_steps, verify, write)
-from mcgru.data.cache.paths import fsync, resolve_data_dir, sidecar, stem, write_atomic
+from mcgru.data.cache.paths import WriteError, fsync, resolve_data_dir, sidecar, stem, write_atomic, writing
 from mcgru.data.cache.summary import summarize
 from mcgru.data.cases import SPLITS, DatasetSpec
 
@@ -102,13 +110,15 @@ def find_or_build(
 
     Raises:
         ValueError: unknown names (listing the valid choices), before any work.
+        WriteError: a file could not be written (module docstring); a later call resumes.
     """
     found = find_dataset(case, preset, data_dir=data_dir, ground_motion_set=ground_motion_set,
                          fixed_structure=fixed_structure)
     if found is not None:
         return found, False
     directory = resolve_data_dir(data_dir)
-    directory.mkdir(parents=True, exist_ok=True)
+    with writing(directory, "the data folder"):
+        directory.mkdir(parents=True, exist_ok=True)
     name = stem(case, preset, cases.variant_name(ground_motion_set, fixed_structure))
     # one writer per dataset: another process asking for it waits here, then finds the finished file
     lock = directory / f"{name}.lock"
@@ -134,7 +144,7 @@ def _build(case, preset, directory, ground_motion_set, fixed_structure, progress
     if path.exists():
         problem = verify(path)
         if problem is None:
-            write_atomic(sidecar(path, ".inputs"), key)
+            _publish(path, key)  # e.g. a build whose disk filled up after the file was complete
             return path, False
         logger.warning("dataset %s cannot be used: %s; rebuilding it", path, problem)
         path.unlink()
@@ -148,8 +158,9 @@ def _build(case, preset, directory, ground_motion_set, fixed_structure, progress
     responses, status, reason = _simulate_resumable(
         spec, records, inputs, cells, sidecar(path, ".parts"), progress, on_chunk, scheduler
     )
-    tmp = sidecar(path, ".tmp")
-    with h5py.File(tmp, "w") as f:
+    # composed in memory (HDF5's core driver) and written to the disk in one plain write, so a
+    # full disk is one OSError here, not HDF5 failing to flush half a file
+    with h5py.File(path.name, "w", driver="core", backing_store=False) as f:
         write(f, spec, records, metadata, features, inputs, cells, responses, status, reason)
         f.attrs.update(hash=digest, inputs=inputs_json, format=FORMAT_VERSION, case=case, preset=preset,
                        variant=spec.variant, dt=spec.dt, n_steps=spec.n_steps,
@@ -158,12 +169,26 @@ def _build(case, preset, directory, ground_motion_set, fixed_structure, progress
             f.attrs["truncation_drift"] = spec.truncation_drift
         f.attrs["complete"] = True
         f.attrs[CONTENT_DIGEST_ATTR] = content_digest(f)  # last: it covers everything above
-    fsync(tmp)  # on the disk before it gets its final name
-    os.replace(tmp, path)
-    write_atomic(sidecar(path, ".summary.json"), json.dumps(summarize(path), indent=1))
+        f.flush()
+        image = f.id.get_file_image()
+    tmp = sidecar(path, ".tmp")
+    with writing(path, "the dataset", partial=tmp,
+                 then=f"its analyses are saved in {sidecar(path, '.parts')}: make space and run it again to finish"):
+        tmp.write_bytes(image)
+        fsync(tmp)  # on the disk before it gets its final name
+        os.replace(tmp, path)
+    _publish(path, key)
+    return path, True
+
+
+def _publish(path: Path, key: str) -> None:
+    """Make the verified dataset `path` findable: its summary (unless there), then the
+    ``.inputs`` marker holding `key` (last: `find_dataset` looks for it); its parts removed."""
+    summary = sidecar(path, ".summary.json")
+    if not summary.is_file():
+        write_atomic(summary, json.dumps(summarize(path), indent=1))
     write_atomic(sidecar(path, ".inputs"), key)
     shutil.rmtree(sidecar(path, ".parts"), ignore_errors=True)
-    return path, True
 
 
 def _load_records(spec: DatasetSpec) -> tuple[np.ndarray, list[dict]]:
@@ -246,16 +271,32 @@ def _ground_motions(spec, records, cells):
     return records[cells[:, 1]] * np.asarray(spec.pga_g)[cells[:, 2], None]
 
 
+PART_NAME = re.compile(r"part-(\d{5,})\.npz")
+"""A saved part's name, ``part-NNNNN.npz``; anything else in the parts folder is a write that
+did not finish (``part-NNNNN.npz.tmp``, or an earlier mcgru's ``part-NNNNN.tmp.npz``)."""
+
+
+def _parts(parts_dir: Path) -> dict[int, Path]:
+    """The saved parts {number: path}; the unfinished writes beside them are removed."""
+    parts = {}
+    for path in parts_dir.glob("part-*"):
+        if (match := PART_NAME.fullmatch(path.name)) is not None:
+            parts[int(match.group(1))] = path
+        else:
+            path.unlink(missing_ok=True)
+    return dict(sorted(parts.items()))
+
+
 def _load_parts(parts_dir: Path, n_rows: int) -> dict[int, tuple]:
     """Saved analyses {row: (responses [T, R], status, reason)}; unreadable parts are dropped."""
     saved = {}
-    for part in sorted(parts_dir.glob("part-*.npz")):
+    for part in _parts(parts_dir).values():
         try:
             with np.load(part) as data:
                 rows, disp, status, reason = data["rows"], data["responses"], data["status"], data["reason"]
             if rows.min() < 0 or rows.max() >= n_rows or not len(rows) == len(disp) == len(status) == len(reason):
                 raise ValueError("rows outside the dataset")
-        except (OSError, ValueError, KeyError) as err:
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as err:
             logger.warning("dropping unreadable partial result %s (%s)", part, err)
             part.unlink()
             continue
@@ -275,13 +316,13 @@ def _simulate_resumable(spec, records, inputs, cells, parts_dir, progress, on_ch
     everything = np.concatenate([cells[s] for s in SPLITS])
     split_of = np.concatenate([np.full(len(cells[s]), i, dtype=np.int8) for i, s in enumerate(SPLITS)])
     n = len(everything)
-    parts_dir.mkdir(parents=True, exist_ok=True)
+    with writing(parts_dir, "the folder of the dataset's parts"):
+        parts_dir.mkdir(parents=True, exist_ok=True)
     saved = _load_parts(parts_dir, n)
     bar = tqdm(total=n, initial=len(saved), desc=f"simulating {spec.case} {spec.preset}", unit="analysis",
                disable=not progress)
 
-    numbers = [int(p.stem.split("-")[1]) for p in parts_dir.glob("part-*.npz")]
-    next_number = iter(range(max(numbers, default=-1) + 1, 10**9))
+    next_number = iter(range(max(_parts(parts_dir), default=-1) + 1, 10**9))
 
     signature = spec.simulator_contract().signature()
 
@@ -290,9 +331,12 @@ def _simulate_resumable(spec, records, inputs, cells, parts_dir, progress, on_ch
         lengths = {d.length: inputs[d.length][everything[rows, 0]] for d in signature.drifts}
         responses, status, reason = _checked(spec, responses, status, reason, lengths)
         part = parts_dir / f"part-{next(next_number):05d}.npz"
-        tmp = part.with_name(part.stem + ".tmp.npz")
-        np.savez(tmp, rows=rows, responses=responses, status=status, reason=reason)
-        os.replace(tmp, part)
+        tmp = part.with_name(part.name + ".tmp")
+        with writing(part, "a part of the dataset", partial=tmp,
+                     then=f"{len(saved)} of {n} analyses are saved: make space and run it again to resume"):
+            with open(tmp, "wb") as file:
+                np.savez(file, rows=rows, responses=responses, status=status, reason=reason)
+            os.replace(tmp, part)
         saved.update({int(r): (responses[i], status[i], reason[i]) for i, r in enumerate(rows)})
         bar.update(len(rows))
         if on_chunk is not None:
@@ -302,6 +346,8 @@ def _simulate_resumable(spec, records, inputs, cells, parts_dir, progress, on_ch
         missing = np.array([r for r in range(n) if r not in saved], dtype=np.int64)
         if len(missing):
             _simulate_missing(spec, records, inputs, everything[missing], missing, save, scheduler)
+    except WriteError:
+        raise  # its one line says what is saved
     except BaseException:
         logger.warning("build of %s %s interrupted with %d of %d analyses saved in %s; run it again to resume",
                        spec.case, spec.preset, len(saved), n, parts_dir)
