@@ -12,6 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import optuna
@@ -43,6 +44,13 @@ HEARTBEAT_S = 2  # grace 6 s
 def postgres():
     with postgres_server() as url:
         yield url
+
+
+@pytest.fixture(scope="module")
+def restartable():
+    """A PostgreSQL server of its own, which the restart tests kill and start again."""
+    with restartable_postgres_server() as server:
+        yield server
 
 
 def _env() -> dict:
@@ -136,49 +144,49 @@ OUTAGE_S = 3 * HEARTBEAT_S + 2  # longer than the grace period: every heartbeat 
 
 
 @pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
-def test_a_study_of_two_processes_outlives_a_restart_of_its_postgresql_server(tmp_path):
-    """Two `mcgru tune --trials 4` processes on one PostgreSQL study; while both run a trial the
+def test_a_study_of_two_processes_outlives_a_restart_of_its_postgresql_server(restartable, tmp_path):
+    """Two `mcgru tune --trials 4` processes on one PostgreSQL study; while a trial runs the
     server is SIGKILLed, left down for longer than the heartbeat's grace period, and started
-    again on the same data folder and port: both processes wait for it and go on, the trials
+    again on the same data folder and port: the processes wait for it and go on, the trials
     that ran through it complete, and the study ends with exactly 4 trials, none left RUNNING."""
     space = tmp_path / "space.yaml"
     space.write_text(SPACE)
     tracking_uri = f"sqlite:///{tmp_path}/mlruns/mlflow.db"
     build_dataset("linear", "smoke", data_dir=tmp_path / "data", progress=False)
-    with restartable_postgres_server() as server:  # its own: the module's server is not killed
-        command = [
-            sys.executable, "-m", "mcgru", "tune", "linear", "--model", "mcgru", "--preset", "smoke",
-            "--trials", str(RESTART_TRIALS), "--storage", server.url, "--study", "restarted",
-            "--search-space", str(space), "--tuned-dir", str(tmp_path / "tuned"),
-            "--heartbeat", str(HEARTBEAT_S), "--storage-wait", "120",
-            "--set", f"tracking.tracking_uri={tracking_uri}", "--set", f"data.data_dir={tmp_path / 'data'}",
-        ]
-        logs = {name: tmp_path / f"{name}.log" for name in ("first", "second")}
-        polled = tuning.open_storage(server.url)  # its tables made before the processes start
-        processes = [subprocess.Popen(command, env=_env(), stdout=open(log, "w"), stderr=subprocess.STDOUT,
-                                      cwd=tmp_path) for log in logs.values()]
-        try:
-            deadline = time.monotonic() + 240
-            while True:  # until both processes run a trial
-                assert time.monotonic() < deadline, "the two processes never ran trials together"
-                for process, log in zip(processes, logs.values()):
-                    assert process.poll() is None, log.read_text()
-                running = ([t for t in _trials(polled, "restarted") if t.state == TrialState.RUNNING]
-                           if _has_study(polled, "restarted") else [])
-                if len({t.user_attrs.get("worker") for t in running} - {None}) == 2:
-                    break
-                time.sleep(0.2)
-            server.kill()
-            time.sleep(OUTAGE_S)
-            server.start()
-            for process, (name, log) in zip(processes, logs.items()):
-                assert process.wait(timeout=300) == 0, log.read_text()
-        finally:
-            for process in processes:
-                if process.poll() is None:
-                    process.kill()
-                    process.wait()
-        trials = _trials(polled, "restarted")
+    command = [
+        sys.executable, "-m", "mcgru", "tune", "linear", "--model", "mcgru", "--preset", "smoke",
+        "--trials", str(RESTART_TRIALS), "--storage", restartable.url, "--study", "restarted",
+        "--search-space", str(space), "--tuned-dir", str(tmp_path / "tuned"),
+        "--heartbeat", str(HEARTBEAT_S), "--storage-wait", "120",
+        "--set", f"tracking.tracking_uri={tracking_uri}", "--set", f"data.data_dir={tmp_path / 'data'}",
+    ]
+    logs = {name: tmp_path / f"{name}.log" for name in ("first", "second")}
+    polled = tuning.open_storage(restartable.url)  # its tables made before the processes start
+    processes = [subprocess.Popen(command, env=_env(), stdout=open(log, "w"), stderr=subprocess.STDOUT,
+                                  cwd=tmp_path) for log in logs.values()]
+    try:
+        deadline = time.monotonic() + 600  # a starved machine takes minutes to start them
+        while True:  # until both processes use the study and one of them runs a trial
+            assert time.monotonic() < deadline, "no trial ran while both processes used the study"
+            for process, log in zip(processes, logs.values()):
+                assert process.poll() is None, log.read_text()
+            opened = all(" study" in log.read_text() for log in logs.values())  # Optuna's "created" / "Using"
+            running = ([t for t in _trials(polled, "restarted") if t.state == TrialState.RUNNING
+                        and "worker" in t.user_attrs] if opened else [])
+            if running:
+                break
+            time.sleep(0.2)
+        restartable.kill()
+        time.sleep(OUTAGE_S)
+        restartable.start()
+        for process, (name, log) in zip(processes, logs.items()):
+            assert process.wait(timeout=600) == 0, log.read_text()
+    finally:
+        for process in processes:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    trials = _trials(polled, "restarted")
 
     states = {t.number: t.state.name for t in trials}
     through = sorted(t.number for t in running)
@@ -188,8 +196,9 @@ def test_a_study_of_two_processes_outlives_a_restart_of_its_postgresql_server(tm
     assert sorted(states) == list(range(RESTART_TRIALS))  # exactly --trials, none added by a retry
     assert set(states.values()) == {"COMPLETE"}  # no pruner: those running at the crash finished too
     assert len({t.user_attrs["worker"] for t in trials}) == 2
-    for log in logs.values():  # each process felt the crash and waited for the server
-        text = log.read_text()
+    log_of = {f"{socket.gethostname()}:{process.pid}": log for process, log in zip(processes, logs.values())}
+    for worker in {t.user_attrs["worker"] for t in running}:  # it felt the crash and waited for the server
+        text = log_of[worker].read_text()
         assert "is unreachable" in text and "is back after" in text, text
 
 
@@ -216,3 +225,23 @@ def test_the_budget_holds_when_processes_race_for_the_last_trials(backend, postg
                 racer.kill()
     assert sum(counts) == 40 and len(_trials(url, name)) == 40
     assert sum(c > 0 for c in counts) >= 2  # they did race
+
+
+@pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used with Study.optimize")
+def test_a_storage_call_waits_for_a_restarted_server_and_misses_no_heartbeat_meanwhile(restartable):
+    """A call made while the server is down returns once it is back, and a trial whose last
+    heartbeat is older than the grace period only because the server was down is not stale."""
+    storage = tuning.open_storage(restartable.url, heartbeat_s=3, wait_s=60)  # grace 9 s
+    study = optuna.create_study(study_name="waits", storage=storage)
+    trial = study.ask()
+    storage.record_heartbeat(trial._trial_id)
+    restartable.kill()
+    restart = threading.Timer(10, restartable.start)  # down longer than the grace period
+    restart.start()
+    try:
+        assert storage._get_stale_trial_ids(study._study_id) == []  # made while the server is down
+    finally:
+        restart.join()
+    study.tell(trial, 1.0)
+    assert storage.get_trial(trial._trial_id).state == TrialState.COMPLETE

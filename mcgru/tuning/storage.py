@@ -222,8 +222,15 @@ class StudyStorage(optuna.storages.RDBStorage):
                                    level=logging.DEBUG):
                 yield
             return
-        with _advisory_lock(self.engine, _KEYS[purpose], study_id):
+        key = _KEYS[purpose]
+        connection = self._lock_connection(key, study_id)  # waits for a server that is away
+        try:
             yield
+        finally:
+            _unlock(connection, key, study_id)
+
+    def _lock_connection(self, key: int, sub_key: int) -> sqlalchemy.Connection:
+        return _locked_connection(self.engine, key, sub_key)
 
 
 RETRIED_METHODS = (
@@ -233,9 +240,11 @@ RETRIED_METHODS = (
     "get_trial_id_from_study_id_trial_number", "_get_best_trial_id", "set_trial_state_values",
     "set_trial_intermediate_value", "set_trial_user_attr", "set_trial_system_attr", "get_trial_user_attrs",
     "get_trial_system_attrs", "get_trial", "_get_trials", "record_heartbeat", "_get_stale_trial_ids",
+    "_lock_connection",
 )
 """The storage calls that wait for a server that went away: every one that Optuna's study,
-its cache (`_CachedStorage`) and its heartbeat thread make, and those mcgru makes itself."""
+its cache (`_CachedStorage`) and its heartbeat thread make, those mcgru makes itself and the
+taking of a study's locks (`lock`)."""
 for _name in RETRIED_METHODS:
     setattr(StudyStorage, _name, _retried(getattr(StudyStorage, _name)))
 del _name
@@ -246,22 +255,39 @@ def _first_line(err: BaseException) -> str:
     return text.splitlines()[0] if text else type(err).__name__
 
 
-@contextlib.contextmanager
-def _advisory_lock(engine: sqlalchemy.Engine, key: int, sub_key: int) -> Iterator[None]:
-    """PostgreSQL session advisory lock (`key`, `sub_key`), held on a connection of its own
-    (a lock whose connection the server lost is released by the server: nothing to undo)."""
-    with engine.connect() as connection:
+def _locked_connection(engine: sqlalchemy.Engine, key: int, sub_key: int) -> sqlalchemy.Connection:
+    """A connection of its own holding the PostgreSQL session advisory lock (`key`, `sub_key`)."""
+    connection = engine.connect()
+    try:
         connection.execute(sqlalchemy.text("SELECT pg_advisory_lock(:k, :s)"), {"k": key, "s": sub_key})
         connection.commit()
-        try:
-            yield
-        finally:
-            try:
-                connection.execute(sqlalchemy.text("SELECT pg_advisory_unlock(:k, :s)"), {"k": key, "s": sub_key})
-                connection.commit()
-            except Exception as err:
-                if not _server_away(err):
-                    raise
+    except BaseException:
+        connection.close()
+        raise
+    return connection
+
+
+def _unlock(connection: sqlalchemy.Connection, key: int, sub_key: int) -> None:
+    """Release the lock of `_locked_connection` and close it (a lock whose connection the
+    server lost is released by the server: nothing to undo)."""
+    try:
+        connection.execute(sqlalchemy.text("SELECT pg_advisory_unlock(:k, :s)"), {"k": key, "s": sub_key})
+        connection.commit()
+    except Exception as err:
+        if not _server_away(err):
+            raise
+    finally:
+        connection.close()
+
+
+@contextlib.contextmanager
+def _advisory_lock(engine: sqlalchemy.Engine, key: int, sub_key: int) -> Iterator[None]:
+    """PostgreSQL session advisory lock (`key`, `sub_key`), held on a connection of its own."""
+    connection = _locked_connection(engine, key, sub_key)
+    try:
+        yield
+    finally:
+        _unlock(connection, key, sub_key)
 
 
 @dataclass(frozen=True)

@@ -26,9 +26,9 @@ from mcgru.tuning.plots import log_history, log_plots
 from mcgru.tuning.results import state_counts, write_tuned_config
 from mcgru.tuning.runs import best_trial, keep_best_checkpoint, mark_stale_trial, parent_run, study_tags
 from mcgru.tuning.space import load_search_space, make_pruner
-from mcgru.tuning.storage import (HEARTBEAT_S, MIN_TRIAL_S, STORAGE_WAIT_S, TimeBudget, TrialBudgetSpent, default_storage,
-                                  default_study_name, open_storage, public_url, share_deadline, time_budget_spent,
-                                  utc_text)
+from mcgru.tuning.storage import (HEARTBEAT_S, MIN_TRIAL_S, STORAGE_WAIT_S, TimeBudget, TrialBudgetSpent,
+                                  default_storage, default_study_name, open_storage, public_url, share_deadline,
+                                  time_budget_spent, utc_text)
 
 _log = logging.getLogger("mcgru.tuning")
 
