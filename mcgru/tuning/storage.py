@@ -150,30 +150,12 @@ class StudyStorage(optuna.storages.RDBStorage):
     def _with_retries(self, method: Callable, args: tuple, kwargs: dict):
         """`method(self, *args, **kwargs)`, tried again on a fresh session while the server is
         away, for up to `wait_s` seconds."""
-        give_up = time.monotonic() + self.wait_s
-        where = self.engine.url.render_as_string(hide_password=True)
-        for attempt in itertools.count():
+        def call(attempt: int):
             self._retrying.attempt = attempt
-            try:
-                result = method(self, *args, **kwargs)
-            except Exception as err:
-                if not _server_away(err):
-                    raise
-                delay = RETRY_DELAYS_S[min(attempt, len(RETRY_DELAYS_S) - 1)]
-                if time.monotonic() + delay > give_up:
-                    raise StorageUnreachable(
-                        f"the Optuna storage {where} stayed unreachable "
-                        f"for {self.wait_s:g} s ({type(err).__name__}); the study goes on when the same "
-                        "command is run again with the server back") from err
-                if attempt == 0:
-                    _log.warning("the Optuna storage %s is unreachable (%s): retrying for up to %g s",
-                                 where, _first_line(err), self.wait_s)
-                self.scoped_session.remove()  # the next try starts on a fresh connection
-                time.sleep(delay)
-            else:
-                if attempt:
-                    _log.warning("the Optuna storage %s is back after %d retries", where, attempt)
-                return result
+            return method(self, *args, **kwargs)
+
+        return _while_server_away(call, self.engine.url.render_as_string(hide_password=True), self.wait_s,
+                                  before_retry=self.scoped_session.remove)  # a fresh connection next
 
     def set_trial_state_values(self, trial_id: int, state: optuna.trial.TrialState,
                                values=None) -> bool:
@@ -250,6 +232,34 @@ for _name in RETRIED_METHODS:
 del _name
 
 
+def _while_server_away(call: Callable[[int], Any], where: str, wait_s: float,
+                       before_retry: Callable[[], None] = lambda: None) -> Any:
+    """``call(attempt)`` for attempt 0, 1, ... while it fails because the database server of
+    the storage `where` (a URL, password masked) is away, waiting `RETRY_DELAYS_S` between
+    tries for up to `wait_s` seconds in all; then `StorageUnreachable`."""
+    give_up = time.monotonic() + wait_s
+    for attempt in itertools.count():
+        try:
+            result = call(attempt)
+        except Exception as err:
+            if not _server_away(err):
+                raise
+            delay = RETRY_DELAYS_S[min(attempt, len(RETRY_DELAYS_S) - 1)]
+            if time.monotonic() + delay > give_up:
+                raise StorageUnreachable(
+                    f"the Optuna storage {where} stayed unreachable for {wait_s:g} s ({_first_line(err)}); "
+                    "the study goes on when the same command is run again with the server back") from err
+            if attempt == 0:
+                _log.warning("the Optuna storage %s is unreachable (%s): retrying for up to %g s",
+                             where, _first_line(err), wait_s)
+            before_retry()
+            time.sleep(delay)
+        else:
+            if attempt:
+                _log.warning("the Optuna storage %s is back after %d retries", where, attempt)
+            return result
+
+
 def _first_line(err: BaseException) -> str:
     text = str(getattr(err, "orig", None) or err.__cause__ or err).strip()
     return text.splitlines()[0] if text else type(err).__name__
@@ -324,7 +334,8 @@ def open_storage(url: str, *, budget: int | None = None, deadline: float | None 
 
     A new database's tables are created by one process at a time: under the lock `<db>.lock`
     (SQLite) or an advisory lock (PostgreSQL), so processes started together against a new
-    storage do not race creating them. SQLite files wait up to 30 s for a lock held by a worker.
+    storage do not race creating them. SQLite files wait up to 30 s for a lock held by a worker;
+    a PostgreSQL server that is away is waited for, up to `wait_s`.
 
     Args:
         budget: the study's total number of trials (see the module docstring); None: no limit.
@@ -346,26 +357,27 @@ def open_storage(url: str, *, budget: int | None = None, deadline: float | None 
         raise ValueError(f"heartbeat must be a whole number of seconds >= 1, got {heartbeat_s!r}")
     if not wait_s >= 0:
         raise ValueError(f"the storage wait must be a number of seconds >= 0, got {wait_s!r}")
-    engine_kwargs: dict[str, Any] = {}
-    lock = contextlib.nullcontext()
     if dialect == "sqlite":
         db = Path(make_url(url).database)
         db.parent.mkdir(parents=True, exist_ok=True)
-        engine_kwargs = {"connect_args": {"timeout": 30}}
-        lock = locking.exclusive(
-            db.with_name(db.name + ".lock"), f"the creation of the Optuna storage {db}",
-            level=logging.INFO,
-        )
+        engine_kwargs: dict[str, Any] = {"connect_args": {"timeout": 30}}
     else:
         engine_kwargs = {"pool_pre_ping": True}
-        lock = _creation_lock(url)
-    with lock, warnings.catch_warnings():
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        return StudyStorage(
-            url, budget=budget, deadline=deadline, min_trial_s=min_trial_s, wait_s=float(wait_s),
-            engine_kwargs=engine_kwargs, heartbeat_interval=int(heartbeat_s),
-            grace_period=GRACE_FACTOR * int(heartbeat_s), heartbeat_stale_trial_callback=on_stale,
-        )
+
+    def create(attempt: int = 0) -> StudyStorage:
+        lock = (locking.exclusive(db.with_name(db.name + ".lock"), f"the creation of the Optuna storage {db}",
+                                  level=logging.INFO) if dialect == "sqlite" else _creation_lock(url))
+        with lock, warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            return StudyStorage(
+                url, budget=budget, deadline=deadline, min_trial_s=min_trial_s, wait_s=float(wait_s),
+                engine_kwargs=engine_kwargs, heartbeat_interval=int(heartbeat_s),
+                grace_period=GRACE_FACTOR * int(heartbeat_s), heartbeat_stale_trial_callback=on_stale,
+            )
+
+    if dialect == "sqlite":
+        return create()
+    return _while_server_away(create, public_url(url), float(wait_s))  # a server away waits here too
 
 
 @contextlib.contextmanager
