@@ -1,7 +1,8 @@
 """Optuna across machines, on a real PostgreSQL server this module starts (tests/servers.py):
 independent `mcgru tune` processes share one study and its --trials budget; a process killed
-mid-trial loses that trial only (FAIL, its MLflow run FAILED) and a restarted one goes on; the
-budget holds when processes race for the last trials (SQLite and PostgreSQL)."""
+mid-trial loses that trial only (FAIL, its MLflow run FAILED) and a restarted one goes on; a
+study outlives a crash and restart of its PostgreSQL server; the budget holds when processes
+race for the last trials (SQLite and PostgreSQL)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import optuna
@@ -22,7 +24,7 @@ from mcgru import tuning
 from mcgru.data import build_dataset
 from mcgru.tuning.results import state_counts
 from budget_race import race_for_trials
-from servers import postgres_server
+from servers import postgres_server, restartable_postgres_server
 
 SPACE = """
 defaults:
@@ -42,6 +44,13 @@ HEARTBEAT_S = 2  # grace 6 s
 def postgres():
     with postgres_server() as url:
         yield url
+
+
+@pytest.fixture(scope="module")
+def restartable():
+    """A PostgreSQL server of its own, which the restart tests kill and start again."""
+    with restartable_postgres_server() as server:
+        yield server
 
 
 def _env() -> dict:
@@ -126,8 +135,71 @@ def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial
           f"{dict(sorted(state_counts(trials).items()))}, killed trial {killed}")
 
 
-def _has_study(storage) -> bool:
-    return "shared" in optuna.get_all_study_names(storage)
+def _has_study(storage, name: str = "shared") -> bool:
+    return name in optuna.get_all_study_names(storage)
+
+
+RESTART_TRIALS = 4
+OUTAGE_S = 3 * HEARTBEAT_S + 2  # longer than the grace period: every heartbeat of it is missed
+
+
+@pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
+def test_a_study_of_two_processes_outlives_a_restart_of_its_postgresql_server(restartable, tmp_path):
+    """Two `mcgru tune --trials 4` processes on one PostgreSQL study; while a trial runs the
+    server is SIGKILLed, left down for longer than the heartbeat's grace period, and started
+    again on the same data folder and port: the processes wait for it and go on, the trials
+    that ran through it complete, and the study ends with exactly 4 trials, none left RUNNING."""
+    space = tmp_path / "space.yaml"
+    space.write_text(SPACE)
+    tracking_uri = f"sqlite:///{tmp_path}/mlruns/mlflow.db"
+    build_dataset("linear", "smoke", data_dir=tmp_path / "data", progress=False)
+    command = [
+        sys.executable, "-m", "mcgru", "tune", "linear", "--model", "mcgru", "--preset", "smoke",
+        "--trials", str(RESTART_TRIALS), "--storage", restartable.url, "--study", "restarted",
+        "--search-space", str(space), "--tuned-dir", str(tmp_path / "tuned"),
+        "--heartbeat", str(HEARTBEAT_S), "--storage-wait", "120",
+        "--set", f"tracking.tracking_uri={tracking_uri}", "--set", f"data.data_dir={tmp_path / 'data'}",
+    ]
+    logs = {name: tmp_path / f"{name}.log" for name in ("first", "second")}
+    polled = tuning.open_storage(restartable.url)  # its tables made before the processes start
+    processes = [subprocess.Popen(command, env=_env(), stdout=open(log, "w"), stderr=subprocess.STDOUT,
+                                  cwd=tmp_path) for log in logs.values()]
+    try:
+        deadline = time.monotonic() + 600  # a starved machine takes minutes to start them
+        while True:  # until both processes use the study and one of them runs a trial
+            assert time.monotonic() < deadline, "no trial ran while both processes used the study"
+            for process, log in zip(processes, logs.values()):
+                assert process.poll() is None, log.read_text()
+            opened = all(" study" in log.read_text() for log in logs.values())  # Optuna's "created" / "Using"
+            running = ([t for t in _trials(polled, "restarted") if t.state == TrialState.RUNNING
+                        and "worker" in t.user_attrs] if opened else [])
+            if running:
+                break
+            time.sleep(0.2)
+        restartable.kill()
+        time.sleep(OUTAGE_S)
+        restartable.start()
+        for process, (name, log) in zip(processes, logs.items()):
+            assert process.wait(timeout=600) == 0, log.read_text()
+    finally:
+        for process in processes:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    trials = _trials(polled, "restarted")
+
+    states = {t.number: t.state.name for t in trials}
+    through = sorted(t.number for t in running)
+    print(f"\nPostgreSQL restart: 1 restart survived ({OUTAGE_S} s down), --trials {RESTART_TRIALS} "
+          f"requested, {len(trials)} stored, states {dict(sorted(state_counts(trials).items()))}, "
+          f"trials running through the restart {through}")
+    assert sorted(states) == list(range(RESTART_TRIALS))  # exactly --trials, none added by a retry
+    assert set(states.values()) == {"COMPLETE"}  # no pruner: those running at the crash finished too
+    assert len({t.user_attrs["worker"] for t in trials}) == 2
+    log_of = {f"{socket.gethostname()}:{process.pid}": log for process, log in zip(processes, logs.values())}
+    for worker in {t.user_attrs["worker"] for t in running}:  # it felt the crash and waited for the server
+        text = log_of[worker].read_text()
+        assert "is unreachable" in text and "is back after" in text, text
 
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
@@ -153,3 +225,23 @@ def test_the_budget_holds_when_processes_race_for_the_last_trials(backend, postg
                 racer.kill()
     assert sum(counts) == 40 and len(_trials(url, name)) == 40
     assert sum(c > 0 for c in counts) >= 2  # they did race
+
+
+@pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used with Study.optimize")
+def test_a_storage_call_waits_for_a_restarted_server_and_misses_no_heartbeat_meanwhile(restartable):
+    """A call made while the server is down returns once it is back, and a trial whose last
+    heartbeat is older than the grace period only because the server was down is not stale."""
+    storage = tuning.open_storage(restartable.url, heartbeat_s=3, wait_s=60)  # grace 9 s
+    study = optuna.create_study(study_name="waits", storage=storage)
+    trial = study.ask()
+    storage.record_heartbeat(trial._trial_id)
+    restartable.kill()
+    restart = threading.Timer(10, restartable.start)  # down longer than the grace period
+    restart.start()
+    try:
+        assert storage._get_stale_trial_ids(study._study_id) == []  # made while the server is down
+    finally:
+        restart.join()
+    study.tell(trial, 1.0)
+    assert storage.get_trial(trial._trial_id).state == TrialState.COMPLETE

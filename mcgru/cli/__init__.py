@@ -1,8 +1,9 @@
 """`mcgru` command line: one sub-command module per concern, each exposing `register(subparsers)`.
 
 A sub-command's handler receives the parsed `argparse.Namespace` and returns an exit code:
-0 done, 1 failed (e.g. a non-finite loss before any checkpoint, a file that cannot be written, one
-line; a training whose results are not all logged, `mcgru sync`), 2 refused (bad input, one line),
+0 done, 1 failed (e.g. a non-finite loss before any checkpoint; a file that cannot be written, a
+full disk, a server away: one line naming the path or the address; a training whose results are
+not all logged: `mcgru sync`), 2 refused (bad input, one line),
 130 / 143 stopped by SIGINT (Ctrl-C) / SIGTERM (a training's run is marked KILLED first).
 Errors and tracebacks are printed with credentials masked (`mcgru.masking`).
 Only the module of the command being run is imported, so `mcgru data` on a cached dataset does
@@ -67,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, KeyError, FileNotFoundError) as err:
         print(masking.masked(f"mcgru {args.command}: error: {err}"), file=sys.stderr)
         return 2
-    except OSError as err:  # a file that cannot be written (a full disk, a read-only folder), a server away
-        print(f"mcgru {args.command}: error: {err}", file=sys.stderr)
+    except OSError as err:  # mcgru's own say which file or server (WriteError, StoreUnavailable)
+        print(masking.masked(f"mcgru {args.command}: error: {err}"), file=sys.stderr)
         return 1
     except KeyboardInterrupt as err:  # Ctrl-C, or a training's `Interrupted` (SIGINT, SIGTERM)
         print(masking.masked(f"mcgru {args.command}: {err or 'interrupted'}"), file=sys.stderr)
