@@ -10,6 +10,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 import torch
@@ -177,3 +178,19 @@ def test_without_a_compiler_mcgru_warns_once_and_trains_on_the_torch_loop(tmp_pa
                             timeout=300, env=env)
     assert result.returncode == 0, result.stdout + result.stderr
     assert result.stdout.strip() == "fell back"
+
+
+@compiled
+def test_a_build_lock_left_by_a_killed_process_does_not_stop_the_next_one(tmp_path):
+    """cpp_extension's lock file left in the build folder (a process SIGKILLed inside its load,
+    as the killed-study test does) made every later process wait for it forever; now the next
+    process takes mcgru's own lock, removes the stale file and loads the build."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "TORCH_EXTENSIONS_DIR": str(tmp_path / "extensions")}
+    code = "from mcgru.models import cpu_scan; print(cpu_scan.available(), cpu_scan.build_folder())"
+    first = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert first.stdout.split()[0] == "True", first.stdout + first.stderr
+    stale = Path(first.stdout.split()[1]) / cpu_scan.TORCH_LOCK
+    stale.write_text("")  # what a killed process leaves
+    second = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert second.stdout.split()[0] == "True", second.stdout + second.stderr
+    assert not stale.exists()

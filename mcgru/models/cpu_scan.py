@@ -15,8 +15,13 @@ Build: the first use compiles `_cpu_scan.cpp` (plain C++17, no torch headers: a 
 with `torch.utils.cpp_extension.load` (ninja, the system's C++ compiler, `-O3 -march=native`)
 into torch's extension cache (`$TORCH_EXTENSIONS_DIR`, default ~/.cache/torch_extensions), under
 a name that holds a digest of the source, the flags and this CPU's model and instruction set,
-so machines that share a home folder never load each other's build. cpp_extension's lock file
-lets concurrent processes (DDP ranks, test workers) build it once. It is called through ctypes
+so machines that share a home folder never load each other's build. Concurrent processes (DDP
+ranks, test workers, tuning workers) build it once: each holds mcgru's own lock of the build
+(`mcgru.locking`: an flock, released by the OS when its holder dies) around
+`cpp_extension.load`. cpp_extension's own lock file (a plain file that every load creates and
+removes, also over a finished build) stays behind when a process is killed inside the load, and
+every later process then waited for it forever; under mcgru's lock no other process holds it, so
+one left there is removed first. It is called through ctypes
 (which releases the GIL). Where it cannot be built or loaded (no compiler, no ninja, a sandbox),
 `available()` is False, `unavailable_reason()` says why, and MC-GRU runs the torch loop with one
 warning.
@@ -27,14 +32,19 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
+import logging
 import os
 import platform
 from pathlib import Path
 
 import torch
 
+from mcgru import locking
+
 SOURCE = Path(__file__).with_name("_cpu_scan.cpp")
 CFLAGS = ("-O3", "-march=native", "-std=c++17")
+TORCH_LOCK = "lock"
+"""cpp_extension's lock file in the build folder (its `FileBaton`)."""
 DTYPES = {torch.float32: "f32", torch.float64: "f64"}
 """Dtypes the compiled scan takes (gates_x and both weights alike), with their symbol suffix."""
 
@@ -58,6 +68,14 @@ def build_name() -> str:
     return f"mcgru_cpu_scan_{digest.hexdigest()[:16]}"
 
 
+def build_folder() -> Path:
+    """The build's folder: `build_name` in torch's extension cache (``$TORCH_EXTENSIONS_DIR``,
+    else ~/.cache/torch_extensions)."""
+    from torch.utils import cpp_extension
+
+    return Path(os.environ.get("TORCH_EXTENSIONS_DIR") or cpp_extension.get_default_build_root()) / build_name()
+
+
 def _put_ninja_on_path() -> None:
     """cpp_extension runs `ninja` from PATH: add the `ninja` package's own binary (a dependency
     of mcgru) for processes started without their virtual environment activated."""
@@ -77,8 +95,13 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
         from torch.utils import cpp_extension
 
         _put_ninja_on_path()
-        path = cpp_extension.load(name=build_name(), sources=[str(SOURCE)], extra_cflags=list(CFLAGS),
-                                  is_python_module=False, verbose=False)
+        folder = build_folder()
+        folder.mkdir(parents=True, exist_ok=True)
+        with locking.exclusive(folder.with_name(folder.name + ".lock"), f"the build of {folder.name}",
+                               level=logging.INFO):
+            (folder / TORCH_LOCK).unlink(missing_ok=True)  # left by a process killed while loading
+            path = cpp_extension.load(name=folder.name, sources=[str(SOURCE)], extra_cflags=list(CFLAGS),
+                                      build_directory=str(folder), is_python_module=False, verbose=False)
         library = ctypes.CDLL(path)
     except Exception as err:  # noqa: BLE001 — any build or load failure means "use the loop"
         first = str(err).strip().splitlines()[:1] or [""]
