@@ -332,12 +332,15 @@ def save_predictions(evaluation: Evaluation, path: Path) -> Path:
 
 def delete_artifacts(client: MlflowClient, run_id: str, folder: str) -> bool:
     """Delete a run's artifact folder (before logging it anew: MLflow's `log_table` appends to an
-    existing table); returns whether there was one."""
+    existing table); returns whether there was one. The client's store resolves a server's
+    ``mlflow-artifacts:`` URI (never MLflow's global tracking URI, which another caller may have
+    set to another store)."""
     if not client.list_artifacts(run_id, folder):
         return False
     from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
 
-    get_artifact_repository(client.get_run(run_id).info.artifact_uri).delete_artifacts(folder)
+    repository = get_artifact_repository(client.get_run(run_id).info.artifact_uri, tracking_uri=client.tracking_uri)
+    repository.delete_artifacts(folder)
     return True
 
 

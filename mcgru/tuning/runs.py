@@ -10,7 +10,6 @@ from typing import Any
 
 import optuna
 from mlflow.exceptions import MlflowException
-from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
 from optuna.trial import TrialState
 
 from mcgru import descriptions, masking, tracking
@@ -118,12 +117,8 @@ def keep_best_checkpoint(study: optuna.Study, client) -> None:
     folder = Path(tracking.CHECKPOINT_ARTIFACT).parent.as_posix()
     for trial in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
         run_id = trial.user_attrs.get("mlflow_run_id")
-        if trial.number == best.number or run_id is None or not client.list_artifacts(
-            run_id, folder
-        ):
-            continue
-        artifact_uri = client.get_run(run_id).info.artifact_uri
-        get_artifact_repository(artifact_uri).delete_artifacts(folder)
+        if trial.number != best.number and run_id is not None:
+            tracking.delete_artifacts(client, run_id, folder)
 
 
 def best_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
