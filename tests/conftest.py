@@ -9,12 +9,25 @@ import os
 os.environ["TRITON_INTERPRET"] = "1"
 
 
+import atexit  # noqa: E402
 import contextlib  # noqa: E402
+import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import types  # noqa: E402
 
 import pytest  # noqa: E402
+
+# pytest-xdist (`make test` runs two workers, `-n 2 --dist loadfile`): each worker has a temporary
+# folder of its own, so that a test of what a command leaves in $TMPDIR (tests/test_store.py) sees
+# only its own worker's files; open to other users like /tmp (the PostgreSQL server of
+# tests/servers.py runs as `postgres`); removed when the worker exits
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    _worker_tmp = tempfile.mkdtemp(prefix=f"xdist-{os.environ['PYTEST_XDIST_WORKER']}-")
+    os.chmod(_worker_tmp, 0o1777)
+    os.environ["TMPDIR"] = tempfile.tempdir = _worker_tmp
+    atexit.register(shutil.rmtree, _worker_tmp, ignore_errors=True)
 
 
 @contextlib.contextmanager
