@@ -71,7 +71,7 @@ venv: $(TEST_STAMP) ## create .venv and install mcgru with its test extras (idem
 test: $(TEST_STAMP) ## run the test suite (fast presets; well inside CI's time)
 	$(PY) -m pytest -n 2 --dist loadfile -m "not slow and not long" -q
 
-test-long: $(TEST_STAMP) ## the robustness tests marked long (concurrency, signals, the UI, two nodes, a killed study process); CI runs them after make test
+test-long: $(TEST_STAMP) ## the robustness tests marked long (concurrency, signals, server restarts, authentication, the UI, two nodes, a killed study process); CI runs them after make test
 	$(PY) -m pytest -m long -q
 
 test-slow: $(TEST_STAMP) ## run the paper-scale checks marked slow
