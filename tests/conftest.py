@@ -50,6 +50,16 @@ def one_thread():
         yield
 
 
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    """A folder holding the linear smoke dataset, built once per module (a module may override it)."""
+    from mcgru.data import build_dataset
+
+    directory = tmp_path_factory.mktemp("data")
+    build_dataset("linear", "smoke", data_dir=directory, progress=False)
+    return directory
+
+
 @pytest.fixture(scope="session")
 def comparison(tmp_path_factory):
     """`mcgru compare bouc_wen --preset smoke --models gru lstm mcgru` into a store of its own,

@@ -57,6 +57,14 @@ def _env() -> dict:
     return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 
 
+def _kill_leftovers(processes: list[subprocess.Popen]) -> None:
+    """Kill and reap the processes of a test that are still running (after a failed assertion)."""
+    for process in processes:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+
+
 def _trials(storage, name: str) -> list[optuna.trial.FrozenTrial]:
     """The trials of study ``name`` in ``storage`` (a URL, or one storage reused while polling:
     each URL opens an engine and its connections, and a poll every 0.2 s ran PostgreSQL out of
@@ -109,10 +117,7 @@ def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial
         for process, name in ((second, "second"), (restarted, "restarted")):
             assert process.wait(timeout=300) == 0, (tmp_path / f"{name}.log").read_text()
     finally:
-        for process in processes:
-            if process.poll() is None:
-                process.kill()
-                process.wait()
+        _kill_leftovers(processes)
 
     trials = _trials(postgres, "shared")
     states = {t.number: t.state.name for t in trials}
@@ -182,10 +187,7 @@ def test_a_study_of_two_processes_outlives_a_restart_of_its_postgresql_server(re
         for process, (name, log) in zip(processes, logs.items()):
             assert process.wait(timeout=600) == 0, log.read_text()
     finally:
-        for process in processes:
-            if process.poll() is None:
-                process.kill()
-                process.wait()
+        _kill_leftovers(processes)
     trials = _trials(polled, "restarted")
 
     states = {t.number: t.state.name for t in trials}

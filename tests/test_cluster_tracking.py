@@ -20,7 +20,6 @@ from mlflow import MlflowClient
 from mcgru import tracking
 from mcgru.cli import main
 from mcgru.config import TrackingConfig, load_config
-from mcgru.data import build_dataset
 from mcgru.training import datamodule
 from servers import free_port, mlflow_server
 
@@ -41,13 +40,6 @@ def server(tmp_path_factory):
     root = tmp_path_factory.mktemp("mlflow-server")
     with mlflow_server(root) as url:
         yield url, root
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("data")
-    build_dataset("linear", "smoke", data_dir=directory, progress=False)
-    return directory
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")

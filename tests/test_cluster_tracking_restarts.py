@@ -16,7 +16,6 @@ from mlflow import MlflowClient
 from mcgru import checkpoints, outbox, tracking
 from mcgru.cli import main
 from mcgru.config import load_config
-from mcgru.data import build_dataset
 from mcgru.training import exported_checkpoint, train
 from servers import restartable_mlflow_server
 
@@ -24,13 +23,6 @@ pytestmark = [pytest.mark.long, pytest.mark.usefixtures("one_thread")]  # each s
 EPOCHS = 5
 EPOCH_KEYS = ("train/loss", "val/loss", "val/mse", "val/mae", "val/r2")
 """What the module logs once per epoch (and Lightning's ``epoch``, twice at the same step)."""
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("data")
-    build_dataset("linear", "smoke", data_dir=directory, progress=False)
-    return directory
 
 
 @pytest.fixture

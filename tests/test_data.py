@@ -56,6 +56,19 @@ def smoke_dm(smoke_dir):
     return dm
 
 
+def count_simulated_rows(monkeypatch) -> list[int]:
+    """The list to which every later call of the linear simulator appends its count of analyses."""
+    rows = []
+    original = linear.simulate
+
+    def counting(ground, *args, **kwargs):
+        rows.append(len(ground))
+        return original(ground, *args, **kwargs)
+
+    monkeypatch.setattr(linear, "simulate", counting)
+    return rows
+
+
 def _no_simulation(monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("the simulator ran although the dataset exists")
@@ -315,14 +328,7 @@ def test_interrupted_build_resumes_to_the_same_data(tmp_path, monkeypatch, inter
     assert not list((tmp_path / "resumed").glob("*.h5"))  # no partial file under the final name
     assert len(list((tmp_path / "resumed").glob("*.parts/part-*.npz"))) == 2
 
-    simulated_rows = []
-    original = linear.simulate
-
-    def counting(ground, *args, **kwargs):
-        simulated_rows.append(len(ground))
-        return original(ground, *args, **kwargs)
-
-    monkeypatch.setattr(linear, "simulate", counting)
+    simulated_rows = count_simulated_rows(monkeypatch)
     resumed = build_dataset("linear", "smoke", data_dir=tmp_path / "resumed", progress=False)
     assert sum(simulated_rows) == 20 - 8
     assert resumed.name == clean.name and not list((tmp_path / "resumed").glob("*.parts"))
@@ -365,14 +371,7 @@ def test_a_build_on_a_full_disk_says_which_file_marks_nothing_and_resumes(
         finished.name + ".parts"]
     assert len(list((data_dir / (finished.name + ".parts")).iterdir())) == parts_kept
 
-    simulated_rows = []
-    original = linear.simulate
-
-    def counting(ground, *args, **kwargs):
-        simulated_rows.append(len(ground))
-        return original(ground, *args, **kwargs)
-
-    monkeypatch.setattr(linear, "simulate", counting)
+    simulated_rows = count_simulated_rows(monkeypatch)
     resumed = build_dataset("linear", "smoke", data_dir=data_dir, progress=False)  # space is back
     assert sum(simulated_rows) == 20 - 4 * parts_kept  # the saved parts are not simulated again
     assert resumed.name == finished.name and cache.verify(resumed) is None

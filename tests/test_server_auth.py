@@ -37,7 +37,6 @@ from mlflow.exceptions import MlflowException
 from mcgru import tracking, tracking_server
 from mcgru.cli import main
 from mcgru.config import TrackingConfig
-from mcgru.data import build_dataset
 from servers import REPOSITORY, basic_auth_server, free_port
 
 SECRET = "Tr0ub4dor&3-horse"  # the admin's password; "&" and "-" need no escaping in a URL's userinfo
@@ -146,13 +145,6 @@ def server(tmp_path_factory):
     root = tmp_path_factory.mktemp("auth-server")
     with basic_auth_server(root, SECRET) as url:
         yield url, root
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("data")
-    build_dataset("linear", "smoke", data_dir=directory, progress=False)
-    return directory
 
 
 def _credentialed(url: str, user: str = "admin", password: str = SECRET) -> str:

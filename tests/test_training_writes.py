@@ -21,17 +21,9 @@ from mlflow.utils.file_utils import local_file_uri_to_path
 from mcgru import checkpoints, outbox, tracking
 from mcgru.cli import main
 from mcgru.config import load_config
-from mcgru.data import build_dataset
 from mcgru.training import LAST_CHECKPOINT, exported_checkpoint, train
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("data")
-    build_dataset("linear", "smoke", data_dir=directory, progress=False)
-    return directory
 
 
 def _overrides(tmp_path, data_dir) -> list[str]:
