@@ -7,6 +7,7 @@ Scores use each sample's valid steps only (`mcgru.evaluation.Evaluation`).
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -267,7 +268,7 @@ def plot_comparison_mae_ranking(subsets: pd.DataFrame, path: str | Path, *, colo
     grouped.set_title("(b) MAE per test subset and model", fontsize=9)
     for ax in (ranked, grouped):
         ax.grid(axis="y", lw=0.3)
-    fig.suptitle(title, fontsize=10)
+    suptitle(fig, title)
     return _save(fig, path)
 
 
@@ -301,8 +302,16 @@ def plot_comparison_time_histories(evaluations: dict[str, Evaluation], path: str
         ax.set_ylabel(f"{first.signature.response_names[shown]} ({unit})")
     axes[-1, 0].set_xlabel("time (s)")
     axes[0, 0].legend(fontsize=7, ncol=min(3, len(evaluations) + 1), loc="upper right")
-    fig.suptitle(title, fontsize=10)
+    suptitle(fig, title)
     return _save(fig, path)
+
+
+def suptitle(fig, title: str, fontsize: float = 10):
+    """``fig.suptitle(title)`` wrapped into lines that fit the figure's width (a character taken
+    as 0.6 em), so that a long title, such as a fixed structure's inputs, is not cut at the edges;
+    the title's matplotlib Text."""
+    chars = max(20, int(fig.get_figwidth() * 72 / (0.6 * fontsize)))
+    return fig.suptitle(textwrap.fill(title, chars), fontsize=fontsize)
 
 
 def _save(fig, path: str | Path) -> Path:

@@ -262,3 +262,18 @@ def test_comparison_figures_put_every_model_on_shared_axes(figures):
     other = dataclasses.replace(synthetic_evaluation(1.0), record_id=np.zeros(6, int))
     with pytest.raises(ValueError, match="other was scored on other samples than gru"):
         reports.comparison_subsets({"gru": gru, "other": other})
+
+
+def test_a_long_figure_title_is_wrapped_inside_the_figure():
+    # the comparison's title names the fixed structure's inputs: 130 characters and more
+    import matplotlib.pyplot as plt
+
+    title = ("frame: every model on the test records of the fixed structure baseline (storey_height "
+             "3.6 m, floor_mass 40 t, column_depth 0.56 m)")
+    fig = plt.figure(figsize=(8.28, 8.0))
+    text = reports.suptitle(fig, title)
+    fig.canvas.draw()
+    box = text.get_window_extent()
+    plt.close(fig)
+    assert 0 <= box.x0 and box.x1 <= fig.bbox.width
+    assert text.get_text().replace("\n", " ") == title
