@@ -177,7 +177,8 @@ def plot_ci_histogram(ci_by_label: dict[str, np.ndarray], path: str | Path, *,
         ax.hist(ci, bins=bins, density=True, histtype="step", lw=1.4, color=color, label=text)
     ax.set_xlabel("CI: Pearson correlation of prediction and ground truth per sample (1)")
     ax.set_ylabel("probability density (1)")
-    ax.set_title(title or "Distribution of the correlation index CI over the test samples", fontsize=9)
+    ax.set_title(fitted(title or "Distribution of the correlation index CI over the test samples", fig, 9),
+                 fontsize=9)
     ax.legend(fontsize=7, loc="best")  # poorly trained models have CI near 0 or below
     return _save(fig, path)
 
@@ -268,7 +269,7 @@ def plot_comparison_mae_ranking(subsets: pd.DataFrame, path: str | Path, *, colo
     grouped.set_title("(b) MAE per test subset and model", fontsize=9)
     for ax in (ranked, grouped):
         ax.grid(axis="y", lw=0.3)
-    suptitle(fig, title)
+    fig.suptitle(fitted(title, fig, 10), fontsize=10)
     return _save(fig, path)
 
 
@@ -302,16 +303,16 @@ def plot_comparison_time_histories(evaluations: dict[str, Evaluation], path: str
         ax.set_ylabel(f"{first.signature.response_names[shown]} ({unit})")
     axes[-1, 0].set_xlabel("time (s)")
     axes[0, 0].legend(fontsize=7, ncol=min(3, len(evaluations) + 1), loc="upper right")
-    suptitle(fig, title)
+    fig.suptitle(fitted(title, fig, 10), fontsize=10)
     return _save(fig, path)
 
 
-def suptitle(fig, title: str, fontsize: float = 10):
-    """``fig.suptitle(title)`` wrapped into lines that fit the figure's width (a character taken
-    as 0.6 em), so that a long title, such as a fixed structure's inputs, is not cut at the edges;
-    the title's matplotlib Text."""
+def fitted(title: str, fig, fontsize: float) -> str:
+    """``title`` with each of its lines wrapped to fit ``fig``'s width at ``fontsize`` pt (a
+    character taken as 0.6 em), so that a long title, such as a fixed structure's inputs, is not
+    cut at the figure's edges."""
     chars = max(20, int(fig.get_figwidth() * 72 / (0.6 * fontsize)))
-    return fig.suptitle(textwrap.fill(title, chars), fontsize=fontsize)
+    return "\n".join(textwrap.fill(line, chars) for line in title.splitlines())
 
 
 def _save(fig, path: str | Path) -> Path:

@@ -264,16 +264,24 @@ def test_comparison_figures_put_every_model_on_shared_axes(figures):
         reports.comparison_subsets({"gru": gru, "other": other})
 
 
-def test_a_long_figure_title_is_wrapped_inside_the_figure():
-    # the comparison's title names the fixed structure's inputs: 130 characters and more
-    import matplotlib.pyplot as plt
-
+def test_long_comparison_titles_are_wrapped_inside_their_figures(figures):
+    # the comparison's titles name the fixed structure's inputs: 130 characters and more
     title = ("frame: every model on the test records of the fixed structure baseline (storey_height "
              "3.6 m, floor_mass 40 t, column_depth 0.56 m)")
-    fig = plt.figure(figsize=(8.28, 8.0))
-    text = reports.suptitle(fig, title)
-    fig.canvas.draw()
-    box = text.get_window_extent()
-    plt.close(fig)
-    assert 0 <= box.x0 and box.x1 <= fig.bbox.width
-    assert text.get_text().replace("\n", " ") == title
+    evaluations = {"gru": synthetic_evaluation(2.0), "mcgru": synthetic_evaluation(1.0)}
+    colors = reports.comparison_colors({label: label for label in evaluations})
+    reports.plot_comparison_mae_ranking(reports.comparison_subsets(evaluations, RECORDS), "ranking.png",
+                                        colors=colors, signature=SDOF, title=title)
+    reports.plot_ci_histogram({label: e.ci for label, e in evaluations.items()}, "ci.png", colors=colors,
+                              title=f"CI distribution of every model\n{title}")
+    reports.plot_comparison_time_histories(evaluations, "histories.png", colors=colors, records=RECORDS,
+                                           title=title)
+    ranking, ci, histories = figures
+    shown = {"ranking": ranking.texts[0], "ci": ci.axes[0].title, "histories": histories.texts[0]}  # texts: the suptitle
+    for fig, (name, text) in zip(figures, shown.items()):
+        fig.canvas.draw()
+        box = text.get_window_extent()
+        assert 0 <= box.x0 and box.x1 <= fig.bbox.width, name
+    assert shown["ranking"].get_text().replace("\n", " ") == title
+    assert shown["ci"].get_text().startswith("CI distribution of every model\nframe: every model")
+    assert shown["ci"].get_text().replace("\n", " ") == f"CI distribution of every model {title}"
