@@ -4,10 +4,11 @@
 CASE    ?= linear
 MODEL   ?= mcgru
 PRESET  ?= paper
-# make tune: a study of TIMEOUT seconds (1 h 55 min: within 2 h on 2 cores) by WORKERS processes,
+# make tune: a study of TIMEOUT seconds (1 h, so that the study and a paper-scale training of its best
+# fit an afternoon on 2 cores; TIMEOUT=6900 for 1 h 55 min) by WORKERS processes,
 # its trials on the quick preset unless PRESET is given (TRIALS=N bounds the count too)
 TRIALS  ?=
-TIMEOUT ?= 6900
+TIMEOUT ?= 3600
 WORKERS ?= 2
 TUNE_PRESET = $(if $(filter command line environment,$(origin PRESET)),$(PRESET),quick)
 DEVICES ?=
@@ -86,7 +87,7 @@ train: $(STAMP) ## train and log an MLflow run: make train CASE=column MODEL=mcg
 compare: $(STAMP) ## the paper's GRU/LSTM vs MC-GRU comparison: make compare CASE=bouc_wen (or RUNS="ID ID ..." of existing runs)
 	$(MCGRU) compare $(CASE) $(if $(RUNS),--runs $(RUNS),--preset $(PRESET))
 
-tune: $(STAMP) ## Optuna study, 2 workers for 1 h 55 min on the quick preset: make tune CASE=column [TIMEOUT=s TRIALS=n PRESET=]
+tune: $(STAMP) ## Optuna study, 2 workers for 1 h on the quick preset: make tune CASE=column [TIMEOUT=s TRIALS=n PRESET=]
 	$(MCGRU) tune $(CASE) --model $(MODEL) --preset $(TUNE_PRESET) $(if $(TRIALS),--trials $(TRIALS)) \
 		$(if $(TIMEOUT),--timeout $(TIMEOUT)) --workers $(WORKERS)
 
