@@ -18,26 +18,18 @@ it is.
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
 import torch
 
 from mcgru.config import TrainerConfig
+from mcgru.cores import usable_cores
 
 MIN_BATCH_PER_PROCESS = 16
 """Fewest samples per process and step that the CPU layout splits a batch into: the compiled
 scan works on blocks of 4 rows per thread, and a process's fixed costs per step (the head, the
 optimiser, Python) grow in share as its batch shrinks."""
-
-
-def usable_cores() -> int:
-    """CPU cores this process may run on (its affinity mask, e.g. a SLURM or taskset share)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
 
 
 def _on_cpu(accelerator: str) -> bool:

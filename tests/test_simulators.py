@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import importlib.metadata
 import math
+import os
 import re
+import time
 
 import numpy as np
 import pytest
@@ -133,3 +135,22 @@ def test_the_runner_takes_any_analysis_and_a_structure_as_a_mapping():
     assert sorted(results) == [0, 1, 2] and {status for _, status in results.values()} == {"ok"}
     for row, (x, _) in results.items():
         np.testing.assert_array_equal(x, np.stack([ag[row] * (row + 1) * 10, ag[row]], axis=1))
+
+
+def worker_pid(ground_acceleration, dt, structure, *, pause_s):
+    """A toy analysis that answers with the id of the worker process that ran it."""
+    time.sleep(pause_s)
+    return np.full(ground_acceleration.shape, float(os.getpid())), "ok", ""
+
+
+def test_the_runner_starts_one_worker_per_core_this_process_may_use():
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) < 2:
+        pytest.skip("one core: the affinity and the machine give the same pool")
+    os.sched_setaffinity(0, cores[:1])  # as `taskset -c 0` or a SLURM share of one core
+    try:
+        pids = {int(x[0]) for _, x, _, _ in runner.run(
+            worker_pid, np.zeros((4, 3)), 0.02, {"span": np.ones(4)}, {"pause_s": 0.5}, time_limit_s=60)}
+    finally:
+        os.sched_setaffinity(0, cores)
+    assert len(pids) == 1, f"{len(pids)} workers on one core"

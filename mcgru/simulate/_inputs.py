@@ -66,7 +66,7 @@ def check_batch(
 def check_analysis_options(time_limit_s, collapse_drift, tolerance, workers) -> dict[str, float]:
     """The options of the OpenSees simulators' analyses, checked (ValueError naming the option):
     {time_limit_s (s, >= 0), collapse_drift (drift ratio, > 0), tolerance (m, > 0)} as floats;
-    ``workers`` must be None (all cores) or an integer >= 1."""
+    ``workers`` must be None (every core this process may use) or an integer >= 1."""
     if not (time_limit_s >= 0):
         raise ValueError(f"time_limit_s must be >= 0 (s), got {time_limit_s!r}")
     if not (collapse_drift > 0):
@@ -74,5 +74,5 @@ def check_analysis_options(time_limit_s, collapse_drift, tolerance, workers) -> 
     if not (tolerance > 0):
         raise ValueError(f"tolerance must be > 0 (m), got {tolerance!r}")
     if workers is not None and (int(workers) != workers or workers < 1):
-        raise ValueError(f"workers must be None (all cores) or an integer >= 1, got {workers!r}")
+        raise ValueError(f"workers must be None (every core this process may use) or an integer >= 1, got {workers!r}")
     return dict(time_limit_s=float(time_limit_s), collapse_drift=float(collapse_drift), tolerance=float(tolerance))

@@ -203,7 +203,7 @@ def simulate(
     Args:
         ground_acceleration: [n, T] m/s², sample k at t = k·dt (linear in between).
         dt: s. height: [n] or scalar, m. axial_ratio: [n] or scalar, n = P / (f'c A_g) in (0, 1).
-        workers: worker processes (default all cores, ``os.cpu_count()``; at most n).
+        workers: worker processes (default the cores this process may use, `mcgru.cores`; at most n).
         time_limit_s: wall-clock limit per analysis (s); 0 makes every analysis "timeout".
         progress: None -> a tqdm bar with ETA when n >= 4; False -> none; a tqdm-like object
             (its ``update(1)`` is called per analysis); or a callable ``progress(done, total)``.

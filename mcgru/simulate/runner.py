@@ -35,6 +35,8 @@ from collections.abc import Callable, Iterator, Mapping
 
 import numpy as np
 
+from mcgru.cores import usable_cores
+
 WATCHDOG_GRACE_S = 30.0
 """A worker still busy with one analysis this long after its time limit is killed; the analysis
 is reported as "timeout"."""
@@ -53,7 +55,7 @@ def run(analysis: Callable, ground_acceleration: np.ndarray, dt: float, structur
         structure: {input name: [n]}, one structure per row.
         time_limit_s: the analysis' own wall-clock limit (s); the watchdog acts
             `WATCHDOG_GRACE_S` after it.
-        workers: local worker processes (default all cores, at most n); unused with a scheduler.
+        workers: local worker processes (default the cores this process may use, `mcgru.cores`; at most n); unused with a scheduler.
         init: run once in every worker process before its first analysis.
 
     Returns:
@@ -66,7 +68,7 @@ def run(analysis: Callable, ground_acceleration: np.ndarray, dt: float, structur
         rows = [row(structure, index) for index in range(ground_acceleration.shape[0])]
         return _dask.iterate(analysis, ground_acceleration, dt, rows, options, scheduler,
                              deadline_s=deadline_s, init=init)
-    n_workers = min(int(workers or os.cpu_count() or 1), ground_acceleration.shape[0])
+    n_workers = min(int(workers or usable_cores()), ground_acceleration.shape[0])
     return _iterate(analysis, ground_acceleration, dt, structure, options, n_workers, deadline_s, init)
 
 
