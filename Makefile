@@ -13,7 +13,9 @@ WORKERS ?= 2
 TUNE_PRESET = $(if $(filter command line environment,$(origin PRESET)),$(PRESET),quick)
 DEVICES ?=
 STRATEGY ?=
-# make train TUNED=1: the tuned config of the study on PRESET; TUNED=quick: of the study on quick
+# make train TUNED=1: the tuned config that `make tune` with the same variables writes (the quick
+# study unless PRESET is given, so `make train CASE=column TUNED=1` trains its best at the paper
+# preset); TUNED=Q: of the study on preset Q
 TUNED   ?=
 SET     ?=
 RUNS    ?=
@@ -44,7 +46,7 @@ TEST_STAMP := $(VENV)/.installed-test
 
 TRAIN_FLAGS = --model $(MODEL) --preset $(PRESET) \
 	$(if $(DEVICES),--devices $(DEVICES)) $(if $(STRATEGY),--strategy $(STRATEGY)) \
-	$(if $(TUNED),--tuned $(filter-out 1,$(TUNED))) $(foreach s,$(SET),--set $(s))
+	$(if $(TUNED),--tuned $(if $(filter 1,$(TUNED)),$(TUNE_PRESET),$(TUNED))) $(foreach s,$(SET),--set $(s))
 
 .DEFAULT_GOAL := help
 .PHONY: help venv test test-long test-slow data train compare tune ui server bench gpu-check clean

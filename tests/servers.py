@@ -138,17 +138,22 @@ def restartable_postgres_server(database: str = "optuna") -> Iterator[PostgresSe
 REPOSITORY = Path(__file__).resolve().parents[1]
 
 
-def make_server_command(**variables: str) -> str:
-    """The shell command that `make server` runs with these Makefile variables (``make -n``, the
-    environment's stamp taken as up to date): the tests start the server users start."""
+def make_command(target: str, **variables: str) -> str:
+    """The shell command that `make TARGET` runs with these Makefile variables (``make -n``, the
+    environment's stamp taken as up to date): the tests run what users run."""
     if shutil.which("make") is None:
-        pytest.skip("'make' not found: the tracking server is started through `make server`")
+        pytest.skip(f"'make' not found: the test runs `make {target}`")
     venv = Path(sys.executable).parent.parent
     result = subprocess.run(
-        ["make", "-s", "-n", "-o", str(venv / ".installed"), "server", f"VENV={venv}",
+        ["make", "-s", "-n", "-o", str(venv / ".installed"), target, f"VENV={venv}",
          *(f"{key}={value}" for key, value in variables.items())],
         cwd=REPOSITORY, capture_output=True, text=True, timeout=60, check=True)
     return result.stdout.strip()
+
+
+def make_server_command(**variables: str) -> str:
+    """The shell command that `make server` runs: the tests start the server users start."""
+    return make_command("server", **variables)
 
 
 def _mlflow_server_command(root: Path, port: int) -> tuple[list[str], str, dict]:

@@ -24,6 +24,7 @@ from mcgru.config import flatten
 from mcgru.models import MODELS
 from mcgru.tuning.objective import trial_max_time
 from mcgru.tuning.results import state_counts
+from servers import make_command
 
 TEST_SPACE = """
 defaults:
@@ -180,7 +181,7 @@ def test_tuned_yaml_holds_the_best_trial_and_train_accepts_it(smoke_study, monke
     assert text.startswith("# Tuned by `mcgru tune`: study 'smoke'")
     assert "# case linear, model mcgru, preset smoke\n# trials trained on: preset smoke (" in text
     assert "# budget: --trials 6\n" in text
-    assert "# `mcgru train linear --model mcgru --preset smoke --tuned` (make train TUNED=1) applies it" in text
+    assert "# `mcgru train linear --model mcgru --preset smoke --tuned` (make train PRESET=smoke TUNED=1) applies it" in text
     tuned = yaml.safe_load(text)
     assert flatten(tuned) == study.best_trial.params
     monkeypatch.setenv("MCGRU_HOME", str(smoke_study["tmp"]))  # --tuned reads <home>/tuned/
@@ -188,6 +189,20 @@ def test_tuned_yaml_holds_the_best_trial_and_train_accepts_it(smoke_study, monke
     assert {key: config.flat()[key] for key in study.best_trial.params} == study.best_trial.params
     metrics = training.train(config, log_checkpoint=False)
     assert metrics["val/loss"] > 0
+
+
+@pytest.mark.parametrize("variables, tuned", [
+    ({}, "--preset paper --tuned quick"),              # the README's `make train CASE=column TUNED=1`
+    ({"PRESET": "quick"}, "--preset quick --tuned quick"),
+    ({"PRESET": "paper"}, "--preset paper --tuned paper"),
+])
+def test_make_train_tuned_reads_the_study_that_make_tune_writes(variables, tuned):
+    """`make train TUNED=1` applies the tuned file of the study that `make tune` with the same
+    variables runs, whose trials train on the quick preset unless PRESET is given."""
+    study_preset = make_command("tune", CASE="column", **variables).split("--preset ")[1].split()[0]
+    train = " ".join(make_command("train", CASE="column", TUNED="1", **variables).split())
+    assert tuned in train and tuned.endswith(f"--tuned {study_preset}")
+    assert "--tuned smoke" in " ".join(make_command("train", CASE="column", TUNED="smoke", **variables).split())
 
 
 def test_summary_prints_the_best_trials_without_running_any(smoke_study, capsys):

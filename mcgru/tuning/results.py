@@ -33,8 +33,10 @@ def write_tuned_config(study: optuna.Study, path: str | Path, storage: str, *, f
         + (f"# budget: {budget}\n" if budget else "")
         + f"# best of {len(study.trials)} trials: trial {best.number}, "
         f"{study.user_attrs.get('metric', 'value')} = {best.value:.6g}; written {when}.\n"
-        f"# `mcgru train {case} --model {model} --preset {preset} --tuned` (make train TUNED=1) applies it; "
-        f"at another preset: --tuned {preset} (TUNED={preset}).\n"
+        f"# `mcgru train {case} --model {model} --preset {preset} --tuned` (make train PRESET={preset} TUNED=1) "
+        f"applies it; at another preset: --tuned {preset} (TUNED={preset}"
+        + ("; make train TUNED=1 at the paper preset, as `make tune` studies on quick" if preset == "quick" else "")
+        + ").\n"
     )
     path.write_text(header + yaml.safe_dump(functools.reduce(merge, (nest(k, v) for k, v in best.params.items()), {}), sort_keys=True))
     return path
