@@ -55,7 +55,8 @@ def run(analysis: Callable, ground_acceleration: np.ndarray, dt: float, structur
         structure: {input name: [n]}, one structure per row.
         time_limit_s: the analysis' own wall-clock limit (s); the watchdog acts
             `WATCHDOG_GRACE_S` after it.
-        workers: local worker processes (default the cores this process may use, `mcgru.cores`; at most n); unused with a scheduler.
+        workers: local worker processes (default the cores this process may use, `mcgru.cores`;
+            at most n); unused with a scheduler.
         init: run once in every worker process before its first analysis.
 
     Returns:
