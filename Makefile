@@ -20,11 +20,11 @@ TUNED   ?=
 SET     ?=
 RUNS    ?=
 VENV    ?= .venv
-# the home's store folder, <MCGRU_HOME or the project root>/mlruns (mcgru.home), whatever folder make runs in
-STORE_DIR = $(shell $(PY) -c 'from mcgru import home; print(home.store_folder())')
+# the home's store folder, <MCGRU_HOME or the project root>/mlruns (mcgru.platform.home), whatever folder make runs in
+STORE_DIR = $(shell $(PY) -c 'from mcgru.platform import home; print(home.store_folder())')
 # make ui: the local store the UI serves (default: mcgru's own, as `mcgru train` uses it)
 UI_STORE ?=
-# make server: the shared MLflow tracking server (README "Beyond one machine", mcgru.tracking_server);
+# make server: the shared MLflow tracking server (README "Beyond one machine", mcgru.tracking.server);
 # on an address other than loopback it runs MLflow's basic-auth app, the admin's password from
 # $MLFLOW_AUTH_ADMIN_PASSWORD or SERVER_PASSWORD_FILE, or refuses to start unless SERVER_OPEN=1
 SERVER_STORE     ?= sqlite:///$(STORE_DIR)/mlflow.db
@@ -49,7 +49,7 @@ TRAIN_FLAGS = --model $(MODEL) --preset $(PRESET) \
 	$(if $(TUNED),--tuned $(if $(filter 1,$(TUNED)),$(TUNE_PRESET),$(TUNED))) $(foreach s,$(SET),--set $(s))
 
 .DEFAULT_GOAL := help
-.PHONY: help venv test test-long test-slow data train compare tune ui server bench gpu-check clean
+.PHONY: help venv lint test test-long test-slow data train compare tune ui server bench gpu-check clean
 
 help: ## list the targets
 	@awk 'BEGIN {FS = ":.*## "} /^[a-z-]+:.*## / {printf "  make %-10s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -71,7 +71,10 @@ $(TEST_STAMP): $(STAMP)
 
 venv: $(TEST_STAMP) ## create .venv and install mcgru with its test extras (idempotent)
 
-test: $(TEST_STAMP) ## run the test suite (fast presets; well inside CI's time)
+lint: $(TEST_STAMP) ## ruff over the code (its settings in pyproject.toml); make test runs it first
+	$(PY) -m ruff check mcgru tests scripts
+
+test: lint ## run the test suite (fast presets; well inside CI's time) after make lint
 	$(PY) -m pytest -n 2 --dist loadfile -m "not slow and not long" -q
 
 test-long: $(TEST_STAMP) ## the robustness tests marked long (concurrency, signals, server restarts, authentication, the UI, two nodes, a killed study process); CI runs them after make test
@@ -94,7 +97,7 @@ tune: $(STAMP) ## Optuna study, 2 workers for 1 h on the quick preset: make tune
 		$(if $(TIMEOUT),--timeout $(TIMEOUT)) --workers $(WORKERS)
 
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:5000 over mcgru's store, or UI_STORE=sqlite:///... as train prints
-	@$(PY) -c 'import sys; from mcgru import terminal; terminal.serve_ui(sys.argv[1] or None)' "$(UI_STORE)"
+	@$(PY) -c 'import sys; from mcgru.tracking import ui; ui.serve_ui(sys.argv[1] or None)' "$(UI_STORE)"
 
 .PHONY: ui-check
 ui-check: $(TEST_STAMP) ## the MLflow UI in headless Chromium (a smoke comparison) -> screenshots in ui-check/

@@ -39,6 +39,9 @@ def train(case: str, model: str = "mcgru", preset: str = "paper", *, tuned: bool
     return its id and test metrics.
 
     Args:
+        case: one of `mcgru.data.CASES`.
+        model: one of `mcgru.models.MODEL_NAMES`.
+        preset: one of `mcgru.data.PRESETS` (data size and training length).
         tuned: apply the tuned config of ``mcgru tune`` (``--tuned``).
         config_files: your own partial YAML configs (``--config``).
         overrides: config keys, dotted (``**{"optim.lr": 3e-4}``) or by section

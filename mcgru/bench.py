@@ -11,7 +11,7 @@ warm-up, for
 - `naive_mcgru`: eq. 2-6 one step at a time under autograd (`mcgru.models.reference`: the
   straightforward formulation, and the reference the tests hold the fast one to).
 On a CPU it runs with torch's default thread count and with one thread, after
-`mcgru.memory.keep_freed_memory` (as `train` does). Times are medians of
+`mcgru.training.memory.keep_freed_memory` (as `train` does). Times are medians of
 `torch.utils.benchmark.Timer` measurements (which synchronise CUDA).
 
 Roofline: `training_flops` counts the matrix products of a step from the sizes (the same count
@@ -50,10 +50,11 @@ import torch
 import torch.utils.benchmark as benchmark
 from torch import nn
 
-from mcgru import memory, simulate
-from mcgru.groundmotions import DT
+from mcgru import simulate
+from mcgru.data.groundmotions import DT
 from mcgru.models import build_model
 from mcgru.models.reference import reference_forward
+from mcgru.training import memory
 from mcgru.units import G
 
 FULL = dict(batch=32, steps=1500, hidden=64, layers=2, repeats=5, warmup=1,
@@ -166,7 +167,7 @@ def ground_motions(n: int, steps: int, pga_g: float,
                    rng: np.random.Generator) -> tuple[np.ndarray, str]:
     """[n, steps] accelerations (m/s²) at `pga_g`: far-field records if available, else noise."""
     try:
-        from mcgru.groundmotions import load_set
+        from mcgru.data.groundmotions import load_set
 
         records = load_set("farfield").acceleration  # [n_records, 1500] at 1 g
         source = "FEMA P695 far-field records"

@@ -22,10 +22,12 @@ import numpy as np
 import pandas as pd
 from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME
 
-from mcgru import checkpoints, descriptions, reports, tracking
+from mcgru import tracking
 from mcgru.config import TrackingConfig, apply_overrides, load_config, merge, parse_override, print_config, section
 from mcgru.data.cases import fixed_structure_names, load_case
-from mcgru.evaluation import Evaluation, evaluate
+from mcgru.evaluation import Evaluation, evaluate, reports
+from mcgru.surrogate import checkpoints
+from mcgru.tracking import descriptions
 from mcgru.training import datamodule, train
 from mcgru.units import common_unit, display, squared
 
@@ -64,6 +66,12 @@ def compare(case: str, preset: str = "paper", *, overrides=(), models=PAPER_MODE
     """Train every model of `models` and score it on the fixed structure's test records.
 
     Args:
+        case: one of `mcgru.data.CASES` with a fixed structure.
+        preset: one of `mcgru.data.PRESETS` (data size and training length).
+        overrides: ``key=value`` strings applied last to every model's config (``--set``).
+        models: the names of the models to train, in order (`mcgru.models.MODEL_NAMES`).
+        fixed_structure: which of the case's fixed structures to score on (and to train `FIXED_STRUCTURE_MODELS`
+            on); None: its first.
         config_files: the user's own YAML layers of every model's config.
         print_only: print each model's merged config and return None, training nothing.
 
@@ -93,7 +101,7 @@ def compare(case: str, preset: str = "paper", *, overrides=(), models=PAPER_MODE
                   else f"the {TRAINING_STRUCTURES}")
             _heading(f"training {model} on {on}", number, len(configs))
             result = train(config, parent_run_id=parent)
-            module = checkpoints.load(tracking.download(store, result["run_id"], tracking.CHECKPOINT_ARTIFACT))
+            module = checkpoints.load_module(tracking.download(store, result["run_id"], tracking.CHECKPOINT_ARTIFACT))
             dm = datamodule(config, scalers=module.scalers, fixed_structure=fixed)
             evaluation = evaluate(module, dm, prefix=PREFIX, accelerator=config.trainer.accelerator)
             tracking.log_metrics(client, result["run_id"], evaluation.metrics)
@@ -147,7 +155,7 @@ def compare_runs(run_ids, *, overrides=(), fixed_structure: str | None = None,
     for number, (run_id, config) in enumerate(configs.items(), 1):
         _heading(f"scoring {labels[run_id]} (run {run_id}) on the test records of the fixed structure "
                  f"{_fixed_text(first.case, fixed)}", number, len(configs))
-        module = checkpoints.load(tracking.download(store, run_id, tracking.CHECKPOINT_ARTIFACT))
+        module = checkpoints.load_module(tracking.download(store, run_id, tracking.CHECKPOINT_ARTIFACT))
         dm = datamodule(config, scalers=module.scalers, fixed_structure=fixed)
         evaluation = evaluate(module, dm, prefix=PREFIX, accelerator=config.trainer.accelerator)
         compared.append(Compared(labels[run_id], config.model.name, config.data.fixed_structure or TRAINING_STRUCTURES,
@@ -203,7 +211,7 @@ def _check_same_test_set(configs: dict, case: str | None) -> None:
 
 
 def _labels(models: dict[str, str]) -> dict[str, str]:
-    """run id -> label: the model's name, with the run id's first 8 characters when repeated."""
+    """Run id -> label: the model's name, with the run id's first 8 characters when repeated."""
     counts = pd.Series(list(models.values())).value_counts()
     return {run_id: model if counts[model] == 1 else f"{model}-{run_id[:8]}"
             for run_id, model in models.items()}

@@ -2,7 +2,7 @@
 
 `Config` and its sections are pydantic models: each field is a key with its type, default and
 range, and a section is what its user's constructor takes (`DataConfig` ->
-`mcgru.data.CaseDataModule`, `OptimConfig` and the model -> `mcgru.lightning_module.SurrogateModule`,
+`mcgru.data.CaseDataModule`, `OptimConfig` and the model -> `mcgru.surrogate.module.SurrogateModule`,
 `TrainerConfig.trainer_kwargs()` -> `lightning.pytorch.Trainer` as they are). Adding a Trainer
 option is one field of `TrainerConfig`: YAML, ``--set trainer.<name>=``, the CLI flag
 ``--<name>`` (`cli_trainer_flags`), the MLflow params and the Trainer all follow from it; the
@@ -16,7 +16,7 @@ Layers, later ones win, each a partial YAML mapping: the schema's defaults <-
 one fixed structure (`data.fixed_structure`, the GRU/LSTM baselines), that preset's
 ``fixed_structure:`` settings <- the user's own files (``--config FILE``) <-
 the tuned config `<home>/tuned/<case>-<model>-<preset>.yaml` (``--tuned``, written by `mcgru tune`,
-`mcgru.home`)
+`mcgru.platform.home`)
 <- ``key=value`` overrides (the value parsed as YAML). Unknown keys, wrong types and values out
 of range raise `ValueError` naming the key, the bad value and what is valid, before any work.
 """
@@ -35,10 +35,10 @@ from typing import Any, ClassVar, Literal, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationError, create_model, field_validator
 
-from mcgru import home, masking, resources
 from mcgru.data.cases import CASES, GROUND_MOTION_SETS, PRESETS, fixed_structure_names
-from mcgru.simulate.signature import SCALINGS
 from mcgru.models import MODEL_NAMES
+from mcgru.platform import home, masking, resources
+from mcgru.simulate.signature import SCALINGS
 
 PRECISIONS = ("32-true", "16-mixed", "bf16-mixed", "16-true", "bf16-true", "64-true", 16, 32, 64)
 SCHEDULERS = ("none", "cosine", "plateau")
@@ -59,7 +59,7 @@ class DataConfig(Section):
     """`data`: the case's dataset and its loaders (`mcgru.data.CaseDataModule`)."""
 
     preset: _one_of(PRESETS) = "paper"
-    batch_size: int = Field(64, ge=1)  # one optimiser step's samples, over all processes (mcgru.layout)
+    batch_size: int = Field(64, ge=1)  # one optimiser step's samples, over all processes (mcgru.training.processes)
     num_workers: int = Field(0, ge=0)
     data_dir: str | None = None  # None: $MCGRU_DATA_DIR, else ./data
     ground_motion_set: _one_of(GROUND_MOTION_SETS) = "farfield"  # the test records
@@ -89,7 +89,7 @@ class TrainerConfig(Section):
     (`trainer_kwargs`), and ``patience`` of the EarlyStopping on val/loss.
 
     Only these: mcgru sets the callbacks, the logger, the checkpointing and the progress bar
-    itself, and splits ``data.batch_size`` over the processes (`mcgru.layout`), which options
+    itself, and splits ``data.batch_size`` over the processes (`mcgru.training.processes`), which options
     such as ``accumulate_grad_batches`` or ``limit_train_batches`` would silently change; any
     other key is refused, naming these (`unknown_key`).
     """
@@ -99,9 +99,10 @@ class TrainerConfig(Section):
     check_val_every_n_epoch: int = Field(1, ge=1)
     max_time: str | None = None  # DD:HH:MM:SS; stops at the first batch past it, tests the best checkpoint
     accelerator: str = "auto"
-    devices: Union[Literal["auto"], int, list[int]] = "auto"  # auto: one DDP process per core on a CPU (mcgru.layout)
+    # auto: one DDP process per core on a CPU (mcgru.training.processes)
+    devices: Union[Literal["auto"], int, list[int]] = "auto"
     num_nodes: int = Field(1, ge=1)  # machines of a multi-node run (torchrun, SLURM)
-    strategy: str = "auto"  # ddp | ddp_spawn for several devices or CPU processes (auto: mcgru.layout)
+    strategy: str = "auto"  # ddp | ddp_spawn for several devices or CPU processes (auto: mcgru.training.processes)
     precision: _one_of(PRECISIONS) = "32-true"
     gradient_clip_val: float | None = Field(None, gt=0)
     log_every_n_steps: int = Field(10, ge=1)
@@ -159,13 +160,16 @@ def _registered(value: str, choices) -> str:
 
 class TrackingConfig(Section):
     """`tracking`: where runs, artifacts and resumable checkpoints go (`mcgru.tracking.Store`);
-    the defaults are the home's (`mcgru.home`), found when the config is made."""
+    the defaults are the home's (`mcgru.platform.home`), found when the config is made."""
 
-    tracking_uri: str = Field(default_factory=home.tracking_uri)  # $MLFLOW_TRACKING_URI, else sqlite:///<home>/mlruns/mlflow.db; or http://server:5000
+    # $MLFLOW_TRACKING_URI, else sqlite:///<home>/mlruns/mlflow.db; or http://server:5000
+    tracking_uri: str = Field(default_factory=home.tracking_uri)
     artifact_location: str | None = None  # None: <folder of the sqlite file>/artifacts
     checkpoint_dir: str | None = None  # None: <folder of the sqlite file (a server: <home>/mlruns)>/checkpoints
     experiment: str = "mcgru"
-    server_wait_s: float = Field(300.0, ge=0)  # how long a training retries a tracking server that does not answer: its run's opening, its final writes (mcgru.outbox), s
+    # how long a training retries a tracking server that does not answer: its run's opening, its final writes
+    # (mcgru.tracking.outbox), s
+    server_wait_s: float = Field(300.0, ge=0)
 
 
 @functools.cache
@@ -206,7 +210,7 @@ class Config(Section):
         return self.model_dump()
 
     def public_dict(self) -> dict:
-        """`to_dict` with every credential masked (`mcgru.masking`): what a run's `config.yaml`
+        """`to_dict` with every credential masked (`mcgru.platform.masking`): what a run's `config.yaml`
         holds, what a checkpoint stores, what ``--print-config`` prints."""
         return masking.masked_values(self.to_dict())
 
@@ -331,10 +335,11 @@ def load_config(case: str, model: str, preset: str = "paper", overrides: Iterabl
     """The merged, validated training config of ``case`` x ``model`` at ``preset``.
 
     Args:
-        case: one of `mcgru.data.CASES`. model: one of `mcgru.models.MODEL_NAMES`.
+        case: one of `mcgru.data.CASES`.
+        model: one of `mcgru.models.MODEL_NAMES`.
         preset: one of `mcgru.data.PRESETS` (data size and training length).
         overrides: ``key=value`` strings applied last (``--set``).
-        tuned: apply the tuned config `<home>/tuned/<case>-<model>-<preset>.yaml` (`mcgru.home`)
+        tuned: apply the tuned config `<home>/tuned/<case>-<model>-<preset>.yaml` (`mcgru.platform.home`)
             of the study on ``preset`` (True), or on the preset named (e.g. ``"quick"``).
         config_files: the user's own partial YAML configs, after the preset (``--config``).
 
@@ -371,7 +376,7 @@ def load_config(case: str, model: str, preset: str = "paper", overrides: Iterabl
 
 
 def tuned_config(case: str, model: str, study_preset: str) -> Path:
-    """The tuned config of the study of ``case`` x ``model`` on ``study_preset`` (`mcgru.home.tuned_path`).
+    """The tuned config of the study of ``case`` x ``model`` on ``study_preset`` (`mcgru.platform.home.tuned_path`).
 
     Raises:
         ValueError: no such preset, or no such file: naming the path, the command that writes it

@@ -26,12 +26,20 @@ def squared(unit: str) -> str:
 
 
 DIMENSIONLESS = ("", "1", "-")
-"""Units of dimensionless quantities (`mcgru.metrics.UNITS` writes "1"): shown without a unit."""
+"""The units of a dimensionless quantity: a simulator declares "1", `mcgru.evaluation.metrics.UNITS`
+writes "1", a table "-"."""
 
 
 def with_unit(text: str, unit: str) -> str:
-    """``text`` followed by its unit, none for a dimensionless quantity."""
+    """``height = 1.6 m``: ``text`` followed by its unit, none for a dimensionless quantity
+    (``axial_ratio = 0.38``)."""
     return text if unit in DIMENSIONLESS else f"{text} {unit}"
+
+
+def heading(name: str, unit: str) -> str:
+    """``MAE (mm)``, ``R² (-)``: a table column's heading, its unit in parentheses ("-" for a
+    dimensionless quantity)."""
+    return f"{name} ({'-' if unit in DIMENSIONLESS else unit})"
 
 
 _PREFIXED = ("N", "Pa", "J", "W")

@@ -261,7 +261,7 @@ def phase_ddp_and_mixed_precision(device, sizes) -> None:
     from torch.utils.data import DataLoader, Dataset
 
     from mcgru.data.cases import signature
-    from mcgru.lightning_module import SurrogateModule
+    from mcgru.surrogate.module import SurrogateModule
 
     lit = sizes["lightning"]
 

@@ -21,7 +21,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from mlflow.tracking import MlflowClient  # noqa: E402
 
-from mcgru import home  # noqa: E402
+from mcgru.platform import home  # noqa: E402
 
 PER_STRUCTURE = re.compile(r"^val/(\d+)/r2$")
 
@@ -83,7 +83,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", metavar="RUN_ID")
     parser.add_argument("--tracking-uri", default=home.tracking_uri(),
-                        help="default: $MLFLOW_TRACKING_URI, else the home's store (mcgru.home)")
+                        help="default: $MLFLOW_TRACKING_URI, else the home's store (mcgru.platform.home)")
     parser.add_argument("--labels", nargs="+", help="one per run (default: the run names)")
     parser.add_argument("--every", type=int, default=5, help="table row every N epochs")
     parser.add_argument("--out", type=Path, help="figure (PNG) to write")

@@ -1,7 +1,7 @@
 """Real servers for the cluster tests, each started in a temporary directory and stopped after:
 a PostgreSQL cluster (Debian's `postgresql`: initdb, pg_ctl) and `make server` (`mlflow server`), both on
-127.0.0.1 and a free port; `restartable_mlflow_server` is one that a test kills and starts again. Nothing is mocked; a missing server binary skips its tests with a
-message that names it."""
+127.0.0.1 and a free port; `restartable_mlflow_server` is one that a test kills and starts again. Nothing is mocked;
+a missing server binary skips its tests with a message that names it."""
 
 from __future__ import annotations
 

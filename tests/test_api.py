@@ -19,7 +19,7 @@ from mlflow.tracking import MlflowClient
 import mcgru
 from mcgru import tracking
 from mcgru.cli import main
-from mcgru.groundmotions import load_set, resample
+from mcgru.data.groundmotions import load_set, resample
 from mcgru.prediction import ExtrapolationWarning
 from mcgru.units import G
 

@@ -11,11 +11,12 @@ from unittest import mock
 import numpy as np
 import pytest
 
-from mcgru import checkpoints, simulate, tracking
+from mcgru import simulate, tracking
 from mcgru.cli import main
 from mcgru.config import load_config
-from mcgru.groundmotions import prepare_record, write_at2
+from mcgru.data.groundmotions import prepare_record, write_at2
 from mcgru.prediction import Structure, summarize
+from mcgru.surrogate import checkpoints
 from mcgru.training import train
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -60,7 +61,7 @@ def test_a_batch_csv_writes_every_history_and_a_summary_of_them(column, tmp_path
                     "records/r0.AT2,0.2,0.8,0.3\n"  # relative to the CSV's folder
                     "farfield/12b, 0.2 ,0.8,0.3\n")
     out = tmp_path / "out"
-    with mock.patch("mcgru.checkpoints.load", wraps=checkpoints.load) as loads:
+    with mock.patch("mcgru.surrogate.checkpoints.load_module", wraps=checkpoints.load_module) as loads:
         assert main(["predict", str(column), "--batch", str(rows), "--out", str(out)]) == 0
     assert loads.call_count == 1  # one checkpoint load for the whole batch
     assert f"wrote 3 histories to {out / 'histories'}" in capsys.readouterr().out
@@ -68,7 +69,7 @@ def test_a_batch_csv_writes_every_history_and_a_summary_of_them(column, tmp_path
     assert [r["row"] for r in summary] == ["1", "2", "3"]
     assert [r["record"] for r in summary] == ["farfield/12a", str(tmp_path / "records" / "r0.AT2"), "farfield/12b"]
     mass, stiffness = simulate.get("column").features_of({"height": np.array([0.8]), "axial_ratio": np.array([0.3])},
-                                                         checkpoints.load(column).signature.model_options)[0]
+                                                         checkpoints.load_module(column).signature.model_options)[0]
     for i, (row, record, pga) in enumerate(zip(summary, ["farfield/12a", str(own), "farfield/12b"], [0.2] * 3)):
         written = history(out / row["history"])
         single = tmp_path / f"single{i}.csv"
@@ -113,7 +114,7 @@ def test_a_folder_of_records_is_crossed_with_every_structure_and_pga(column, tmp
 
 
 def test_the_exceedance_flag_is_the_peak_drift_past_the_truncation_drift(column):
-    signature = checkpoints.load(column).signature
+    signature = checkpoints.load_module(column).signature
     responses = np.zeros((1500, 1))
     responses[700, 0] = -0.045  # m: a drift of 0.045 / 0.8 = 5.6 %
     responses[-50:, 0] = 0.004
@@ -129,7 +130,8 @@ def test_the_exceedance_flag_is_the_peak_drift_past_the_truncation_drift(column)
 
 @pytest.mark.parametrize("content, argv, message", [
     ("record,pga,height\nfarfield/12a,0.2,0.8\n", [],
-     "row 1: the model takes a structure by its inputs height, axial_ratio or by its features mass, stiffness, got height"),
+     "row 1: the model takes a structure by its inputs height, axial_ratio or by its features mass, stiffness, "
+     "got height"),
     ("record,height,axial_ratio\nfarfield/12a,0.8,0.3\n", [], "needs the columns record, pga and the structure's"),
     ("record,pga,height,axial_ratio\nfarfield/12a,big,0.8,0.3\n", [], "row 1, column pga: 'big' is not a number"),
     ("record,pga,height,axial_ratio\nfarfield/12a,-1,0.8,0.3\n", [], "row 1: the PGA must be a finite number > 0"),

@@ -55,7 +55,8 @@ def test_the_training_commands_parsers_import_no_torch():
     torch, Lightning or MLflow: those load when the command runs."""
     code = ("import json, sys\nfrom mcgru.cli import build_parser\n"
             "for command in ('train', 'compare', 'tune', 'evaluate'):\n    build_parser(command)\n"
-            "print(json.dumps(sorted(m for m in sys.modules if m.partition('.')[0] in ('torch', 'lightning', 'mlflow'))))")
+            "print(json.dumps(sorted(m for m in sys.modules "
+            "if m.partition('.')[0] in ('torch', 'lightning', 'mlflow'))))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert json.loads(done.stdout) == []

@@ -17,14 +17,14 @@ import time
 
 import optuna
 import pytest
+from budget_race import race_for_trials
 from mlflow import MlflowClient
 from optuna.trial import TrialState
+from servers import postgres_server, restartable_postgres_server
 
 from mcgru import tuning
 from mcgru.data import build_dataset
 from mcgru.tuning.results import state_counts
-from budget_race import race_for_trials
-from servers import postgres_server, restartable_postgres_server
 
 SPACE = """
 defaults:

@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mlflow import MlflowClient
+from servers import free_port, mlflow_server
 
 from mcgru import tracking
 from mcgru.cli import main
 from mcgru.config import TrackingConfig, load_config
 from mcgru.training import datamodule
-from servers import free_port, mlflow_server
 
 SPACE = """
 defaults:
@@ -65,7 +65,7 @@ from mcgru import tracking
 from mcgru.cli import main
 assert main(["predict", sys.argv[1], "--tracking-uri", sys.argv[2], "--record", "farfield/12a", "--pga", "0.5",
              "--mass", "150", "--stiffness", "40000", "--out", sys.argv[3]]) == 0
-folder = Path(tracking._downloads().name)
+folder = Path(tracking.store._downloads().name)
 print("downloads", folder, *sorted(p.name for p in folder.rglob("*") if p.is_file()))
 """
 
@@ -99,7 +99,7 @@ def test_a_training_run_logs_over_http_and_evaluate_downloads_its_checkpoint(
     downloaded = tracking.download(tracking.Store.from_config(TrackingConfig(tracking_uri=url)),
                                    run_id, tracking.CHECKPOINT_ARTIFACT)
     assert hashlib.sha256(downloaded.read_bytes()).digest() == hashlib.sha256(served.read_bytes()).digest()
-    assert downloaded.is_relative_to(tracking._downloads().name)  # this process's folder, gone at its exit
+    assert downloaded.is_relative_to(tracking.store._downloads().name)  # this process's folder, gone at its exit
     # predict RUN_ID in a process of its own: the checkpoint comes into that process's temporary
     # folder, which is gone when the process ends ($TMPDIR left as it was)
     temporary = tmp_path / "tmp"
@@ -127,7 +127,7 @@ from mcgru import tracking
 from mcgru.cli import main
 assert main(["predict", sys.argv[1], "--tracking-uri", sys.argv[2], "--record", "farfield/12a", "--pga", "0.5",
              "--mass", "150", "--stiffness", "40000", "--out", sys.argv[3]]) == 0
-folder = Path(tracking._downloads().name)
+folder = Path(tracking.store._downloads().name)
 print("downloads", folder, *sorted(p.name for p in folder.rglob("*") if p.is_file()))
 """
 

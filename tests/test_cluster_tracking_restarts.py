@@ -1,7 +1,7 @@
 """A tracking server that dies during a training, for real: `make server` (tests/servers.py) is
 SIGKILLed mid-fit and started again on the same port and store. MLflow's own HTTP retries are
 turned off here (``MLFLOW_HTTP_REQUEST_MAX_RETRIES=0``) so that what carries the metrics across is
-mcgru's buffer (`mcgru.outbox`), not a long blocking retry. Two kills over five epochs lose
+mcgru's buffer (`mcgru.tracking.outbox`), not a long blocking retry. Two kills over five epochs lose
 nothing; a server that stays away past ``tracking.server_wait_s`` leaves the training finished,
 its checkpoint local and a message naming what is missing, which `mcgru sync` then logs."""
 
@@ -12,12 +12,14 @@ import hashlib
 import lightning.pytorch as pl
 import pytest
 from mlflow import MlflowClient
+from servers import restartable_mlflow_server
 
-from mcgru import checkpoints, outbox, tracking
+from mcgru import tracking
 from mcgru.cli import main
 from mcgru.config import load_config
+from mcgru.surrogate import checkpoints
+from mcgru.tracking import outbox
 from mcgru.training import exported_checkpoint, train
-from servers import restartable_mlflow_server
 
 pytestmark = [pytest.mark.long, pytest.mark.usefixtures("one_thread")]  # each starts a server
 EPOCHS = 5

@@ -14,12 +14,13 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from mcgru import descriptions, reports, tracking
+from mcgru import tracking
 from mcgru.cli import main
 from mcgru.comparison import table_columns
 from mcgru.config import TrackingConfig
 from mcgru.data import cases
-from mcgru.evaluation import Evaluation
+from mcgru.evaluation import Evaluation, reports
+from mcgru.tracking import descriptions
 
 TABLE_COLUMNS = table_columns(cases.signature("bouc_wen"))  # displacements in m: shown in mm
 SDOF = cases.signature("linear")
@@ -277,7 +278,8 @@ def test_long_comparison_titles_are_wrapped_inside_their_figures(figures):
     reports.plot_comparison_time_histories(evaluations, "histories.png", colors=colors, records=RECORDS,
                                            title=title)
     ranking, ci, histories = figures
-    shown = {"ranking": ranking.texts[0], "ci": ci.axes[0].title, "histories": histories.texts[0]}  # texts: the suptitle
+    # texts: the suptitle
+    shown = {"ranking": ranking.texts[0], "ci": ci.axes[0].title, "histories": histories.texts[0]}
     for fig, (name, text) in zip(figures, shown.items()):
         fig.canvas.draw()
         box = text.get_window_extent()

@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from mlflow.tracking import MlflowClient
 
-from mcgru import locking
 from mcgru.data import cache
+from mcgru.platform import locking
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
@@ -110,7 +110,7 @@ def test_lock_of_a_dead_builder_is_taken_over(tmp_path, smoke_data, caplog):
     directory.mkdir()
     lock = directory / "linear-smoke.lock"
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from mcgru import locking\n"
+        [sys.executable, "-c", "import sys, time; from mcgru.platform import locking\n"
          "with locking.exclusive(sys.argv[1], 'a build'):\n"
          "    print('held', flush=True); time.sleep(600)", str(lock)],
         stdout=subprocess.PIPE, text=True, env=ENV)

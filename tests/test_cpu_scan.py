@@ -85,7 +85,8 @@ def test_compiled_scan_passes_gradcheck_in_float64(steps, batch, hidden):
     inputs, _ = scan_inputs(steps, batch, hidden, seed=steps, dtype=torch.float64)
     assert torch.autograd.gradcheck(lambda *a: CompiledMCGRUScan.apply(*a, True), inputs)
     # and the float64 numbers are the reference's to float64 rounding
-    for name, a, b in zip(NAMES, run_compiled(inputs, inputs[0][..., :hidden]), run_reference(inputs, inputs[0][..., :hidden])):
+    for name, a, b in zip(NAMES, run_compiled(inputs, inputs[0][..., :hidden]),
+                          run_reference(inputs, inputs[0][..., :hidden])):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, msg=lambda m: f"{name}: {m}")
 
 

@@ -22,10 +22,11 @@ import pytest
 import torch
 from scipy.signal import lsim
 
-from mcgru import groundmotions, resources
 from mcgru.cli import main
-from mcgru.data import CaseDataModule, Scalers, build_dataset, cache, cases
+from mcgru.data import Scalers, build_dataset, cache, cases, groundmotions
+from mcgru.platform import resources
 from mcgru.simulate import linear
+from mcgru.surrogate import CaseDataModule
 from mcgru.units import G
 
 SMOKE_COUNTS = {"train": 8, "val": 4, "test": 8}  # configs/cases/linear.yaml, smoke preset
@@ -421,7 +422,7 @@ def test_failed_analyses_are_recorded_and_excluded_not_zero_filled(tmp_path, mon
     assert summary["splits"]["test"] == {"samples": 8, "kept": 4, "excluded": 4}
     assert [s["failed"] for s in summary["structures"] if s["split"] == "test"] == [4, 0]
     dm = CaseDataModule("linear", preset="smoke", data_dir=tmp_path)
-    with caplog.at_level(logging.WARNING, logger="mcgru.data.datamodule"):
+    with caplog.at_level(logging.WARNING, logger="mcgru.surrogate.datamodule"):
         dm.setup("test")
     assert len(dm.dataset("test")) == 4 and dm.excluded("test") == 4
     assert "4 test analyses" in caplog.text

@@ -178,7 +178,7 @@ def test_small_transient_matches_modal_superposition(ops):
     """A 0.02 g record (the uncracked, elastic range: roof 6 mm) on the unloaded frame against modal
     superposition of the matrix model's modes (scipy lsim per mode, Rayleigh damping 5 % on
     modes 1 and 2): every floor's history with R² ≥ 0.99."""
-    from mcgru import groundmotions
+    from mcgru.data import groundmotions
 
     frame = FRAMES[0]
     dt = groundmotions.DT

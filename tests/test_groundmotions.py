@@ -7,9 +7,9 @@ import pytest
 import yaml
 from scipy.integrate import cumulative_trapezoid
 
-from mcgru import resources
-from mcgru import groundmotions as gm
 from mcgru.cli import main
+from mcgru.data import groundmotions as gm
+from mcgru.platform import resources
 from mcgru.units import G
 
 SET_SIZES = {"farfield": 44, "nearfield_pulse": 28, "nearfield_no_pulse": 28}

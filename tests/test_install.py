@@ -75,7 +75,8 @@ def test_a_wheel_installed_outside_the_checkout_trains_from_an_empty_directory(i
     python, site, environment, tmp_path = installed.python, installed.site, installed.environment, installed.root
     work = tmp_path / "empty"
     work.mkdir()
-    where = _run([str(python), "-c", "import mcgru, mcgru.resources as r; print(mcgru.__file__, r.CONFIG_DIR)"],
+    where = _run([str(python), "-c",
+                  "import mcgru, mcgru.platform.resources as r; print(mcgru.__file__, r.CONFIG_DIR)"],
                  cwd=work, env=environment).stdout
     assert str(REPOSITORY) not in where and str(site) in where
     run = _run([installed.mcgru, "train", "linear", "--preset", "smoke"], cwd=work, env=environment)
@@ -134,7 +135,8 @@ def test_a_simulator_from_outside_mcgru_is_a_case_of_every_command(installed):
     structure = ["--mass", "3e5", "--stiffness", "1.2e8", "--input", "storey_height=3.2"]
     predicted = mcgru("predict", metrics["run_id"], "--record", "farfield/12a", "--pga", "0.3", *structure,
                       "--out", "mine.csv")
-    assert "floor_1: peak |x|" in predicted and "floor_2: peak |x|" in predicted and "drift (floor_1 / storey_height, floor_2 - floor_1 / storey_height)" in predicted
+    assert ("floor_1: peak |x|" in predicted and "floor_2: peak |x|" in predicted
+            and "drift (floor_1 / storey_height, floor_2 - floor_1 / storey_height)" in predicted)
     table = np.loadtxt(project / "mine.csv", delimiter=",", skiprows=1)
     assert (project / "mine.csv").read_text().startswith("time_s,ground_acceleration_m_s2,floor_1_m,floor_2_m")
     assert table.shape == (1500, 4) and np.isfinite(table).all()

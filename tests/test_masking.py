@@ -1,4 +1,4 @@
-"""No secret leaves a command: `mcgru.masking` against SQLAlchemy's own password masking, and the
+"""No secret leaves a command: `mcgru.platform.masking` against SQLAlchemy's own password masking, and the
 places a config is shown (``--print-config``, params, `config.yaml`, a checkpoint's config, the
 UI's address, error messages) without starting any server. tests/test_server_auth.py searches a
 real run on an authenticating tracking server."""
@@ -9,10 +9,12 @@ import pytest
 import yaml
 from sqlalchemy.engine import make_url
 
-from mcgru import masking, tracking
+from mcgru import tracking
 from mcgru.cli import main
 from mcgru.config import load_config
-from mcgru.lightning_module import SurrogateModule
+from mcgru.data.cases import signature
+from mcgru.platform import masking
+from mcgru.surrogate.module import SurrogateModule
 
 SECRET = "s3cret-Pa55word"
 SERVER = f"http://alice:{SECRET}@mlflow-host:5000"
@@ -66,7 +68,7 @@ def test_what_a_run_logs_and_a_checkpoint_keeps_is_masked_and_the_config_keeps_t
     assert params["tracking.artifact_location"] == "s3://key:***@bucket/a"
     assert not [key for key, value in params.items() if SECRET in str(value)]
     assert SECRET not in yaml.safe_dump(config.public_dict())
-    module = SurrogateModule.from_config(config)  # its hyper-parameters go into every checkpoint
+    module = SurrogateModule.from_config(config, signature(config.case))  # its hyper-parameters: in every checkpoint
     assert module.hparams.config == config.public_dict() and SECRET not in str(dict(module.hparams))
     # nothing else changed: every other param is the config's own value
     real = load_config("linear", "mcgru", "smoke").flat()

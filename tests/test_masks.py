@@ -15,12 +15,13 @@ import torch
 from torch.utils.data import DataLoader
 from torchmetrics.functional import mean_absolute_error, mean_squared_error, pearson_corrcoef
 
-from mcgru import reports, resources
-from mcgru.data import CaseDataModule, build_dataset, cache, cases
-from mcgru.evaluation import Evaluation, evaluate
-from mcgru.lightning_module import SurrogateModule
-from mcgru.metrics import SubsetR2, masked_pearson, r2_score
+from mcgru.data import build_dataset, cache, cases
+from mcgru.evaluation import Evaluation, evaluate, reports
+from mcgru.evaluation.metrics import SubsetR2, masked_pearson, r2_score
+from mcgru.platform import resources
 from mcgru.simulate import Feature, Input, Response, Signature, column
+from mcgru.surrogate import CaseDataModule
+from mcgru.surrogate.module import SurrogateModule
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +105,8 @@ def test_masked_scores_equal_the_scores_of_the_valid_steps_by_hand():
              "response": torch.tensor(np.where(mask, target, 0.0), dtype=torch.float32)[..., None],
              "mask": torch.tensor(mask)[..., None], "status": torch.zeros(n, dtype=torch.long),
              "structure_id": torch.tensor(structure), "record_id": torch.arange(n),
-             "pga": torch.full((n,), 0.5), "drift_length": torch.full((n, 1), height), "truncation_drift": torch.full((n,), limit)}
+             "pga": torch.full((n,), 0.5), "drift_length": torch.full((n, 1), height),
+             "truncation_drift": torch.full((n,), limit)}
 
     class Fixed(torch.nn.Module):
         def forward(self, ground_motion, structure):

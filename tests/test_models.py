@@ -8,11 +8,10 @@ import pytest
 import torch
 import yaml
 
-from mcgru import resources
-from mcgru.models import MODELS, MCGRU, build_model, model_kwargs
+from mcgru.models import MCGRU, MODELS, build_model, model_kwargs
 from mcgru.models.mcgru import _MCGRUScan
 from mcgru.models.reference import reference_forward
-
+from mcgru.platform import resources
 
 
 @pytest.mark.parametrize("num_layers", [1, 3])

@@ -17,9 +17,9 @@ import torch
 from lightning.pytorch.callbacks import Timer
 from mlflow.tracking import MlflowClient
 
-from mcgru import metrics as keys
 from mcgru.data import cases
-from mcgru.progress import EpochLine, RunClock, eta_seconds, format_duration
+from mcgru.evaluation import metrics as keys
+from mcgru.training.progress import EpochLine, RunClock, eta_seconds, format_duration
 
 LINE = re.compile(r"epoch +(\d+)/(\d+)  train/loss (\S+) \(-\)  val/r2 (\S+) \(-\)  val/mae (\S+) mm  "
                   r"elapsed (\d+m\d\ds)  eta (\d+m\d\ds)")
@@ -104,7 +104,8 @@ def test_train_without_a_terminal_prints_one_line_per_epoch_with_the_logged_numb
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, timeout=300,
         env={**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "fit: epochs 1-3 of " in done.stdout and " steps, 1 process x 4 samples per step (SingleDeviceStrategy)" in done.stdout
+    assert ("fit: epochs 1-3 of " in done.stdout
+            and " steps, 1 process x 4 samples per step (SingleDeviceStrategy)" in done.stdout)
     lines = [line for line in done.stdout.splitlines() if line.startswith("epoch")]
     parsed = [LINE.fullmatch(line) for line in lines]
     assert all(parsed), lines

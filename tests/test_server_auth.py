@@ -1,7 +1,7 @@
 """Who may write to the shared tracking server, and no secret in a run, for real.
 
 Without a server: `make server` on an address beyond this machine refuses to start without
-authentication (nothing written, no port bound), `mcgru.tracking_server` writes MLflow's
+authentication (nothing written, no port bound), `mcgru.tracking.server` writes MLflow's
 basic-auth settings (mode 0600) and refuses contradictory or weak settings.
 
 With a server (`make server` running MLflow's basic-auth app, tests/servers.py; marked long):
@@ -33,11 +33,12 @@ import pytest
 import yaml
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
+from servers import REPOSITORY, basic_auth_server, free_port
 
-from mcgru import tracking, tracking_server
+from mcgru import tracking
 from mcgru.cli import main
 from mcgru.config import TrackingConfig
-from servers import REPOSITORY, basic_auth_server, free_port
+from mcgru.tracking import server as tracking_server
 
 SECRET = "Tr0ub4dor&3-horse"  # the admin's password; "&" and "-" need no escaping in a URL's userinfo
 USER, USER_SECRET = "bob", "bob-password-long"
@@ -111,7 +112,8 @@ def test_a_password_file_is_read_and_bad_settings_are_refused_in_one_line(tmp_pa
     command = tracking_server.server_command(store, artifacts, "10.0.0.5", 5000, password_file=secret_file, environ={})
     assert command.environment[tracking_server.ADMIN_PASSWORD_ENV] == SECRET and "basic-auth" in command.arguments
     refused = {
-        "open and a password": dict(host="0.0.0.0", serve_open=True, environ={tracking_server.ADMIN_PASSWORD_ENV: SECRET}),
+        "open and a password": dict(host="0.0.0.0", serve_open=True,
+                                    environ={tracking_server.ADMIN_PASSWORD_ENV: SECRET}),
         "a short password": dict(host="0.0.0.0", environ={tracking_server.ADMIN_PASSWORD_ENV: "short"}),
         "no such password file": dict(host="0.0.0.0", password_file=tmp_path / "missing", environ={}),
         "a host name": dict(host="mlflow-host", environ={}),
@@ -219,14 +221,16 @@ def test_a_training_with_credentials_in_its_uri_logs_its_run_and_no_secret(serve
     shown = {"params": json.dumps(run.data.params), "tags": json.dumps(run.data.tags),
              "metric keys": json.dumps(sorted(run.data.metrics)), "experiment": json.dumps(experiment.tags)}
     downloaded = Path(mlflow.artifacts.download_artifacts(run_id=run_id, artifact_path="",
-                                                          tracking_uri=_credentialed(url), dst_path=str(tmp_path / "run")))
+                                                          tracking_uri=_credentialed(url),
+                                                          dst_path=str(tmp_path / "run")))
     files = _files(downloaded)
     assert {"config.yaml", "checkpoint/best.pt", "test/subsets.csv", "test/predictions.npz"} <= set(files)
     models = admin.search_logged_models(experiment_ids=[run.info.experiment_id])
     assert [m.source_run_id for m in models] == [run_id]
     for model in models:
         shown[f"model {model.model_id}"] = json.dumps([model.tags, model.params])
-        folder = mlflow.artifacts.download_artifacts(artifact_uri=model.artifact_location, tracking_uri=_credentialed(url),
+        folder = mlflow.artifacts.download_artifacts(artifact_uri=model.artifact_location,
+                                                     tracking_uri=_credentialed(url),
                                                      dst_path=str(tmp_path / model.model_id))
         files.update({f"model/{k}": v for k, v in _files(Path(folder)).items()})
     versions = admin.search_model_versions(f"run_id = '{run_id}'")

@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mlflow.models import Model
+from servers import free_port, serving
 
 import mcgru
 from mcgru.cli import main
-from servers import free_port, serving
 
 
 def model_folder(version) -> Path:
@@ -111,8 +111,9 @@ def test_a_store_that_refuses_the_registration_still_gets_the_model(comparison, 
     from mlflow.entities import LoggedModelStatus
     from mlflow.exceptions import MlflowException
 
-    from mcgru import serving, tracking
+    from mcgru import tracking
     from mcgru.config import TrackingConfig
+    from mcgru.prediction import serving
     from mcgru.training import datamodule
 
     source = tracking.Store.from_config(TrackingConfig(tracking_uri=f"sqlite:///{comparison.root}/mlflow.db"))

@@ -19,7 +19,7 @@ SIMULATORS = [linear, bouc_wen]
 @functools.cache
 def farfield():
     """FEMA P695 far-field records at PGA 1 g: (ids, acceleration [44, 1500] m/s²)."""
-    from mcgru.groundmotions import load_set
+    from mcgru.data.groundmotions import load_set
 
     prepared = load_set("farfield")
     return prepared.ids, prepared.acceleration

@@ -1,4 +1,4 @@
-"""Results found from anywhere (`mcgru.home`): the home is $MCGRU_HOME, else the project root,
+"""Results found from anywhere (`mcgru.platform.home`): the home is $MCGRU_HOME, else the project root,
 else the working directory; a smoke training run from a subfolder of a project lands in the
 project's store and data folder, and predict / evaluate by RUN_ID find it from another
 subfolder, copying nothing to /tmp; a RUN_ID that is not in the store is answered in one line
@@ -15,10 +15,11 @@ from pathlib import Path
 import pytest
 from mlflow import MlflowClient
 
-from mcgru import home, tracking
+from mcgru import tracking
 from mcgru.cli import main
 from mcgru.config import TrackingConfig, load_config
 from mcgru.data.cache import resolve_data_dir
+from mcgru.platform import home
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

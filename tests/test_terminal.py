@@ -18,16 +18,17 @@ import optuna
 import pytest
 
 import mcgru
-from mcgru import terminal, tuning
+from mcgru import tracking, tuning
 from mcgru.data import cases
-from mcgru.metrics import UNITS
+from mcgru.evaluation.metrics import UNITS, metric, metric_lines
+from mcgru.platform import terminal
 from mcgru.simulate.signature import Response
 
 PACKAGE = Path(mcgru.__file__).resolve().parent
 WARNING = re.compile(r"^(?P<path>\S.*?):\d+: (?P<category>\w*Warning): (?P<message>.*)$")
 METRIC = re.compile(r"\b(?P<key>[a-z_]+(?:/[a-z0-9_]+)+) +(?P<value>-?\d[\d.]*(?:e[+-]?\d+)?)(?: (?P<unit>\S+))?")
 PRINTED_UNITS = {"(-)", "mm", "mm²", "count", "epoch"}
-"""Every unit a metric of the bouc_wen case prints in (`terminal.metric_display`)."""
+"""Every unit a metric of the bouc_wen case prints in (`mcgru.evaluation.metrics.metric_display`)."""
 
 
 def printed_metrics(text: str) -> list[re.Match]:
@@ -95,16 +96,16 @@ def test_opensees_processes_exit_without_a_word(tmp_path):
 
 def test_metrics_print_in_the_units_of_the_comparison_table():
     sdof = cases.signature("linear")
-    lines = terminal.metric_lines({"run_id": "abc", "test/mae": 0.0493101, "test/mse": 2.9e-3, "test/r2": -3.63,
+    lines = metric_lines({"run_id": "abc", "test/mae": 0.0493101, "test/mse": 2.9e-3, "test/r2": -3.63,
                                    "test/n_samples": 8.0, "best_epoch": 1.0}, sdof)
     assert [line.split() for line in lines] == [
         ["run_id", "abc"], ["test/mae", "49.31", "mm"], ["test/mse", "2900", "mm²"], ["test/r2", "-3.63", "(-)"],
         ["test/n_samples", "8", "count"], ["best_epoch", "1", "epoch"]]
     # another case's responses: MAE and MSE in their unit, per response too
     turned = dataclasses.replace(sdof, responses=(Response("drift", "rad"), Response("rotation", "rad")))
-    assert terminal.metric("test/mae", 0.02, turned) == "test/mae 0.02 rad"
-    assert terminal.metric("test/rotation/mse", 4e-4, turned) == "test/rotation/mse 0.0004 rad²"
-    assert terminal.metric("nearfield/r2", -3.634, sdof, ".3g") == "nearfield/r2 -3.63 (-)"
+    assert metric("test/mae", 0.02, turned) == "test/mae 0.02 rad"
+    assert metric("test/rotation/mse", 4e-4, turned) == "test/rotation/mse 0.0004 rad²"
+    assert metric("nearfield/r2", -3.634, sdof, ".3g") == "nearfield/r2 -3.63 (-)"
 
 
 def test_the_tuning_summary_gives_the_studys_metric_its_unit(tmp_path):
@@ -122,11 +123,11 @@ def test_make_ui_serves_the_store_it_is_given(comparison, monkeypatch, capsys):
     store = f"sqlite:///{comparison.root}/mlflow.db"
     served = []
     monkeypatch.setattr(os, "execv", lambda path, argv: served.append(argv))
-    terminal.serve_ui(store)
+    tracking.serve_ui(store)
     [argv] = served
     assert argv[1:4] == ["ui", "--backend-store-uri", store] and argv[argv.index("--port") + 1] == "5000"
     assert argv[argv.index("--default-artifact-root") + 1] == (comparison.root / "artifacts").as_uri()
     experiment = comparison.experiment.experiment_id
     assert capsys.readouterr().out.startswith(f"open http://127.0.0.1:5000/#/experiments/{experiment}/runs?")
     with pytest.raises(ValueError, match="tracking server"):
-        terminal.serve_ui("http://host:5000")
+        tracking.serve_ui("http://host:5000")

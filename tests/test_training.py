@@ -17,16 +17,17 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from mcgru import checkpoints, layout, tracking
-from mcgru import metrics as keys
+from mcgru import tracking
 from mcgru.cli import main
 from mcgru.config import load_config
 from mcgru.data import cases
+from mcgru.data.groundmotions import load_set, prepare_record, write_at2
 from mcgru.evaluation import evaluate, predict
-from mcgru.groundmotions import load_set, prepare_record, write_at2
-from mcgru.lightning_module import STOP_REASON_TAG, SurrogateModule
+from mcgru.evaluation import metrics as keys
 from mcgru.models import MODELS
-from mcgru.training import TAG_LAYOUT, datamodule, train
+from mcgru.surrogate import checkpoints
+from mcgru.surrogate.module import STOP_REASON_TAG, SurrogateModule
+from mcgru.training import TAG_LAYOUT, datamodule, processes, train
 
 ARTIFACTS = {"config.yaml", "checkpoint/best.pt", "test/subsets.csv", "test/subsets.json",
              "test/mae_ranking.png", "test/time_histories.png", "test/ci_histogram.png",
@@ -233,7 +234,7 @@ def test_unknown_case_and_model_list_the_valid_choices():
 def test_a_cpu_run_spreads_over_the_cores_and_tests_every_sample_once(tmp_path, data_dir, monkeypatch):
     """devices auto on a CPU of 2 cores (whatever this machine has): 2 ddp_spawn processes
     loading half of the effective batch each; one run, tested once over every test sample."""
-    monkeypatch.setattr(layout, "usable_cores", lambda: 2)
+    monkeypatch.setattr(processes, "usable_cores", lambda: 2)
     config = load_config("linear", "mcgru", "smoke", [
         *store_overrides(tmp_path, data_dir), "trainer.devices=auto", "data.batch_size=32"])
     metrics = train(config)
@@ -355,7 +356,7 @@ def test_predict_round_trips_an_at2_record_and_refuses_extrapolation(mcgru_run, 
     config, metrics = mcgru_run
     path = tracking.download(tracking.Store.from_config(config), metrics["run_id"],
                              tracking.CHECKPOINT_ARTIFACT)
-    module = checkpoints.load(path)
+    module = checkpoints.load_module(path)
     dm = datamodule(config, scalers=module.scalers)
     dm.setup("test")
     structure = dm.structure_table("train")[0]
@@ -396,7 +397,7 @@ def test_predict_takes_record_ids_like_simulate(mcgru_run, tmp_path):
     config, metrics = mcgru_run
     path = tracking.download(tracking.Store.from_config(config), metrics["run_id"],
                              tracking.CHECKPOINT_ARTIFACT)
-    module = checkpoints.load(path)
+    module = checkpoints.load_module(path)
     assert main(["predict", str(path), "--record", "farfield/12a", "--pga", "0.6", "--mass", "150",
                  "--stiffness", "40000", "--out", str(tmp_path / "out.csv")]) == 0
     out = np.loadtxt(tmp_path / "out.csv", delimiter=",", skiprows=1)
@@ -436,7 +437,7 @@ def test_predict_takes_the_column_by_its_height_and_axial_ratio(column_run, tmp_
 
     config, metrics = column_run
     path = tracking.download(tracking.Store.from_config(config), metrics["run_id"], tracking.CHECKPOINT_ARTIFACT)
-    module = checkpoints.load(path)
+    module = checkpoints.load_module(path)
     assert module.ranges()["inputs"] == {"height": [0.8, 0.8], "axial_ratio": [0.3, 0.3]}  # smoke: train/7
     mass, stiffness = column.features(0.8, 0.3, **{k: v for k, v in cases.simulator_options("column").items()
                                                    if k in column.MODEL_OPTIONS})[0]
@@ -456,8 +457,10 @@ def test_predict_takes_the_column_by_its_height_and_axial_ratio(column_run, tmp_
     assert "drift: give the inputs (--height, --axial-ratio)" in by_features
 
     for argv, message in ((["--height", "1.6", "--axial-ratio", "0.3"], "height = 1.6 m outside the training range"),
-                          (["--height", "0.8"], "by its inputs --height, --axial-ratio or by its features --mass, --stiffness"),
-                          (["--height", "0.8", "--axial-ratio", "0.3", "--input", "span=2"], "got --height, --axial-ratio, --span"),
+                          (["--height", "0.8"],
+                           "by its inputs --height, --axial-ratio or by its features --mass, --stiffness"),
+                          (["--height", "0.8", "--axial-ratio", "0.3", "--input", "span=2"],
+                           "got --height, --axial-ratio, --span"),
                           (["--height", "0.8", "--axial-ratio", "1.3"], "axial_ratio = 1.3: must lie in (0, 1)")):
         assert main([*common, *argv, "--out", str(tmp_path / "refused.csv")]) == 2
         err = capsys.readouterr().err
@@ -523,7 +526,8 @@ def test_schedulers_are_the_configured_torch_ones():
     cosine = SurrogateModule(TINY, {"scheduler": "cosine"}, max_epochs=7, signature=LINEAR).configure_optimizers()
     assert isinstance(cosine["optimizer"], torch.optim.Adam)
     assert cosine["lr_scheduler"].T_max == 7
-    plateau = SurrogateModule(TINY, {"scheduler": "plateau", "plateau_patience": 3}, signature=LINEAR).configure_optimizers()
+    plateau = SurrogateModule(TINY, {"scheduler": "plateau", "plateau_patience": 3},
+                              signature=LINEAR).configure_optimizers()
     assert plateau["lr_scheduler"]["monitor"] == keys.VAL_LOSS
     assert plateau["lr_scheduler"]["scheduler"].patience == 3
     with pytest.raises(ValueError, match="'none', 'cosine' or 'plateau'"):

@@ -18,9 +18,11 @@ import pytest
 from mlflow import MlflowClient
 from mlflow.utils.file_utils import local_file_uri_to_path
 
-from mcgru import checkpoints, outbox, tracking
+from mcgru import tracking
 from mcgru.cli import main
 from mcgru.config import load_config
+from mcgru.surrogate import checkpoints
+from mcgru.tracking import outbox
 from mcgru.training import LAST_CHECKPOINT, exported_checkpoint, train
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -17,14 +17,15 @@ import pytest
 import yaml
 from mlflow import MlflowClient
 from optuna.trial import TrialState
+from servers import make_command
 
-from mcgru import descriptions, training, tuning
+from mcgru import training, tuning
 from mcgru.cli import main
 from mcgru.config import flatten
 from mcgru.models import MODELS
+from mcgru.tracking import descriptions
 from mcgru.tuning.objective import trial_max_time
 from mcgru.tuning.results import state_counts
-from servers import make_command
 
 TEST_SPACE = """
 defaults:
@@ -181,7 +182,8 @@ def test_tuned_yaml_holds_the_best_trial_and_train_accepts_it(smoke_study, monke
     assert text.startswith("# Tuned by `mcgru tune`: study 'smoke'")
     assert "# case linear, model mcgru, preset smoke\n# trials trained on: preset smoke (" in text
     assert "# budget: --trials 6\n" in text
-    assert "# `mcgru train linear --model mcgru --preset smoke --tuned` (make train PRESET=smoke TUNED=1) applies it" in text
+    assert ("# `mcgru train linear --model mcgru --preset smoke --tuned` (make train PRESET=smoke TUNED=1) "
+            "applies it") in text
     tuned = yaml.safe_load(text)
     assert flatten(tuned) == study.best_trial.params
     monkeypatch.setenv("MCGRU_HOME", str(smoke_study["tmp"]))  # --tuned reads <home>/tuned/

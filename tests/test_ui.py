@@ -20,11 +20,11 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-
-from mcgru import descriptions, tracking
-from mcgru.config import TrackingConfig
-
 from browser import Browser, find_chromium
+
+from mcgru import tracking
+from mcgru.config import TrackingConfig
+from mcgru.tracking import descriptions
 
 SERVER_START_S = 180  # the MLflow server starts in ~30 s on a loaded 2-core machine
 PAGE_S = 60

@@ -5,7 +5,7 @@ A sub-command's handler receives the parsed `argparse.Namespace` and returns an 
 full disk, a server away: one line naming the path or the address; a training whose results are
 not all logged: `mcgru sync`), 2 refused (bad input, one line),
 130 / 143 stopped by SIGINT (Ctrl-C) / SIGTERM (a training's run is marked KILLED first).
-Errors and tracebacks are printed with credentials masked (`mcgru.masking`).
+Errors and tracebacks are printed with credentials masked (`mcgru.platform.masking`).
 Only the module of the command being run is imported, so `mcgru data` on a cached dataset does
 not pay for importing torch or Lightning, and `mcgru --help` (one line per command, from
 `COMMANDS`) imports none of them.
@@ -19,7 +19,7 @@ import sys
 import traceback
 
 import mcgru
-from mcgru import masking, terminal
+from mcgru.platform import masking, terminal
 
 # sub-command -> (module under mcgru.cli that registers it, its line in `mcgru --help`)
 COMMANDS = {
@@ -60,7 +60,7 @@ def _masked_traceback(kind, value, trace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    terminal.quiet()  # the dependencies' banners, bars and warnings (mcgru.terminal)
+    terminal.quiet()  # the dependencies' banners, bars and warnings (mcgru.platform.terminal)
     sys.excepthook = _masked_traceback
     args = build_parser(argv[0] if argv else None).parse_args(argv)
     try:

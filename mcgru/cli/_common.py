@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from mcgru.data.cases import PRESETS
 
 
@@ -32,7 +30,7 @@ def overrides(args) -> list[str]:
     return [*args.overrides, *flags]
 
 
-def load(args, model: str):
+def config_of(args, model: str):
     """The config of a command's arguments."""
     from mcgru.config import load_config
 
@@ -61,29 +59,6 @@ def tracking_uri(args) -> str | None:
                              "own config comes with its checkpoint)")
         uri = str(parsed["tracking"]["tracking_uri"])
     return args.tracking_uri or uri
-
-
-def checkpoint_source(source: str, tracking_uri: str | None) -> tuple[Path, str | None, object]:
-    """(local checkpoint path, run id or None, `mcgru.tracking.Store`) of a checkpoint file or a
-    run id of the store `tracking_uri` (None: the default store, `mcgru.home`). The path is to
-    read only (`mcgru.tracking.download`); a run id that is not in the store creates nothing.
-
-    Raises:
-        ValueError: neither a checkpoint file nor a run of the store (naming the store searched).
-    """
-    from mcgru import tracking
-    from mcgru.config import TrackingConfig
-
-    store = tracking.Store.from_config(TrackingConfig(**({"tracking_uri": tracking_uri} if tracking_uri else {})))
-    if Path(source).is_file():
-        return Path(source), None, store
-    if Path(source).is_dir():
-        raise ValueError(f"{source} is a directory, not a checkpoint file or a run id")
-    try:
-        store.find_run(source)
-    except ValueError as err:
-        raise ValueError(f"{source}: no such checkpoint file, and {err}") from None
-    return tracking.download(store, source, tracking.CHECKPOINT_ARTIFACT), source, store
 
 
 INPUT_FLAG = "input"

@@ -10,7 +10,6 @@ import yaml
 from mcgru.data.cases import SECTION_KEY, load_case, structure_config_path
 
 
-
 def load_columns(path: str | Path | None = None) -> dict[str, list[dict]]:
     """{split: [{index, height_m, axial_ratio, paper_mass_kg, paper_stiffness_N_per_m,
     paper_frequency_Hz}, ...]} for splits train / val / test."""

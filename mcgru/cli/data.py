@@ -70,19 +70,9 @@ def _check_positive(name: str, value) -> None:
         raise ValueError(f"--{name} must be a finite number > 0, got {value}")
 
 
-def response_columns(signature) -> list[str]:
-    """CSV column names of the responses: ``<name>_<unit>`` (``displacement_m``, ``floor_1_m``;
-    the name alone for a dimensionless response)."""
-    from mcgru.units import DIMENSIONLESS
-
-    def plain(unit):
-        return "".join(c if c.isalnum() else "_" for c in unit.replace("²", "2")).strip("_")
-    return [r.name if r.unit in DIMENSIONLESS else f"{r.name}_{plain(r.unit)}" for r in signature.responses]
-
-
 def load_record(record: str):
     """A unit-PGA record [T] (m/s² at 1 g) and its dt (s): a groundmotions id or an .AT2 path."""
-    from mcgru import groundmotions
+    from mcgru.data import groundmotions
 
     path = Path(record)
     if path.suffix.lower() == ".at2" or path.is_file():
@@ -102,6 +92,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
     from mcgru import simulate
+    from mcgru.prediction.predictor import response_columns
 
     _check_positive("pga", args.pga)
     signature = cases.signature(args.case)

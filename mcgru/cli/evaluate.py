@@ -23,20 +23,22 @@ def register(subparsers) -> None:
 
 
 def _evaluate(args) -> int:
-    from mcgru import checkpoints, terminal
     from mcgru.config import validate
     from mcgru.evaluation import evaluate
+    from mcgru.evaluation.metrics import metric_lines
+    from mcgru.surrogate import checkpoints
+    from mcgru.tracking import checkpoint_source
     from mcgru.training import datamodule
 
-    path, run_id, store = _common.checkpoint_source(args.source, _common.tracking_uri(args))
-    module = checkpoints.load(path)
+    path, run_id, store = checkpoint_source(args.source, _common.tracking_uri(args))
+    module = checkpoints.load_module(path)
     config = validate(module.hparams.config)
     dm = datamodule(config, scalers=module.scalers, ground_motion_set=args.ground_motions)
     dm.prepare_data()
     evaluation = evaluate(module, dm, prefix=args.ground_motions, accelerator=config.trainer.accelerator)
     if run_id is not None:
         _log_evaluation_once(store.client(), run_id, evaluation, dm, path, args.ground_motions)
-    print("\n".join(terminal.metric_lines(evaluation.metrics, evaluation.signature)))
+    print("\n".join(metric_lines(evaluation.metrics, evaluation.signature)))
     return 0
 
 

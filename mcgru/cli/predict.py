@@ -161,9 +161,10 @@ def _predict(args) -> int:
 
     from mcgru.cli.data import load_record
     from mcgru.prediction import Predictor, refuse_outside, report, summarize
+    from mcgru.tracking import checkpoint_source
 
     rows, batch = _rows(args)
-    path, _, _ = _common.checkpoint_source(args.source, _common.tracking_uri(args))
+    path, _, _ = checkpoint_source(args.source, _common.tracking_uri(args))
     predictor = Predictor.from_checkpoint(path)  # once, for every row
     spelling = {} if batch else {"spell": _common.flags}  # a batch's names are its CSV's columns
     structures: dict[tuple, object] = {}  # one derivation per distinct structure (the column's: OpenSees)
@@ -212,7 +213,7 @@ def _write_history(path: Path, predictor, ground, responses) -> None:
     """CSV: time_s, ground_acceleration_m_s2 and one column per response (`response_columns`)."""
     import numpy as np
 
-    from mcgru.cli.data import response_columns
+    from mcgru.prediction.predictor import response_columns
 
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savetxt(path, np.column_stack([np.arange(len(ground)) * predictor.dt, ground, responses]), delimiter=",",
@@ -226,7 +227,7 @@ def _write_summary(path: Path, predictor, rows: list[Row], structures, summaries
     the peak drift passes the case's truncation drift, and its history's file."""
     import csv
 
-    from mcgru.cli.data import response_columns
+    from mcgru.prediction.predictor import response_columns
 
     signature = predictor.signature
     given = list(rows[0].given)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from mcgru import groundmotions, resources
+from mcgru.data import groundmotions
+from mcgru.platform import resources
 
 _COLUMNS = (  # header, metadata key, format
     ("id", "id", "{}"),

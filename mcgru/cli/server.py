@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from mcgru import home, tracking_server
+from mcgru.platform import home
+from mcgru.tracking import server as tracking_server
 
 
 def register(subparsers) -> None:

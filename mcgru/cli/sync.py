@@ -1,4 +1,4 @@
-"""`mcgru sync`: log what a training could not log to its store (`mcgru.outbox`)."""
+"""`mcgru sync`: log what a training could not log to its store (`mcgru.tracking.outbox`)."""
 
 from __future__ import annotations
 

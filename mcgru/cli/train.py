@@ -30,7 +30,7 @@ def _train(args) -> int:
     from mcgru.config import apply_overrides, print_config
     from mcgru.training import train
 
-    config = _common.load(args, args.model)
+    config = _common.config_of(args, args.model)
     if args.continue_finished and not args.resume:
         raise ValueError("--continue-finished needs --resume RUN_ID")
     if args.resume:
@@ -54,14 +54,17 @@ def _print_result(config, metrics: dict) -> int:
     """The run id, the metrics with their units, both copies of the checkpoint (the local file
     and the run's artifact) and the run's address in the MLflow UI of the store it went to;
     0, or 1 where the run is not complete in its store (the training said what it lacks)."""
-    from mcgru import masking, outbox, terminal, tracking
+    from mcgru import tracking
     from mcgru.data.cases import signature
+    from mcgru.evaluation.metrics import metric_lines
+    from mcgru.platform import masking
+    from mcgru.tracking import outbox
     from mcgru.training import exported_checkpoint
 
     run_id = metrics["run_id"]
     store = tracking.Store.from_config(config)
     scores = {key: value for key, value in metrics.items() if key != "run_id"}
-    print("\n".join(terminal.metric_lines({"run_id": run_id, **scores}, signature(config.case))))
+    print("\n".join(metric_lines({"run_id": run_id, **scores}, signature(config.case))))
     print(f"{'checkpoint':18s} {exported_checkpoint(store.checkpoint_dir / run_id)}")
     if outbox.Outbox.load(store.checkpoint_dir / run_id) is not None:  # the message above says what and why
         print(f"{'run artifact':18s} not logged yet")

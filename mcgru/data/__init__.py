@@ -1,16 +1,16 @@
-"""Case configs, cached HDF5 datasets and the one LightningDataModule of every case.
+"""Case configs, real ground motions and the cached HDF5 datasets of every case.
 
 `build_dataset` / `find_dataset` and the case definitions need no torch (``mcgru data`` stays
-fast); `CaseDataModule` and `Scalers` are imported on first use.
+fast); `Scalers` is imported on first use (the LightningDataModule is `mcgru.surrogate`'s).
 """
 
 from mcgru.data.cache import build_dataset, find_dataset
 from mcgru.data.cases import CASES, GROUND_MOTION_SETS, PRESETS, load_case
 
 __all__ = ["CASES", "PRESETS", "GROUND_MOTION_SETS", "build_dataset", "find_dataset", "load_case",
-           "CaseDataModule", "Scalers"]
+           "Scalers"]
 
-_LAZY = {"CaseDataModule": "mcgru.data.datamodule", "Scalers": "mcgru.data.scaling"}
+_LAZY = {"Scalers": "mcgru.data.scaling"}
 
 
 def __getattr__(name):

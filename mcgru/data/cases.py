@@ -6,8 +6,8 @@ one table per split, and optionally the ``section`` settings of the simulator's 
 fixed structures, its presets and, for a simulator that declares a drift, the ``truncation_drift``
 that ends every history's valid part. A preset picks, per split, the structures (``all`` or a
 list of table row numbers ``no``) and the records (``all`` or the first n components of the
-record split of `mcgru.groundmotions.load_split`), and may override ``pga_g`` and ``chunk_size``.
-The shipped cases and the users' own (`mcgru.resources.user_config_dirs`) are read alike.
+record split of `mcgru.data.groundmotions.load_split`), and may override ``pga_g`` and ``chunk_size``.
+The shipped cases and the users' own (`mcgru.platform.resources.user_config_dirs`) are read alike.
 
 `resolve` turns (case, preset, ground-motion set, fixed structure) into the exact list of
 structures, records and PGAs per split that a dataset holds. Two variants change the splits:
@@ -17,7 +17,7 @@ structures, records and PGAs per split that a dataset holds. Two variants change
 * ``ground_motion_set`` other than ``"farfield"``: an out-of-distribution test set, the case's
   test structures (or the fixed structure) x every record of that set (``"nearfield"`` = pulse +
   no-pulse). That dataset holds the test split only; training and validation keep using the
-  far-field dataset (`mcgru.data.datamodule.CaseDataModule` combines the two).
+  far-field dataset (`mcgru.surrogate.datamodule.CaseDataModule` combines the two).
 
 Everything here reads YAML only (and `load_split` in `resolve`): no torch, no simulation.
 """
@@ -31,7 +31,9 @@ from pathlib import Path
 
 import yaml
 
-from mcgru import resources, simulate
+from mcgru import simulate
+from mcgru.platform import resources
+
 
 def _case_names() -> tuple[str, ...]:
     """The cases: one config file each in `configs/cases/` (shipped and the users'), the paper's
@@ -251,7 +253,7 @@ def check_request(case: str, preset: str, ground_motion_set: str = "farfield", f
 
 
 def record_sets(ground_motion_set: str) -> tuple[str, ...]:
-    """`mcgru.groundmotions` set names behind a ground-motion set of `GROUND_MOTION_SETS`."""
+    """`mcgru.data.groundmotions` set names behind a ground-motion set of `GROUND_MOTION_SETS`."""
     check_choice("ground-motion set", ground_motion_set, GROUND_MOTION_SETS)
     if ground_motion_set == "nearfield":
         return ("nearfield_pulse", "nearfield_no_pulse")
@@ -349,7 +351,7 @@ def resolve(
 ) -> DatasetSpec:
     """Resolve a dataset request into a `DatasetSpec` (validates names first)."""
     check_request(case, preset, ground_motion_set, fixed_structure)
-    from mcgru import groundmotions
+    from mcgru.data import groundmotions
 
     config = load_case(case)
     entry = config["presets"][preset]

@@ -32,7 +32,7 @@ class Scalers(nn.Module):
     An `nn.Module` whose state is five buffers: ``ground_motion_scale`` [] and ``response_scale``
     [R] float64, ``structure_min`` [F], ``structure_max`` [F] float64 and ``structure_log`` [F]
     bool, so it travels in the state dict of the module that holds it
-    (`mcgru.lightning_module.SurrogateModule`) and in any checkpoint of it.
+    (`mcgru.surrogate.module.SurrogateModule`) and in any checkpoint of it.
     ``Scalers(structure_size=F, response_size=R)`` is the identity, to be filled by
     `load_state_dict` or `copy_`.
     """

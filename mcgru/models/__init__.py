@@ -1,4 +1,6 @@
-"""Networks, registered by name. Every one is a plain `nn.Module` with
+"""Networks, registered by name.
+
+Every one is a plain `nn.Module` with
 
     __init__(hidden_size, num_layers, dropout, input_size=1, structure_size=2, output_size=1)
     forward(ground_motion [B, T, input_size], structure [B, structure_size]) -> [B, T, output_size]

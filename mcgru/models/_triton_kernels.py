@@ -12,7 +12,7 @@ import triton.language as tl
 
 @triton.jit
 def _tanh(x):
-    """tanh without libdevice (which Triton's interpreter lacks), ~5e-7 relative everywhere.
+    """`tanh` without libdevice (which Triton's interpreter lacks), ~5e-7 relative everywhere.
 
     An odd Taylor polynomial below |x| = 0.2 (truncation < 1e-9 relative), else
     sign(x) (1 − e^{-2|x|}) / (1 + e^{-2|x|}) (no cancellation there).
@@ -28,7 +28,7 @@ def _tanh(x):
 
 @triton.jit
 def _forward_step(h, g_r, g_z, g_h, w_r, w_z, w_h, PRECISION: tl.constexpr):
-    """h = h_{t-1} [BLOCK_B, BLOCK_H] float32, g_* the three blocks of gates_x[t], w_* the
+    """One step: h = h_{t-1} [BLOCK_B, BLOCK_H] float32, g_* the three blocks of gates_x[t], w_* the
     transposed weight tiles -> (r, z, h̃, h_t)."""
     r = tl.sigmoid(g_r + tl.dot(h, w_r, input_precision=PRECISION))  # eq. 2
     z = tl.sigmoid(g_z + tl.dot(h, w_z, input_precision=PRECISION))  # eq. 3

@@ -17,7 +17,7 @@ into torch's extension cache (`$TORCH_EXTENSIONS_DIR`, default ~/.cache/torch_ex
 a name that holds a digest of the source, the flags and this CPU's model and instruction set,
 so machines that share a home folder never load each other's build. Concurrent processes (DDP
 ranks, test workers, tuning workers) build it once: each holds mcgru's own lock of the build
-(`mcgru.locking`: an flock, released by the OS when its holder dies) around
+(`mcgru.platform.locking`: an flock, released by the OS when its holder dies) around
 `cpp_extension.load`. cpp_extension's own lock file (a plain file that every load creates and
 removes, also over a finished build) stays behind when a process is killed inside the load, and
 every later process then waited for it forever; under mcgru's lock no other process holds it, so
@@ -39,7 +39,7 @@ from pathlib import Path
 
 import torch
 
-from mcgru import locking
+from mcgru.platform import locking
 
 SOURCE = Path(__file__).with_name("_cpu_scan.cpp")
 CFLAGS = ("-O3", "-march=native", "-std=c++17")

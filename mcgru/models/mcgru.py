@@ -194,7 +194,7 @@ class MCGRULayer(nn.Module):
             nn.init.uniform_(parameter, -bound, bound)
 
     def forward(self, x: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
-        """x [T, B, I] (time-major), structure [B, structure_size] -> hidden states [T, B, H]."""
+        """`x` [T, B, I] (time-major), `structure` [B, structure_size] -> hidden states [T, B, H]."""
         hidden = self.hidden_size
         s = nn.functional.linear(structure, self.weight_s, self.bias_s)  # eq. 4, [B, H]
         zeros = s.new_zeros(s.shape[0], 2 * hidden)

@@ -2,7 +2,8 @@
 
 Everything here runs inside one process's global OpenSees domain: call it from a worker process
 (see `mcgru.simulate.column`), never from two threads. OpenSees is imported lazily by
-`import_opensees`, so importing this module loads nothing.
+`import_opensees`, so importing this module loads nothing; it, the retry ladder and the transient
+integration are the OpenSees driver the frame shares (`mcgru.simulate._opensees`).
 
 Model (units inside OpenSees: N, m, s, Pa):
 
@@ -19,53 +20,15 @@ Model (units inside OpenSees: N, m, s, Pa):
 
 from __future__ import annotations
 
-import atexit
-import ctypes
 import dataclasses
 import functools
-import importlib.util
 import math
-import os
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
 
+from mcgru.simulate import _opensees as driver
+from mcgru.simulate._opensees import import_opensees
 from mcgru.units import G
-
-
-@functools.cache
-def import_opensees():
-    """Return ``openseespy.opensees``, working around the Linux wheel's library lookup.
-
-    The ``openseespylinux`` wheel bundles ``liblapack.so.3`` next to ``libblas.so.3`` but the
-    former cannot find the latter, so the plain import fails with "Failed to import openseespy".
-    Loading the bundled BLAS globally first lets the dynamic linker resolve it; nothing for the
-    user to set. On other platforms (no ``openseespylinux``) this is a plain import.
-    The process's exit is silenced too (`_silence_exit_message`).
-    """
-    spec = importlib.util.find_spec("openseespylinux")
-    if spec is not None and spec.submodule_search_locations:
-        blas = Path(next(iter(spec.submodule_search_locations))) / "lib" / "libblas.so.3"
-        if blas.exists():
-            ctypes.CDLL(str(blas), mode=ctypes.RTLD_GLOBAL)
-    import openseespy.opensees as ops
-
-    atexit.register(_silence_exit_message)
-    return ops
-
-
-def _silence_exit_message() -> None:
-    """OpenSees writes "Process 0 Terminating" to stderr (C level) as a process that loaded it
-    exits, after Python's exit handlers, one line per worker process and one for the parent of a
-    column dataset: point this process's stderr (fd 2) at /dev/null once what Python wrote is
-    flushed. Run at exit (`atexit`, before the handlers registered before OpenSees was loaded,
-    which write nothing in mcgru's processes)."""
-    sys.stderr.flush()
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 2)
-    os.close(devnull)
 
 
 def from_settings(cls, settings, default, kind: str):
@@ -232,7 +195,7 @@ def axial_load(axial_ratio: float, section: ColumnSection = SECTION) -> float:
 
 
 def column_mass(axial_ratio: float, section: ColumnSection = SECTION) -> float:
-    """m = P / g (kg)."""
+    """The top mass m = P / g (kg)."""
     return axial_load(axial_ratio, section) / G
 
 
@@ -241,6 +204,10 @@ def build(ops, height: float, axial_ratio: float, section: ColumnSection = SECTI
     """Wipe the domain, build the cantilever and apply the gravity load (held constant after).
 
     Args:
+        ops: the OpenSees module (`import_opensees`), whose global domain is wiped and rebuilt.
+        height: H, from the fixed base to the top node, m.
+        axial_ratio: n = P / (f'c · A_g), the axial load ratio of the gravity load P.
+        section: the fibre section's geometry and materials (`ColumnSection`).
         geometric_transformation: a key of `TRANSFORMATIONS`.
 
     Returns:
@@ -335,53 +302,29 @@ DEFAULT_TOLERANCE = 1e-8
 """NormDispIncr tolerance of the transient Newton iterations, m."""
 
 
-@dataclasses.dataclass(frozen=True)
-class Rung:
-    """One rung of the retry ladder: sub-steps per record step, algorithm, test."""
-
-    substeps: int
-    algorithm: tuple
-    test: str
-    tolerance_factor: float
-    max_iterations: int
-
-
-RETRY_LADDER = (
-    Rung(1, ("Newton",), "NormDispIncr", 1.0, 20),  # the regular step
-    Rung(2, ("Newton",), "NormDispIncr", 1.0, 50),
-    Rung(4, ("NewtonLineSearch", "-type", "Bisection"), "NormDispIncr", 1.0, 50),
-    Rung(8, ("KrylovNewton",), "NormDispIncr", 1.0, 100),
-    Rung(16, ("ModifiedNewton", "-initial"), "NormDispIncr", 10.0, 200),
-    Rung(32, ("Newton",), "EnergyIncr", 1.0, 100),
-)
-"""Tried in order on a record step that failed, from where the failed attempt stopped; the next
-record step starts again from the first rung. A rung integrates in steps of
-dt / (`SUBSTEPS` · ``substeps``) (the excitation is interpolated linearly); ``tolerance_factor``
-scales the tolerance (EnergyIncr reads the same number in N·m)."""
-
-
 def rayleigh_coefficients(omega1: float, zeta: float = DAMPING_RATIO) -> tuple[float, float]:
     """(a0, a1) with C = a0 M + a1 K_init, damping ζ at ω₁ and at 5 ω₁ (Chopra eq. 11.4.9)."""
     omega2 = DAMPING_SECOND_FREQUENCY * omega1
     return 2 * zeta * omega1 * omega2 / (omega1 + omega2), 2 * zeta / (omega1 + omega2)
 
 
-def _set_rung(ops, rung: Rung, tolerance: float) -> None:
-    ops.algorithm(*rung.algorithm)
-    ops.test(rung.test, tolerance * rung.tolerance_factor, rung.max_iterations)
+def damping_coefficients(ops, axial_ratio: float, section: ColumnSection = SECTION) -> tuple[float, float]:
+    """(a0, a1) of the built column: `rayleigh_coefficients` at ω₁ = sqrt(k / m) of its tangent
+    lateral stiffness after gravity (`tangent_lateral_stiffness`)."""
+    mass = column_mass(axial_ratio, section)
+    return rayleigh_coefficients(math.sqrt(tangent_lateral_stiffness(ops, mass) / mass))
 
 
-def _advance_to(ops, t_target: float, substeps: int, dt: float, deadline: float) -> bool:
-    """Integrate from the current (committed) time to ``t_target`` in steps of about dt/substeps."""
-    while True:
-        remaining = t_target - ops.getTime()
-        if remaining <= 1e-9 * dt:
-            return True
-        if time.monotonic() > deadline:
-            return False
-        n = max(1, round(remaining / (dt / substeps)))
-        if ops.analyze(1, remaining / n) != 0:
-            return False
+def top_displacement(ops) -> float:
+    """The top's horizontal displacement relative to the base (m)."""
+    return ops.nodeDisp(TOP, 1)
+
+
+def collapse_reason(u: float, height: float, collapse_drift: float) -> str:
+    """Why a top displacement ``u`` (m) counts as collapsed, |u| > ``collapse_drift`` · H; "" when not."""
+    if abs(u) > collapse_drift * height:
+        return f"drift {abs(u) / height:.1%} > collapse limit {collapse_drift:.1%}"
+    return ""
 
 
 def transient(
@@ -401,13 +344,17 @@ def transient(
     """Build, apply gravity, then integrate the top's response to one horizontal record.
 
     Args:
+        ops: the OpenSees module (`import_opensees`); the model is built in its global domain.
         ground_acceleration: [T] m/s², sample k at t = k·dt (linear between samples).
-        dt: s. height: m. axial_ratio: n.
+        dt: the record's step, s.
+        height: H, m (see `build`).
+        axial_ratio: n (see `build`).
         time_limit_s: wall-clock limit of this analysis, s.
         collapse_drift: |u| / H beyond which the analysis stops as "collapsed".
         tolerance: NormDispIncr tolerance, m.
         substeps: integration steps per record step (the excitation is linear in between).
-        section, geometric_transformation: the model (see `build`).
+        section: the model's section (see `build`).
+        geometric_transformation: the model's transformation, a key of `TRANSFORMATIONS` (see `build`).
 
     Returns:
         (displacement [T] m relative to the base, x[0] = 0: the whole history when "ok"; up to
@@ -416,66 +363,14 @@ def transient(
         status "ok" | "collapsed" | "failed" | "timeout", reason: why it is not ok, or for an ok
         analysis how many steps the retry ladder rescued, "" when none).
     """
-    deadline = time.monotonic() + time_limit_s
-    n_steps = ground_acceleration.shape[0]
-    nan = np.full(n_steps, np.nan)
-    try:
-        build(ops, height, axial_ratio, section, geometric_transformation)
-    except RuntimeError as err:
-        return nan, "failed", str(err)
-    mass = column_mass(axial_ratio, section)
-    k0 = tangent_lateral_stiffness(ops, mass)
-    a0, a1 = rayleigh_coefficients(math.sqrt(k0 / mass))
-
-    ops.timeSeries("Path", 2, "-dt", dt, "-values", *ground_acceleration.tolist())
-    ops.pattern("UniformExcitation", 2, 1, "-accel", 2)
-    ops.rayleigh(a0, 0.0, a1, 0.0)  # mass- and initial-stiffness-proportional
-    ops.constraints("Plain")
-    ops.numberer("Plain")
-    ops.system("BandGeneral")
-    regular = RETRY_LADDER[0]
-    _set_rung(ops, regular, tolerance)
-    ops.integrator("Newmark", 0.5, 0.25)
-    ops.analysis("Transient")
-
-    displacement = np.zeros(n_steps)
-    step = dt / substeps
-    retried_steps, deepest = 0, 0
-    for k in range(1, n_steps):
-        if time.monotonic() > deadline:
-            return nan, "timeout", f"wall-clock limit {time_limit_s:g} s reached at step {k}/{n_steps - 1}"
-        if ops.analyze(substeps, step) != 0:
-            t_target = k * dt
-            for depth, rung in enumerate(RETRY_LADDER[1:], start=1):
-                _set_rung(ops, rung, tolerance)
-                if _advance_to(ops, t_target, substeps * rung.substeps, dt, deadline):
-                    retried_steps += 1
-                    deepest = max(deepest, depth)
-                    break
-            else:
-                if time.monotonic() > deadline:
-                    return nan, "timeout", f"wall-clock limit {time_limit_s:g} s reached at step {k}/{n_steps - 1}"
-                return nan, "failed", (
-                    f"no convergence at step {k} (t = {t_target:.3f} s) after the retry ladder "
-                    f"(down to dt / {substeps * RETRY_LADDER[-1].substeps})"
-                )
-            _set_rung(ops, regular, tolerance)
-        u = ops.nodeDisp(TOP, 1)
-        if not math.isfinite(u):
-            return nan, "failed", f"non-finite displacement at step {k}"
-        if abs(u) > collapse_drift * height:
-            displacement[k] = u
-            displacement[k + 1:] = np.nan
-            return displacement, "collapsed", (
-                f"drift {abs(u) / height:.1%} > collapse limit {collapse_drift:.1%} at t = {k * dt:.2f} s"
-            )
-        displacement[k] = u
-    if retried_steps == 0:
-        return displacement, "ok", ""
-    return displacement, "ok", (
-        f"retry ladder rescued {retried_steps} of {n_steps - 1} steps (deepest rung {deepest}: "
-        f"{RETRY_LADDER[deepest].algorithm[0]}, dt / {substeps * RETRY_LADDER[deepest].substeps})"
-    )
+    return driver.transient(
+        ops, ground_acceleration, dt,
+        build=functools.partial(build, height=height, axial_ratio=axial_ratio, section=section,
+                                geometric_transformation=geometric_transformation),
+        damping=functools.partial(damping_coefficients, axial_ratio=axial_ratio, section=section),
+        numberer="Plain", read=top_displacement,
+        collapse=functools.partial(collapse_reason, height=height, collapse_drift=collapse_drift),
+        time_limit_s=time_limit_s, tolerance=tolerance, substeps=substeps)
 
 
 # --- cyclic pushover ---------------------------------------------------------------------------
@@ -515,8 +410,12 @@ def cyclic_pushover(
     """Quasi-static displacement-controlled cycles at the top under constant gravity.
 
     Args:
-        section, geometric_transformation: the model (see `build`).
+        height: H, m (see `build`).
+        axial_ratio: n (see `build`).
+        section: the model's section (see `build`).
+        geometric_transformation: the model's transformation, a key of `TRANSFORMATIONS` (see `build`).
         drift_amplitudes: peak drift ratios u/H, each run ``cycles`` times (+ then -).
+        cycles: full cycles (+ then -) at each amplitude.
         drift_increment: drift per step.
 
     Returns:

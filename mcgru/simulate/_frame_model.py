@@ -2,7 +2,7 @@
 
 Everything here runs inside one process's global OpenSees domain: call it from a worker process
 (see `mcgru.simulate.frame`), never from two threads. OpenSees is imported lazily
-(`mcgru.simulate._column_model.import_opensees`).
+(`mcgru.simulate._opensees.import_opensees`).
 
 Model (units inside OpenSees: N, m, s, Pa), described with its sources in docs/frame.md:
 
@@ -17,7 +17,8 @@ Model (units inside OpenSees: N, m, s, Pa), described with its sources in docs/f
 * each floor's mass lumped half at each of its two nodes, horizontal only; its weight applied
   at the same nodes first (10 load steps; the beams carry no gravity moment), then uniform
   horizontal excitation with 5 % Rayleigh damping on modes 1 and 2 (mass and initial
-  stiffness), Newmark average acceleration and the column's retry ladder.
+  stiffness), Newmark average acceleration and the retry ladder the column uses too
+  (`mcgru.simulate._opensees`).
 
 A floor's displacement is the mean of its two nodes' horizontal displacements relative to the
 ground; the drift is the largest |inter-storey drift| (u_k − u_{k−1}) / h.
@@ -26,13 +27,15 @@ ground; the drift is the largest |inter-storey drift| (u_k − u_{k−1}) / h.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-import time
 
 import numpy as np
 
 from mcgru.simulate import _column_model as column_model
-from mcgru.simulate._column_model import RETRY_LADDER, ColumnSection, import_opensees, mander_confined
+from mcgru.simulate import _opensees as driver
+from mcgru.simulate._column_model import ColumnSection, mander_confined
+from mcgru.simulate._opensees import import_opensees
 from mcgru.units import G
 
 N_STOREYS = 3
@@ -264,6 +267,22 @@ def rayleigh_coefficients(omega1: float, omega2: float, zeta: float = DAMPING_RA
     return 2 * zeta * omega1 * omega2 / (omega1 + omega2), 2 * zeta / (omega1 + omega2)
 
 
+def damping_coefficients(ops) -> tuple[float, float]:
+    """(a0, a1) of the built frame: `rayleigh_coefficients` at the ω of its first two modes
+    (`periods`: the tangent after gravity)."""
+    omega = 2 * np.pi / periods(ops, 2)
+    return rayleigh_coefficients(omega[0], omega[1])
+
+
+def collapse_reason(floors: np.ndarray, storey_height: float, collapse_drift: float) -> str:
+    """Why floor displacements [N_STOREYS] (m) count as collapsed, `max_storey_drift` >
+    ``collapse_drift``; "" when not."""
+    drift = max_storey_drift(floors, storey_height)
+    if drift > collapse_drift:
+        return f"inter-storey drift {drift:.1%} > collapse limit {collapse_drift:.1%}"
+    return ""
+
+
 def properties(storey_height: float, floor_mass: float, column_depth: float, design: FrameDesign = DESIGN,
                geometric_transformation: str = "pdelta") -> np.ndarray:
     """Periods (s) of modes 1..3 after gravity (the tangent: P-Delta and the concrete under load)."""
@@ -293,70 +312,33 @@ def transient(
     """Build, apply gravity, then integrate the floors' response to one horizontal record.
 
     Args:
+        ops: the OpenSees module (`import_opensees`); `_opensees.transient` builds and integrates the frame in
+            its global domain.
         ground_acceleration: [T] m/s², sample k at t = k·dt (linear between samples).
+        dt: the record's step, s.
+        storey_height: h, the height of every storey, m.
+        floor_mass: each floor's mass, kg (lumped half at each of its two nodes, horizontal only).
+        column_depth: the square columns' depth and width, m.
+        time_limit_s: wall-clock limit of this analysis (the build included), s.
         collapse_drift: max |inter-storey drift| beyond which the analysis stops as "collapsed".
-        others: as `_column_model.transient`; ``gravity`` as `build`.
+        tolerance: NormDispIncr tolerance, m.
+        substeps: integration steps per record step (the excitation is linear in between).
+        design: what the inputs leave fixed (`FrameDesign`).
+        geometric_transformation: the columns' transformation, a key of `TRANSFORMATIONS`.
+        gravity: apply the floors' weight first, as `build`.
 
     Returns:
         (floor displacements [T, N_STOREYS] m relative to the ground, row 0 = 0: whole when
         "ok"; up to and including the first step past the collapse drift when "collapsed", NaN
         after; all NaN when "failed" or "timeout"; status; reason, as the column's).
     """
-    deadline = time.monotonic() + time_limit_s
-    n_steps = ground_acceleration.shape[0]
-    nan = np.full((n_steps, N_STOREYS), np.nan)
-    try:
-        build(ops, storey_height, floor_mass, column_depth, design, geometric_transformation, gravity)
-    except RuntimeError as err:
-        return nan, "failed", str(err)
-    omega = 2 * np.pi / periods(ops, 2)
-    a0, a1 = rayleigh_coefficients(omega[0], omega[1])
-
-    ops.timeSeries("Path", 2, "-dt", dt, "-values", *ground_acceleration.tolist())
-    ops.pattern("UniformExcitation", 2, 1, "-accel", 2)
-    ops.rayleigh(a0, 0.0, a1, 0.0)
-    ops.constraints("Plain")
-    ops.numberer("RCM")
-    ops.system("BandGeneral")
-    regular = RETRY_LADDER[0]
-    column_model._set_rung(ops, regular, tolerance)
-    ops.integrator("Newmark", 0.5, 0.25)
-    ops.analysis("Transient")
-
-    floors = np.zeros((n_steps, N_STOREYS))
-    step = dt / substeps
-    retried_steps, deepest = 0, 0
-    for k in range(1, n_steps):
-        if time.monotonic() > deadline:
-            return nan, "timeout", f"wall-clock limit {time_limit_s:g} s reached at step {k}/{n_steps - 1}"
-        if ops.analyze(substeps, step) != 0:
-            t_target = k * dt
-            for depth, rung in enumerate(RETRY_LADDER[1:], start=1):
-                column_model._set_rung(ops, rung, tolerance)
-                if column_model._advance_to(ops, t_target, substeps * rung.substeps, dt, deadline):
-                    retried_steps += 1
-                    deepest = max(deepest, depth)
-                    break
-            else:
-                if time.monotonic() > deadline:
-                    return nan, "timeout", f"wall-clock limit {time_limit_s:g} s reached at step {k}/{n_steps - 1}"
-                return nan, "failed", (
-                    f"no convergence at step {k} (t = {t_target:.3f} s) after the retry ladder "
-                    f"(down to dt / {substeps * RETRY_LADDER[-1].substeps})")
-            column_model._set_rung(ops, regular, tolerance)
-        floors[k] = floor_displacements(ops)
-        if not np.all(np.isfinite(floors[k])):
-            return nan, "failed", f"non-finite displacement at step {k}"
-        drift = max_storey_drift(floors[k], storey_height)
-        if drift > collapse_drift:
-            floors[k + 1:] = np.nan
-            return floors, "collapsed", (
-                f"inter-storey drift {drift:.1%} > collapse limit {collapse_drift:.1%} at t = {k * dt:.2f} s")
-    if retried_steps == 0:
-        return floors, "ok", ""
-    return floors, "ok", (
-        f"retry ladder rescued {retried_steps} of {n_steps - 1} steps (deepest rung {deepest}: "
-        f"{RETRY_LADDER[deepest].algorithm[0]}, dt / {substeps * RETRY_LADDER[deepest].substeps})")
+    return driver.transient(
+        ops, ground_acceleration, dt,
+        build=functools.partial(build, storey_height=storey_height, floor_mass=floor_mass, column_depth=column_depth,
+                                design=design, geometric_transformation=geometric_transformation, gravity=gravity),
+        damping=damping_coefficients, numberer="RCM", read=floor_displacements,
+        collapse=functools.partial(collapse_reason, storey_height=storey_height, collapse_drift=collapse_drift),
+        time_limit_s=time_limit_s, tolerance=tolerance, substeps=substeps, response_shape=(N_STOREYS,))
 
 
 def pushover(storey_height: float, floor_mass: float, column_depth: float, roof_drift: float = 0.04,

@@ -60,7 +60,9 @@ def simulate(
         mass: [n_s] or scalar, kg (> 0).
         stiffness: [n_s] or scalar initial stiffness k, N/m (> 0).
         damping_ratio: [n_s] or scalar ζ (>= 0); c = 2ζ√(k m).
-        alpha, beta, n: hysteresis parameters of eq. (12) (f in kN); n >= 1, α + β > 0.
+        alpha: α, hysteresis parameter of eq. (12) (f in kN); α + β > 0.
+        beta: β, hysteresis parameter of eq. (12) (f in kN); α + β > 0.
+        n: n, the exponent of eq. (12) (f in kN); n >= 1.
         substeps: RK4 sub-steps per dt (>= 1).
         return_force: also return the restoring force.
 

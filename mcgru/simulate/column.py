@@ -19,7 +19,7 @@ OpenSees is imported only in those workers (and by `properties` / `cyclic_pushov
 one model in the calling process): ``import mcgru`` never loads it.
 
 Statuses: "ok"; "collapsed" (|drift| > ``collapse_drift``); "failed" (no convergence after the
-retry ladder `_column_model.RETRY_LADDER`, gravity not converging, or worker processes dying twice
+retry ladder `_opensees.RETRY_LADDER`, gravity not converging, or worker processes dying twice
 while it ran);
 "timeout" (``time_limit_s`` reached). A collapsed analysis keeps its history up to and including
 the first step past the collapse drift (NaN after); failed and timed-out rows are all NaN, never
@@ -83,8 +83,10 @@ def properties(height: float, axial_ratio: float, *, section=None,
     """Mass, initial lateral stiffness and natural frequency of one column, from the model.
 
     Args:
-        height: column height H (m), > 0. axial_ratio: n = P / (f'c A_g), in (0, 1).
-        section, geometric_transformation: model options (module docstring).
+        height: column height H (m), > 0.
+        axial_ratio: n = P / (f'c A_g), in (0, 1).
+        section: a `ColumnSection`, a mapping of its fields, or None (Ang et al. No. 3; module docstring).
+        geometric_transformation: "pdelta" (the default) or "linear" (module docstring).
 
     Returns:
         (mass = P / g in kg, k = m ω₁² in N/m from the tangent after gravity, f = ω₁ / 2π in Hz).
@@ -202,15 +204,18 @@ def simulate(
 
     Args:
         ground_acceleration: [n, T] m/s², sample k at t = k·dt (linear in between).
-        dt: s. height: [n] or scalar, m. axial_ratio: [n] or scalar, n = P / (f'c A_g) in (0, 1).
-        workers: worker processes (default the cores this process may use, `mcgru.cores`; at most n).
+        dt: the records' step, s.
+        height: [n] or scalar, m.
+        axial_ratio: [n] or scalar, n = P / (f'c A_g) in (0, 1).
+        workers: worker processes (default the cores this process may use, `mcgru.platform.cores`; at most n).
         time_limit_s: wall-clock limit per analysis (s); 0 makes every analysis "timeout".
         progress: None -> a tqdm bar with ETA when n >= 4; False -> none; a tqdm-like object
             (its ``update(1)`` is called per analysis); or a callable ``progress(done, total)``.
         collapse_drift: |u| / H beyond which an analysis stops as "collapsed".
         tolerance: NormDispIncr tolerance of the Newton iterations (m); the retry ladder relaxes
             it at most tenfold, so an unreachable value (e.g. 1e-300) plants a "failed" case.
-        section, geometric_transformation: model options (module docstring).
+        section: a `ColumnSection`, a mapping of its fields, or None (Ang et al. No. 3; module docstring).
+        geometric_transformation: "pdelta" (the default) or "linear" (module docstring).
 
     Returns:
         ColumnResult(displacement [n, T] float64 m relative to the base with x[:, 0] = 0; a
@@ -262,7 +267,8 @@ SIMULATOR = Simulator(
     responses=(Response("displacement", "m"),),  # of the top, relative to the base
     drift=Drift("displacement", "height"),
     simulate_iter=simulate_iter, derive=features, model_options=MODEL_OPTIONS,
-    sources=("mcgru.simulate.column", "mcgru.simulate._column_model", "mcgru.simulate._inputs"),
+    sources=("mcgru.simulate.column", "mcgru.simulate._column_model", "mcgru.simulate._opensees",
+             "mcgru.simulate._inputs"),
     distributed=True,
     examples={"height": (1.6, 2.1), "axial_ratio": (0.38, 0.15)},  # Table 10's test columns 1 and 3
     example_pga_g=0.3, batched=False)

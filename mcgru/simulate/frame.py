@@ -13,8 +13,9 @@ batch interface:
 
 Analyses run in worker processes through `mcgru.simulate.runner` exactly as the column's
 (statuses "ok", "collapsed" (max |inter-storey drift| > ``collapse_drift``), "failed",
-"timeout"; the column's retry ladder). OpenSees is imported only in those workers and by
-`properties` / `pushover`, which build one model in the calling process.
+"timeout"; the retry ladder the column uses too, `_opensees.RETRY_LADDER`). OpenSees is
+imported only in those workers and by `properties` / `pushover`, which build one model in the
+calling process.
 
 Model options: ``section`` (a `FrameDesign` or a mapping of its fields, the ``section`` of
 `configs/structures/frame.yaml`; None: the defaults) and ``geometric_transformation`` of the
@@ -134,7 +135,7 @@ SIMULATOR = Simulator(
            Drift("floor_3", "storey_height", below="floor_2")),  # the largest |inter-storey drift|
     simulate_iter=simulate_iter, derive=features, model_options=MODEL_OPTIONS,
     sources=("mcgru.simulate.frame", "mcgru.simulate._frame_model", "mcgru.simulate._column_model",
-             "mcgru.simulate._inputs"),
+             "mcgru.simulate._opensees", "mcgru.simulate._inputs"),
     distributed=True,
     examples={"storey_height": (3.5, 3.0), "floor_mass": (50e3, 40e3), "column_depth": (0.5, 0.45)},
     example_pga_g=0.3, batched=False)

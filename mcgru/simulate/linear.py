@@ -24,7 +24,9 @@ def _first_order_hold_coefficients(omega: np.ndarray, zeta: np.ndarray, dt: floa
     """Exact recurrence coefficients for piecewise-linear input.
 
     Args:
-        omega: [n] natural circular frequencies (rad/s); zeta: [n] damping ratios; dt (s).
+        omega: [n] natural circular frequencies (rad/s).
+        zeta: [n] damping ratios.
+        dt: sample interval (s).
 
     Returns:
         phi [n, 2, 2], b0 [n, 2], b1 [n, 2] with s_{k+1} = phi s_k + b0 u_k + b1 u_{k+1}.

@@ -6,11 +6,11 @@ The simulator gives an *analysis*, a module-level (picklable) function run in a 
     analysis(ground_acceleration [T] m/s², dt s, structure {input: float}, **options)
         -> (responses [T, R] (or [T] for one response), status, reason)
 
-with its own time limit per step and, where it has one, its own retry ladder (the column's
-`mcgru.simulate._column_model.RETRY_LADDER`): the runner sees only the outcome. `run` submits one
-analysis per row of ``structure`` ({input: [n]}) and yields (row, responses, status, reason) as
-each completes, exactly once per row, in any order, so the dataset build saves its resumable
-parts as they come.
+with its own time limit per step and, where it has one, its own retry ladder (the OpenSees
+models' `mcgru.simulate._opensees.RETRY_LADDER`): the runner sees only the outcome. `run`
+submits one analysis per row of ``structure`` ({input: [n]}) and yields (row, responses, status,
+reason) as each completes, exactly once per row, in any order, so the dataset build saves its
+resumable parts as they come.
 
 * Local pool (``ProcessPoolExecutor``, "spawn" context: a calling script needs
   ``if __name__ == "__main__":``), one analysis per task; ``init()`` runs once in each worker
@@ -35,7 +35,7 @@ from collections.abc import Callable, Iterator, Mapping
 
 import numpy as np
 
-from mcgru.cores import usable_cores
+from mcgru.platform.cores import usable_cores
 
 WATCHDOG_GRACE_S = 30.0
 """A worker still busy with one analysis this long after its time limit is killed; the analysis
@@ -52,11 +52,15 @@ def run(analysis: Callable, ground_acceleration: np.ndarray, dt: float, structur
     Args:
         analysis: see the module docstring; ``options`` are passed to it as keywords.
         ground_acceleration: [n, T] m/s², checked by the simulator.
+        dt: the records' sample interval (s), passed to every analysis.
         structure: {input name: [n]}, one structure per row.
+        options: the analysis' keyword arguments, the same for every row.
         time_limit_s: the analysis' own wall-clock limit (s); the watchdog acts
             `WATCHDOG_GRACE_S` after it.
-        workers: local worker processes (default the cores this process may use, `mcgru.cores`;
+        workers: local worker processes (default the cores this process may use, `mcgru.platform.cores`;
             at most n); unused with a scheduler.
+        scheduler: None (the local pool), or a Dask distributed scheduler's address (``tcp://host:8786``) or a
+            `distributed.Client` (`mcgru.simulate._dask`).
         init: run once in every worker process before its first analysis.
 
     Returns:

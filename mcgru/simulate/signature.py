@@ -78,7 +78,8 @@ class Feature:
     def __post_init__(self):
         _check_name("feature", self.name)
         if self.scaling not in SCALINGS:
-            raise ValueError(f"feature {self.name}: scaling {self.scaling!r} is not valid; valid: {', '.join(SCALINGS)}")
+            raise ValueError(f"feature {self.name}: scaling {self.scaling!r} is not valid; "
+                             f"valid: {', '.join(SCALINGS)}")
 
 
 @dataclasses.dataclass(frozen=True)

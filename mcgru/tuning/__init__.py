@@ -5,8 +5,8 @@ parameters applied as config overrides; it returns the validation metric (`val/l
 epoch's value, by default). TPE samples; a median or Hyperband pruner stops poor trials, fed once
 per epoch by optuna-integration's Lightning pruning callback.
 
-Studies live in an Optuna RDB storage: an SQLite file, `<home>/mlruns/optuna.db`, by default (`mcgru.home`), or a
-PostgreSQL database that processes on several machines share (Optuna's distributed mode).
+Studies live in an Optuna RDB storage: an SQLite file, `<home>/mlruns/optuna.db`, by default (`mcgru.platform.home`),
+or a PostgreSQL database that processes on several machines share (Optuna's distributed mode).
 `n_trials` is the study's total, over every process on every machine and all states: the
 storage creates a trial only under a lock shared by all of them, after counting the study's
 trials (`mcgru.tuning.storage`); raising `n_trials` adds trials to an existing study.

@@ -11,8 +11,8 @@ import optuna
 import pandas as pd
 import yaml
 
-from mcgru import masking, terminal
 from mcgru.config import merge, nest
+from mcgru.platform import masking
 from mcgru.tuning.storage import default_storage, load_study
 
 
@@ -38,7 +38,8 @@ def write_tuned_config(study: optuna.Study, path: str | Path, storage: str, *, f
         + ("; make train TUNED=1 at the paper preset, as `make tune` studies on quick" if preset == "quick" else "")
         + ").\n"
     )
-    path.write_text(header + yaml.safe_dump(functools.reduce(merge, (nest(k, v) for k, v in best.params.items()), {}), sort_keys=True))
+    path.write_text(header + yaml.safe_dump(functools.reduce(merge, (nest(k, v) for k, v in best.params.items()), {}),
+                                            sort_keys=True))
     return path
 
 
@@ -66,8 +67,11 @@ def summary_table(study_name: str, storage: str | None = None, top: int = 10) ->
     metric = study.user_attrs.get("metric", "value")
     factor, column = 1.0, metric
     if "metric" in study.user_attrs:  # its unit as `mcgru train` prints it: val/mae in mm
-        factor, unit = terminal.metric_display(metric)
-        column = f"{metric} ({unit})"
+        from mcgru.evaluation.metrics import metric_display
+        from mcgru.units import heading
+
+        factor, unit = metric_display(metric)
+        column = heading(metric, unit)
     rows = []
     for trial in trials[:top]:
         duration = trial.duration.total_seconds() if trial.duration is not None else None

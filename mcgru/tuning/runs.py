@@ -12,8 +12,10 @@ import optuna
 from mlflow.exceptions import MlflowException
 from optuna.trial import TrialState
 
-from mcgru import descriptions, masking, tracking
+from mcgru import tracking
 from mcgru.config import Config, TrackingConfig
+from mcgru.platform import masking
+from mcgru.tracking import descriptions
 
 PARENT_RUNS_ATTR = "mlflow_parent_runs"
 _log = logging.getLogger("mcgru.tuning")

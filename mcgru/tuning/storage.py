@@ -50,7 +50,7 @@ import optuna
 import sqlalchemy
 from sqlalchemy.engine import make_url
 
-from mcgru import home, locking, masking
+from mcgru.platform import home, locking, masking
 
 HEARTBEAT_S = 60
 """Default heartbeat interval of a running trial (s); a trial silent for 3 x this is FAIL."""
@@ -338,6 +338,7 @@ def open_storage(url: str, *, budget: int | None = None, deadline: float | None 
     a PostgreSQL server that is away is waited for, up to `wait_s`.
 
     Args:
+        url: the storage's SQLAlchemy URL, SQLite (``sqlite:///<file>``) or PostgreSQL (``postgresql://...``).
         budget: the study's total number of trials (see the module docstring); None: no limit.
         deadline: the study's time budget's end (Unix time, s; `share_deadline`); None: no limit.
         min_trial_s: no trial starts with less than this left before `deadline` (s).
@@ -395,7 +396,7 @@ def default_study_name(case: str, model: str, preset: str) -> str:
 
 
 def default_storage(storage: str | None = None) -> str:
-    """``storage``, else the home's SQLite file, ``sqlite:///<home>/mlruns/optuna.db`` (`mcgru.home`)."""
+    """``storage``, else the home's SQLite file, ``sqlite:///<home>/mlruns/optuna.db`` (`mcgru.platform.home`)."""
     return storage or home.optuna_storage_uri()
 
 

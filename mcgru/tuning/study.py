@@ -20,15 +20,26 @@ import optuna
 import torch
 from optuna.trial import TrialState
 
-from mcgru import home, masking, resources, tracking, training
+from mcgru import tracking, training
+from mcgru.platform import home, masking, resources
 from mcgru.tuning.objective import Job, Objective, worker_name
 from mcgru.tuning.plots import log_history, log_plots
 from mcgru.tuning.results import state_counts, write_tuned_config
 from mcgru.tuning.runs import best_trial, keep_best_checkpoint, mark_stale_trial, parent_run, study_tags
 from mcgru.tuning.space import load_search_space, make_pruner
-from mcgru.tuning.storage import (HEARTBEAT_S, MIN_TRIAL_S, STORAGE_WAIT_S, TimeBudget, TrialBudgetSpent,
-                                  default_storage, default_study_name, open_storage, share_deadline,
-                                  time_budget_spent, utc_text)
+from mcgru.tuning.storage import (
+    HEARTBEAT_S,
+    MIN_TRIAL_S,
+    STORAGE_WAIT_S,
+    TimeBudget,
+    TrialBudgetSpent,
+    default_storage,
+    default_study_name,
+    open_storage,
+    share_deadline,
+    time_budget_spent,
+    utc_text,
+)
 
 _log = logging.getLogger("mcgru.tuning")
 
@@ -171,6 +182,169 @@ class StudyResult:
     crashed_workers: list[str]  # names of worker processes that died (not trials that failed)
 
 
+def _check_arguments(n_trials, timeout_s, workers, heartbeat_s, min_trial_s, storage_wait_s) -> None:
+    """`ValueError` for a missing budget or a bad count or duration among `tune`'s arguments."""
+    if n_trials is None and timeout_s is None:
+        raise ValueError("give n_trials, timeout_s or both: the study needs a budget")
+    if n_trials is not None and int(n_trials) < 1:
+        raise ValueError(f"n_trials must be >= 1, got {n_trials}")
+    if not min_trial_s > 0:
+        raise ValueError(f"min_trial_s (--min-trial-time) must be > 0 s, got {min_trial_s}")
+    if timeout_s is not None and not (math.isfinite(timeout_s) and timeout_s >= min_trial_s):
+        raise ValueError(f"timeout_s (--timeout) must be a number of seconds >= min_trial_s "
+                         f"(--min-trial-time, {min_trial_s:g} s: no trial could start), got {timeout_s}")
+    if int(workers) < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if int(heartbeat_s) < 1:
+        raise ValueError(f"heartbeat_s must be >= 1, got {heartbeat_s}")
+    if not (math.isfinite(storage_wait_s) and storage_wait_s >= 0):
+        raise ValueError(f"storage_wait_s (--storage-wait) must be a number of seconds >= 0, got {storage_wait_s}")
+
+
+def _space_and_config(case: str, model: str, preset: str, overrides: tuple[str, ...], search_space):
+    """The search space and the trials' base config (one device, `overrides` applied); `ValueError` for
+    a config on several devices, bad pruner options or searched parameters that are no config keys."""
+    space = load_search_space(model, search_space)
+    config = training.load_config(case, model, preset, ["trainer.devices=1", *overrides])  # not one per core
+    if config.trainer.devices != 1 or config.trainer.strategy != "auto":
+        raise ValueError(
+            "tuning trains each trial on one device (trainer.devices=1, trainer.strategy=auto); "
+            f"got devices={config.trainer.devices!r}, "
+            f"strategy={config.trainer.strategy!r}: run trials side by side with --workers"
+        )
+    make_pruner(space.pruner, config.trainer.max_epochs)  # bad pruner options: ValueError
+    missing = [key for key in space.parameters if key not in config.flat()]
+    if missing:
+        raise ValueError(f"search space parameter(s) {missing} are not training-config keys")
+    return space, config
+
+
+def _checked_study_name(study_name: str) -> str:
+    """`study_name`; `ValueError` when it is empty or holds a quote or a backslash."""
+    if not study_name or set(study_name) & set("'\"\\"):
+        raise ValueError(f"study name {study_name!r} must be non-empty, without quotes or '\\'")
+    return study_name
+
+
+def _open_study(backend, study_name: str, space, config, identity: dict[str, str]) -> tuple[optuna.Study, int]:
+    """The study `study_name` of `backend` and the number of trials it held before; a new one records
+    `identity` and starts from the config's baseline; `ValueError` for one made for another identity."""
+    study = optuna.create_study(
+        study_name=study_name, storage=backend, direction=space.direction, load_if_exists=True,
+    )
+    n_before = len(study.trials)  # trials of earlier calls (the baseline below is this call's)
+    if not study.user_attrs:
+        for key, value in identity.items():
+            study.set_user_attr(key, value)
+        default = baseline_params(config, space)
+        if default and not study.trials:  # a new study starts from the config it would beat
+            study.enqueue_trial(default, user_attrs={"baseline": True})
+    recorded = {key: study.user_attrs.get(key) for key in identity}
+    if recorded != identity or study.direction.name.lower() != space.direction:
+        raise ValueError(
+            f"study {study_name!r} was made for {recorded} ({study.direction.name.lower()}), "
+            f"not {identity} ({space.direction}): choose another --study name"
+        )
+    return study, n_before
+
+
+def _share_budget(backend, study_name: str, timeout_s: float | None, min_trial_s: float) -> TimeBudget | None:
+    """The study's time budget, this call's or the one it joins (`share_deadline`), printed; None
+    without `timeout_s`."""
+    if timeout_s is None:
+        return None
+    budget = share_deadline(backend, backend.get_study_id_from_name(study_name), float(timeout_s),
+                            min_trial_s)
+    print(_describe(budget, float(timeout_s)), flush=True)
+    return budget
+
+
+def _start_parent_run(study: optuna.Study, backend, config, space, storage: str) -> tuple[str, Any, str]:
+    """The study's MLflow parent run with the search space and the trials' fidelity logged: its id,
+    the tracking client and the fidelity line."""
+    parent_run_id = parent_run(study, backend, config, study_tags(study, storage))
+    client = tracking.Store.from_config(config).client()
+    client.log_text(parent_run_id, space.source, "search_space.yaml")
+    trained_on = fidelity(config, space)
+    client.set_tag(parent_run_id, "optuna.fidelity", trained_on)
+    return parent_run_id, client, trained_on
+
+
+def _reload(job: Job) -> optuna.Study:
+    """`job`'s study as the storage holds it now, the trials of killed processes marked FAIL."""
+    study = optuna.load_study(study_name=job.study_name, storage=_open(job))
+    _fail_stale_trials(study)
+    return study
+
+
+def _run_trials(job: Job, seed: int, workers: int, client) -> list[str]:
+    """Run `workers` workers, no more than the trials left to `job.n_trials`, each with its share
+    of torch's threads; returns crashed workers' names. Ctrl-C marks the parent run KILLED."""
+    study = _reload(job)  # those of a killed process: FAIL now, not when a trial starts
+    if job.n_trials is not None:
+        workers = min(int(workers), max(0, job.n_trials - len(study.trials)))
+    if not workers:
+        return []
+    job = dataclasses.replace(job, threads=max(1, torch.get_num_threads() // workers))
+    seeds = worker_seeds(seed, len(study.trials), workers, process_key())
+    try:
+        return _run_workers(job, seeds, multiprocessing.get_context("spawn"))
+    except KeyboardInterrupt:
+        client.set_terminated(job.parent_run_id, status="KILLED")
+        raise
+
+
+def _tag_end(study: optuna.Study, job: Job, budget: TimeBudget | None, client, stopped_by: str) -> None:
+    """The parent run's tags on the study's trials, budgets and what stopped it."""
+    for key, value in {
+        "optuna.n_trials": len(study.trials),
+        "optuna.max_trials": "none" if job.n_trials is None else job.n_trials,
+        "optuna.timeout_s": "none" if budget is None else f"{budget.timeout_s:g}",
+        "optuna.deadline": "none" if budget is None else utc_text(budget.deadline),
+        "optuna.stopped_by": stopped_by,
+    }.items():
+        client.set_tag(job.parent_run_id, key, str(value))
+
+
+def _keep_best(study: optuna.Study, best, job: Job, budget: TimeBudget | None, client, trained_on: str,
+               tuned_dir) -> Path:
+    """Keep the best trial's checkpoint, write its parameters to the tuned file and log both to the
+    parent run; returns the tuned file's path."""
+    keep_best_checkpoint(study, client)
+    tuned_path = home.tuned_path(job.case, job.model, job.preset, tuned_dir)
+    write_tuned_config(study, tuned_path, job.storage, fidelity=trained_on,
+                       budget=_budget_text(job, budget))
+    client.log_artifact(job.parent_run_id, str(tuned_path), "tuned")
+    client.log_metric(job.parent_run_id, "optuna.best_value", best.value)
+    client.set_tag(job.parent_run_id, "optuna.best_trial", str(best.number))
+    return tuned_path
+
+
+def _finish(job: Job, budget: TimeBudget | None, client, trained_on: str, tuned_dir, crashed: list[str],
+            n_before: int) -> StudyResult:
+    """Log the study's plots, history, end tags and best trial to the parent run and end that run
+    unless other processes still run trials under it; `tune`'s result."""
+    study = _reload(job)
+    plots = log_plots(study, client, job.parent_run_id)
+    log_history(study, client, job.parent_run_id)
+    stopped_by = _stopped_by(job, len(study.trials))
+    _tag_end(study, job, budget, client, stopped_by)
+    best = best_trial(study)
+    tuned_path = None if best is None else _keep_best(study, best, job, budget, client, trained_on, tuned_dir)
+    unfinished = study.get_trials(deepcopy=False, states=(TrialState.RUNNING, TrialState.WAITING))
+    if crashed or not unfinished:  # else other processes still run trials under this parent
+        client.set_terminated(job.parent_run_id, status="FAILED" if crashed else "FINISHED")
+    return StudyResult(
+        study_name=job.study_name, storage=masking.masked(job.storage), parent_run_id=job.parent_run_id,
+        n_trials=len(study.trials), added_trials=len(study.trials) - n_before,
+        states=state_counts(study.trials),
+        deadline=None if budget is None else utc_text(budget.deadline), stopped_by=stopped_by,
+        best_value=None if best is None else best.value,
+        best_params=None if best is None else dict(best.params),
+        tuned_path=tuned_path, plots=plots, crashed_workers=crashed,
+    )
+
+
 def tune(
     case: str,
     model: str,
@@ -192,7 +366,7 @@ def tune(
     processes on this machine until the study holds `n_trials` trials, counted over every
     process on every machine that shares the storage and over all states, or its time budget
     is spent, whichever comes first; then log plots and the best checkpoint and write the best
-    parameters to `<tuned_dir>/<case>-<model>-<preset>.yaml` (`mcgru.home.tuned_path`; default
+    parameters to `<tuned_dir>/<case>-<model>-<preset>.yaml` (`mcgru.platform.home.tuned_path`; default
     `<home>/tuned`). A study that holds `n_trials` already runs none. ``storage``: the Optuna
     RDB URL (None: `default_storage`, the home's SQLite file).
 
@@ -206,68 +380,17 @@ def tune(
     call fails (s); running trials wait for it and go on (`mcgru.tuning.storage`).
     Raises `ValueError` for bad arguments, before any training.
     """
-    if n_trials is None and timeout_s is None:
-        raise ValueError("give n_trials, timeout_s or both: the study needs a budget")
-    if n_trials is not None and int(n_trials) < 1:
-        raise ValueError(f"n_trials must be >= 1, got {n_trials}")
-    if not min_trial_s > 0:
-        raise ValueError(f"min_trial_s (--min-trial-time) must be > 0 s, got {min_trial_s}")
-    if timeout_s is not None and not (math.isfinite(timeout_s) and timeout_s >= min_trial_s):
-        raise ValueError(f"timeout_s (--timeout) must be a number of seconds >= min_trial_s "
-                         f"(--min-trial-time, {min_trial_s:g} s: no trial could start), got {timeout_s}")
-    if int(workers) < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
-    if int(heartbeat_s) < 1:
-        raise ValueError(f"heartbeat_s must be >= 1, got {heartbeat_s}")
-    if not (math.isfinite(storage_wait_s) and storage_wait_s >= 0):
-        raise ValueError(f"storage_wait_s (--storage-wait) must be a number of seconds >= 0, got {storage_wait_s}")
+    _check_arguments(n_trials, timeout_s, workers, heartbeat_s, min_trial_s, storage_wait_s)
     overrides = tuple(overrides)
     storage = default_storage(storage)
-    space = load_search_space(model, search_space)
-    config = training.load_config(case, model, preset, ["trainer.devices=1", *overrides])  # not one per core
-    if config.trainer.devices != 1 or config.trainer.strategy != "auto":
-        raise ValueError(
-            "tuning trains each trial on one device (trainer.devices=1, trainer.strategy=auto); "
-            f"got devices={config.trainer.devices!r}, "
-            f"strategy={config.trainer.strategy!r}: run trials side by side with --workers"
-        )
-    make_pruner(space.pruner, config.trainer.max_epochs)  # bad pruner options: ValueError
-    missing = [key for key in space.parameters if key not in config.flat()]
-    if missing:
-        raise ValueError(f"search space parameter(s) {missing} are not training-config keys")
-    study_name = study_name or default_study_name(case, model, preset)
-    if not study_name or set(study_name) & set("'\"\\"):
-        raise ValueError(f"study name {study_name!r} must be non-empty, without quotes or '\\'")
+    space, config = _space_and_config(case, model, preset, overrides, search_space)
+    study_name = _checked_study_name(study_name or default_study_name(case, model, preset))
     backend = open_storage(storage, heartbeat_s=heartbeat_s, wait_s=storage_wait_s)
-    study = optuna.create_study(
-        study_name=study_name, storage=backend, direction=space.direction, load_if_exists=True,
-    )
-    n_before = len(study.trials)  # trials of earlier calls (the baseline below is this call's)
     identity = {"case": case, "model": model, "preset": preset, "metric": space.metric}
-    if not study.user_attrs:
-        for key, value in identity.items():
-            study.set_user_attr(key, value)
-        default = baseline_params(config, space)
-        if default and not study.trials:  # a new study starts from the config it would beat
-            study.enqueue_trial(default, user_attrs={"baseline": True})
-    recorded = {key: study.user_attrs.get(key) for key in identity}
-    if recorded != identity or study.direction.name.lower() != space.direction:
-        raise ValueError(
-            f"study {study_name!r} was made for {recorded} ({study.direction.name.lower()}), "
-            f"not {identity} ({space.direction}): choose another --study name"
-        )
-    budget = None
-    if timeout_s is not None:
-        budget = share_deadline(backend, backend.get_study_id_from_name(study_name), float(timeout_s),
-                                min_trial_s)
-        print(_describe(budget, float(timeout_s)), flush=True)
+    study, n_before = _open_study(backend, study_name, space, config, identity)
+    budget = _share_budget(backend, study_name, timeout_s, min_trial_s)
     training.datamodule(config).prepare_data()  # build the dataset once, before the workers
-    parent_run_id = parent_run(study, backend, config, study_tags(study, storage))
-    client = tracking.Store.from_config(config).client()
-    client.log_text(parent_run_id, space.source, "search_space.yaml")
-    trained_on = fidelity(config, space)
-    client.set_tag(parent_run_id, "optuna.fidelity", trained_on)
-
+    parent_run_id, client, trained_on = _start_parent_run(study, backend, config, space, storage)
     job = Job(
         case=case, model=model, preset=preset, overrides=overrides,
         search_space=str(Path(search_space) if search_space else resources.config_path("search_space.yaml")),
@@ -276,52 +399,5 @@ def tune(
         deadline=None if budget is None else budget.deadline, min_trial_s=float(min_trial_s),
         heartbeat_s=int(heartbeat_s), storage_wait_s=float(storage_wait_s),
     )
-    study = optuna.load_study(study_name=study_name, storage=_open(job))
-    _fail_stale_trials(study)  # those of a killed process: FAIL now, not when a trial starts
-    if n_trials is not None:
-        workers = min(int(workers), max(0, int(n_trials) - len(study.trials)))
-    crashed = []
-    if workers:
-        job = dataclasses.replace(job, threads=max(1, torch.get_num_threads() // workers))
-        seeds = worker_seeds(space.seed, len(study.trials), workers, process_key())
-        try:
-            crashed = _run_workers(job, seeds, multiprocessing.get_context("spawn"))
-        except KeyboardInterrupt:
-            client.set_terminated(parent_run_id, status="KILLED")
-            raise
-
-    study = optuna.load_study(study_name=study_name, storage=_open(job))
-    _fail_stale_trials(study)
-    plots = log_plots(study, client, parent_run_id)
-    log_history(study, client, parent_run_id)
-    stopped_by = _stopped_by(job, len(study.trials))
-    for key, value in {
-        "optuna.n_trials": len(study.trials),
-        "optuna.max_trials": "none" if job.n_trials is None else job.n_trials,
-        "optuna.timeout_s": "none" if budget is None else f"{budget.timeout_s:g}",
-        "optuna.deadline": "none" if budget is None else utc_text(budget.deadline),
-        "optuna.stopped_by": stopped_by,
-    }.items():
-        client.set_tag(parent_run_id, key, str(value))
-    best = best_trial(study)
-    tuned_path = None
-    if best is not None:
-        keep_best_checkpoint(study, client)
-        tuned_path = home.tuned_path(case, model, preset, tuned_dir)
-        write_tuned_config(study, tuned_path, storage, fidelity=trained_on,
-                           budget=_budget_text(job, budget))
-        client.log_artifact(parent_run_id, str(tuned_path), "tuned")
-        client.log_metric(parent_run_id, "optuna.best_value", best.value)
-        client.set_tag(parent_run_id, "optuna.best_trial", str(best.number))
-    unfinished = study.get_trials(deepcopy=False, states=(TrialState.RUNNING, TrialState.WAITING))
-    if crashed or not unfinished:  # else other processes still run trials under this parent
-        client.set_terminated(parent_run_id, status="FAILED" if crashed else "FINISHED")
-    return StudyResult(
-        study_name=study_name, storage=masking.masked(storage), parent_run_id=parent_run_id,
-        n_trials=len(study.trials), added_trials=len(study.trials) - n_before,
-        states=state_counts(study.trials),
-        deadline=None if budget is None else utc_text(budget.deadline), stopped_by=stopped_by,
-        best_value=None if best is None else best.value,
-        best_params=None if best is None else dict(best.params),
-        tuned_path=tuned_path, plots=plots, crashed_workers=crashed,
-    )
+    crashed = _run_trials(job, space.seed, workers, client)
+    return _finish(job, budget, client, trained_on, tuned_dir, crashed, n_before)

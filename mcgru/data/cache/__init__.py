@@ -16,8 +16,15 @@ No torch here: `mcgru data` stays quick.
 """
 
 from mcgru.data.cache.build import build_dataset, find_dataset, find_or_build
-from mcgru.data.cache.layout import (CONTENT_DIGEST_ATTR, FORMAT_VERSION, KEPT_STATUS, STATUS, content_digest,
-                                     valid_steps, verify)
+from mcgru.data.cache.layout import (
+                                     CONTENT_DIGEST_ATTR,
+                                     FORMAT_VERSION,
+                                     KEPT_STATUS,
+                                     STATUS,
+                                     content_digest,
+                                     valid_steps,
+                                     verify,
+)
 from mcgru.data.cache.paths import DATA_DIR_ENV, resolve_data_dir
 from mcgru.data.cache.summary import OUTCOMES, format_summary, load_summary, outcomes, summarize
 

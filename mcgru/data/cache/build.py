@@ -1,7 +1,7 @@
 """Find or build a dataset: one writer at a time, resumable, published only when complete.
 
 One writer per dataset: a build holds the inter-process lock ``<case>-<preset>[-<variant>].lock``
-in the data directory (`mcgru.locking`), taken before the records are prepared; another process
+in the data directory (`mcgru.platform.locking`), taken before the records are prepared; another process
 asking for the same dataset meanwhile waits ("waiting for the build of X by pid N") and then
 finds the finished file; the lock of a process that died is taken over, resuming from its saved
 parts.
@@ -37,14 +37,22 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from mcgru import locking
 from mcgru.data import cases
 from mcgru.data.cache.hashing import dataset_digest, input_key
-from mcgru.data.cache.layout import (CONTENT_DIGEST_ATTR, FORMAT_VERSION, KEPT_STATUS, STATUS,
-                                     content_digest, valid_steps, verify, write)
+from mcgru.data.cache.layout import (
+    CONTENT_DIGEST_ATTR,
+    FORMAT_VERSION,
+    KEPT_STATUS,
+    STATUS,
+    content_digest,
+    valid_steps,
+    verify,
+    write,
+)
 from mcgru.data.cache.paths import WriteError, fsync, resolve_data_dir, sidecar, stem, write_atomic, writing
 from mcgru.data.cache.summary import summarize
 from mcgru.data.cases import SPLITS, DatasetSpec
+from mcgru.platform import locking
 
 logger = logging.getLogger("mcgru.data.cache")
 SCHEDULER_ENV = "MCGRU_SCHEDULER"
@@ -94,7 +102,8 @@ def find_or_build(
     """Find or build (resuming) the dataset of a case -> (path of its HDF5 file, built now).
 
     Args:
-        case, preset: names in `cases.CASES`, `cases.PRESETS`.
+        case: a name in `cases.CASES`.
+        preset: a name in `cases.PRESETS`.
         data_dir: where datasets live (see `resolve_data_dir`).
         ground_motion_set: one of `cases.GROUND_MOTION_SETS`; not "farfield" = the
             out-of-distribution test dataset (test split only, see `mcgru.data.cases`).
@@ -193,7 +202,7 @@ def _publish(path: Path, key: str) -> None:
 
 def _load_records(spec: DatasetSpec) -> tuple[np.ndarray, list[dict]]:
     """Unit-PGA records [n_gm, T] (m/s²) and their metadata, in ``spec.records`` order."""
-    from mcgru import groundmotions
+    from mcgru.data import groundmotions
 
     rows, metadata = {}, {}
     for name in sorted({record_id.split("/")[0] for record_id in spec.records}):

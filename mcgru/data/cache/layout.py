@@ -159,8 +159,9 @@ def verify(path: Path) -> str | None:
             for split in SPLITS:
                 cells = f[split]["cells"][...]
                 n = cells.shape[0]
-                if (f[split]["responses"].shape != (n, n_steps, len(signature.responses)) or f[split]["status"].shape != (n,)
-                        or f[split]["reason"].shape != (n,) or f[split]["valid_steps"].shape != (n,)):
+                if (f[split]["responses"].shape != (n, n_steps, len(signature.responses))
+                        or f[split]["status"].shape != (n,) or f[split]["reason"].shape != (n,)
+                        or f[split]["valid_steps"].shape != (n,)):
                     return f"its {split} arrays have inconsistent shapes"
                 if n and (cells.min() < 0 or cells[:, 0].max() >= n_s or cells[:, 1].max() >= n_gm
                           or cells[:, 2].max() >= n_pga):

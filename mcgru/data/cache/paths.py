@@ -8,13 +8,13 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
-from mcgru import home
+from mcgru.platform import home
 
 DATA_DIR_ENV = "MCGRU_DATA_DIR"
 
 
 def resolve_data_dir(data_dir: str | os.PathLike | None = None) -> Path:
-    """``data_dir``, else ``$MCGRU_DATA_DIR``, else ``<home>/data`` (`mcgru.home.data_dir`)."""
+    """``data_dir``, else ``$MCGRU_DATA_DIR``, else ``<home>/data`` (`mcgru.platform.home.data_dir`)."""
     return Path(data_dir or os.environ.get(DATA_DIR_ENV) or home.data_dir())
 
 

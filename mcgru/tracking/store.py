@@ -1,13 +1,13 @@
 """MLflow: the store, one run per training (named, tagged), params, evaluation artifacts.
 
 Default store: `sqlite:///<home>/mlruns/mlflow.db` with artifacts under `<home>/mlruns/artifacts`
-(`mcgru.home`: ``$MCGRU_HOME`` or the project root, whatever the working directory; MLflow >= 3.14
+(`mcgru.platform.home`: ``$MCGRU_HOME`` or the project root, whatever the working directory; MLflow >= 3.14
 refuses a plain `./mlruns` file store); ``$MLFLOW_TRACKING_URI`` or `tracking.tracking_uri` may
 name another store or a remote server. All calls go through an explicit
 `MlflowClient(tracking_uri)`, never the global MLflow state, so runs of different stores can be
 made in one process. Reading creates nothing (`Store.find_run`); a new local SQLite store is
 created by the first write, by one process at a time, under the lock `<db>.lock`
-(`mcgru.locking`): processes started together against a new store otherwise race inside
+(`mcgru.platform.locking`): processes started together against a new store otherwise race inside
 MLflow's table migrations.
 """
 
@@ -20,7 +20,6 @@ import datetime
 import functools
 import logging
 import os
-import shlex
 import subprocess
 import tempfile
 import urllib.parse
@@ -32,11 +31,12 @@ import yaml
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 from mlflow.utils.file_utils import local_file_uri_to_path
-from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_GIT_COMMIT
+from mlflow.utils.mlflow_tags import MLFLOW_GIT_COMMIT, MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
-from mcgru import descriptions, home, locking, masking, reports
 from mcgru.config import Config, TrackingConfig, validate
-from mcgru.evaluation import Evaluation
+from mcgru.evaluation import Evaluation, reports
+from mcgru.platform import home, locking, masking
+from mcgru.tracking import descriptions
 
 _SQLITE = "sqlite:///"
 CHECKPOINT_ARTIFACT = "checkpoint/best.pt"
@@ -46,8 +46,7 @@ CONFIG_ARTIFACT = "config.yaml"
 TAG_CHECKPOINT_DIR = "mcgru.checkpoint_dir"
 TAG_OPEN_TOKEN = "mcgru.open_token"
 TAG_PENDING = "mcgru.pending"
-"""Run tag of a run that is not complete: what it lacks and the command that logs it (`mcgru.outbox`)."""
-UI_HOST, UI_PORT = "127.0.0.1", 5000
+"""Run tag of a run that is not complete: what it lacks and the command that logs it (`mcgru.tracking.outbox`)."""
 _CREATED_STORES: set[str] = set()
 _ADMITTED: set[str] = set()  # the servers that accepted this process's credentials
 
@@ -66,6 +65,7 @@ def create_store(tracking_uri: str) -> None:
 
 
 def is_server(tracking_uri: str) -> bool:
+    """Whether ``tracking_uri`` is a tracking server's (HTTP), not a local or database store."""
     return tracking_uri.startswith(("http://", "https://"))
 
 
@@ -133,6 +133,12 @@ class Store:
         checkpoints = tracking.checkpoint_dir or (local or home.store_folder()) / "checkpoints"
         return cls(uri, artifacts, Path(checkpoints).resolve())
 
+    @classmethod
+    def of(cls, tracking_uri: str | None = None) -> "Store":
+        """The store of ``tracking_uri`` (None: the default, ``$MLFLOW_TRACKING_URI`` else the
+        home's, `mcgru.platform.home`); creates nothing."""
+        return cls.from_config(TrackingConfig(**({"tracking_uri": tracking_uri} if tracking_uri else {})))
+
     @property
     def database(self) -> Path | None:
         """The SQLite file of a local store (None for a server or another database)."""
@@ -189,46 +195,10 @@ class Store:
 
 def experiment_tags(name: str, experiment_id: str) -> dict[str, str]:
     """The UI's model-training kind, the description of experiment `name` and the shared view
-    of its run list with metric columns (`mcgru.descriptions`)."""
+    of its run list with metric columns (`mcgru.tracking.descriptions`)."""
     return {descriptions.EXPERIMENT_KIND_TAG: descriptions.MODEL_TRAINING,
             descriptions.NOTE_TAG: descriptions.experiment(name, experiment_id),
             descriptions.SHARED_VIEW_PREFIX + descriptions.RUNS_VIEW_KEY: descriptions.runs_view()}
-
-
-def ui_url(tracking_uri: str, experiment_id: str, run_id: str | None = None, tab: str = "") -> str:
-    """Address of an experiment's run list (or a run) in the MLflow UI, in model-training mode:
-    the tracking server's, or `ui_command`'s (127.0.0.1:5000) for a local store."""
-    if is_server(tracking_uri):  # without credentials: the browser asks for them
-        parts = urllib.parse.urlsplit(tracking_uri)
-        base = parts._replace(netloc=parts.netloc.rpartition("@")[2]).geturl()
-    else:
-        base = f"http://{UI_HOST}:{UI_PORT}"
-    return f"{base.rstrip('/')}/#{descriptions.ui_path(experiment_id, run_id, tab)}"
-
-
-def ui_arguments(store: Store, host: str = UI_HOST, port: int = UI_PORT) -> list[str] | None:
-    """The arguments of ``mlflow`` that serve the MLflow UI over a local store (``ui
-    --backend-store-uri ...``), None for a tracking server (it serves its own UI)."""
-    if is_server(store.tracking_uri):
-        return None
-    artifacts = [] if store.artifact_root is None else ["--default-artifact-root", store.artifact_root]
-    return ["ui", "--backend-store-uri", store.tracking_uri, *artifacts, "--host", host, "--port", str(port)]
-
-
-def ui_command(store: Store, host: str = UI_HOST, port: int = UI_PORT) -> str | None:
-    """The shell command of `ui_arguments` (``mlflow ui --backend-store-uri ...``), None for a
-    tracking server."""
-    arguments = ui_arguments(store, host, port)
-    return None if arguments is None else shlex.join(["mlflow", *arguments])
-
-
-def ui_hint(store: Store, experiment_id: str, run_id: str | None = None, tab: str = "") -> str:
-    """One line for the end of a command: the store used, the page of the run (or experiment)
-    in the MLflow UI, and for a local store the command that serves that page (credentials masked)."""
-    command = ui_command(store)
-    return masking.masked(
-        f"MLflow store {store.tracking_uri}; in the UI: {ui_url(store.tracking_uri, experiment_id, run_id, tab)}"
-        + (f" (serve it: {command})" if command else ""))
 
 
 def git_commit() -> str:
@@ -250,7 +220,7 @@ def open_run(store: Store, config: Config, *, name: str | None = None,
              parent_run_id: str | None = None, extra_tags: dict | None = None, token: str | None = None) -> str:
     """Create the run of one training (a child of `parent_run_id` if given), log the whole
     flattened config as params and the resolved config as `config.yaml`, credentials masked in
-    both and in the tags (`mcgru.masking`); returns the run id.
+    both and in the tags (`mcgru.platform.masking`); returns the run id.
 
     Safe to call again after a failure with the same ``token`` (any unique string, tag
     `TAG_OPEN_TOKEN`): the run that an earlier call created is completed, not made twice (a
@@ -373,6 +343,26 @@ def _downloads() -> tempfile.TemporaryDirectory:
     folder = tempfile.TemporaryDirectory(prefix="mcgru-downloads-")
     atexit.register(folder.cleanup)
     return folder
+
+
+def checkpoint_source(source: str, tracking_uri: str | None) -> tuple[Path, str | None, object]:
+    """(local checkpoint path, run id or None, `Store`) of a checkpoint file or a
+    run id of the store `tracking_uri` (None: the default store, `mcgru.platform.home`). The path is to
+    read only (`download`); a run id that is not in the store creates nothing.
+
+    Raises:
+        ValueError: neither a checkpoint file nor a run of the store (naming the store searched).
+    """
+    store = Store.of(tracking_uri)
+    if Path(source).is_file():
+        return Path(source), None, store
+    if Path(source).is_dir():
+        raise ValueError(f"{source} is a directory, not a checkpoint file or a run id")
+    try:
+        store.find_run(source)
+    except ValueError as err:
+        raise ValueError(f"{source}: no such checkpoint file, and {err}") from None
+    return download(store, source, CHECKPOINT_ARTIFACT), source, store
 
 
 def run_config(store: Store, run_id: str) -> Config:

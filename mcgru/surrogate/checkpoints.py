@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
-from mcgru.lightning_module import OLD_CHECKPOINT, SurrogateModule
+from mcgru.surrogate.module import OLD_CHECKPOINT, SurrogateModule
 from mcgru.units import with_unit
 
 EXPORTED_KEYS = ("state_dict", "hyper_parameters", "pytorch-lightning_version", "epoch", "global_step")
@@ -70,7 +70,7 @@ def read(path: str | Path) -> dict:
     return content
 
 
-def load(path: str | Path) -> SurrogateModule:
+def load_module(path: str | Path) -> SurrogateModule:
     """The `SurrogateModule` of a checkpoint, in eval mode on the CPU (`ValueError` as `read`, or
     when its weights do not fit its model)."""
     content = read(path)

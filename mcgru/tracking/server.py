@@ -13,7 +13,7 @@ The admin user is created at the first start: its name from ``$MLFLOW_AUTH_ADMIN
 (``--password-file``, ``SERVER_PASSWORD_FILE=``; at least `MIN_PASSWORD_LENGTH` characters,
 MLflow's rule). Later starts over the same auth folder find the users there and stay
 authenticated without a password, on any host. The auth folder is the SQLite backend store's
-folder (else the home's store folder, `mcgru.home`); it holds `AUTH_CONFIG` (MLflow's
+folder (else the home's store folder, `mcgru.platform.home`); it holds `AUTH_CONFIG` (MLflow's
 settings, mode 0600: the admin's password while one is given), `AUTH_DATABASE` (the users and
 their permissions) and `SECRET_KEY_FILE` (the Flask key of the UI's sessions, made once, unless
 ``$MLFLOW_FLASK_SERVER_SECRET_KEY`` is set). No password is printed.
@@ -35,7 +35,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from mcgru import home, masking
+from mcgru.platform import home, masking
 
 ADMIN_USER_ENV = "MLFLOW_AUTH_ADMIN_USERNAME"
 ADMIN_PASSWORD_ENV = "MLFLOW_AUTH_ADMIN_PASSWORD"

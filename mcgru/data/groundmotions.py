@@ -41,7 +41,7 @@ from scipy.integrate import cumulative_trapezoid
 from scipy.signal import resample_poly
 from scipy.signal.windows import hann
 
-from mcgru import resources
+from mcgru.platform import resources
 from mcgru.units import G
 
 SETS = ("farfield", "nearfield_pulse", "nearfield_no_pulse")

@@ -8,7 +8,7 @@ a config. `CONFIG_DIR` is that folder on disk (tests point it at a copy). A user
 live in folders of the same layout (``cases/``, ``structures/``, ``train/``, see
 docs/adding-a-case.md): the ``configs/`` folder of the working directory and the folders of
 ``$MCGRU_CONFIG_PATH`` (`user_config_dirs`); they add files, a shipped file is never replaced.
-What `mcgru tune` writes, tuned configs, is the user's too: in the home (`mcgru.home.tuned_path`).
+What `mcgru tune` writes, tuned configs, is the user's too: in the home (`mcgru.platform.home.tuned_path`).
 """
 
 from __future__ import annotations

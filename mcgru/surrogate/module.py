@@ -9,7 +9,7 @@ rebuilds a model that predicts in the responses' units and knows what it was tra
 ``SurrogateModule.load_from_checkpoint(path)``. The network maps ground motion [B, T, 1] and
 structure [B, F] to the normalised responses [B, T, R]. The loss is the MSE on normalised data
 and the optimiser Adam, as in the paper (section 2.3); metrics are in physical units
-(`mcgru.metrics`). Loss and metrics see the valid steps of each sample only (the batch's
+(`mcgru.evaluation.metrics`). Loss and metrics see the valid steps of each sample only (the batch's
 ``mask``). ``test_step`` collects an `mcgru.evaluation.Evaluation`; ``predict_step`` maps
 physical inputs to physical responses.
 """
@@ -22,14 +22,20 @@ import torch
 from torch import nn
 
 from mcgru.config import OptimConfig, section
-from mcgru.data import cases
 from mcgru.data.scaling import Scalers
 from mcgru.evaluation import Evaluation
-from mcgru.metrics import (TRAIN_LOSS, VAL_LOSS, SubsetR2, val_r2_key, displacement_metrics, masked_pearson,
-                           valid_steps)
+from mcgru.evaluation.metrics import (
+    TRAIN_LOSS,
+    VAL_LOSS,
+    SubsetR2,
+    displacement_metrics,
+    masked_pearson,
+    val_r2_key,
+    valid_steps,
+)
 from mcgru.models import build_model
-from mcgru.outbox import BufferedLogger
 from mcgru.simulate import Signature
+from mcgru.tracking.outbox import BufferedLogger
 
 STOP_REASON_TAG = "mcgru.stop_reason"
 """MLflow tag that `StopOnNonFiniteLoss` sets on the run when it stops training."""
@@ -100,13 +106,12 @@ class SurrogateModule(pl.LightningModule):
         self.evaluation: Evaluation | None = None
 
     @classmethod
-    def from_config(cls, config) -> SurrogateModule:
-        """The module of a `mcgru.config.Config` (sized by its case's signature), which keeps the
-        config's `public_dict` (credentials masked: a checkpoint is a run's artifact)."""
+    def from_config(cls, config, signature: Signature) -> SurrogateModule:
+        """The module of a `mcgru.config.Config`, sized by ``signature`` (its datamodule's), which
+        keeps the config's `public_dict` (credentials masked: a checkpoint is a run's artifact)."""
         return cls(config.model, config.optim, sign_flip=config.data.sign_flip,
                    train_window=config.data.train_window, train_window_epochs=config.data.train_window_epochs,
-                   max_epochs=config.trainer.max_epochs,
-                   config=config.public_dict(), signature=cases.signature(config.case))
+                   max_epochs=config.trainer.max_epochs, config=config.public_dict(), signature=signature)
 
     def setup(self, stage: str) -> None:
         """Take the datamodule's scalers (and, when fitting, its training ranges)."""

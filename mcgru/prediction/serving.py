@@ -89,7 +89,7 @@ class SurrogateModel(mlflow.pyfunc.PythonModel):
             raise MlflowException.invalid_parameter_value(str(err)) from None
 
     def _predict(self, model_input: pd.DataFrame, allow: bool) -> pd.DataFrame:
-        from mcgru.cli.data import response_columns
+        from mcgru.prediction.predictor import response_columns
 
         predictor = self.predictor
         records, structures = predictor.prepare(
@@ -109,7 +109,7 @@ class SurrogateModel(mlflow.pyfunc.PythonModel):
 
 def model_signature(predictor) -> ModelSignature:
     """The pyfunc signature of a predictor's model (the module docstring)."""
-    from mcgru.cli.data import response_columns
+    from mcgru.prediction.predictor import response_columns
 
     inputs = Schema([ColSpec(Array("double"), GROUND), ColSpec("double", DT),
                      *[ColSpec("double", name) for name in predictor.signature.input_names]])

@@ -23,9 +23,11 @@ already there (same key, step, timestamp and value).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -34,7 +36,8 @@ from pathlib import Path
 from lightning.pytorch.loggers.logger import Logger
 from lightning.pytorch.utilities import rank_zero_only
 
-from mcgru import masking
+from mcgru.platform import masking
+from mcgru.tracking.store import TAG_PENDING, is_server
 
 OUTBOX_FILE = "outbox.json"
 """The pending writes of a run, in its checkpoint folder."""
@@ -42,10 +45,6 @@ FIRST_BACKOFF_S, MAX_BACKOFF_S = 1.0, 10.0
 """`retrying` and `BufferedLogger` wait 1, 2, 4 ... s, at most 10 s, between attempts."""
 MAX_BATCH = 1000
 """Metrics per `log_batch` request (MLflow's limit)."""
-
-
-def is_server(tracking_uri: str) -> bool:
-    return tracking_uri.startswith(("http://", "https://"))
 
 
 def store_unreachable(err: BaseException) -> bool:
@@ -112,7 +111,7 @@ def mlflow_metrics(entries: Iterable[list]) -> list:
 @dataclasses.dataclass
 class Outbox:
     """What run ``run_id`` of ``tracking_uri`` has not logged yet: ``metrics`` (`metric_entry`
-    lists), ``tags`` and the names of the final ``steps`` not done (`mcgru.training`'s
+    lists), ``tags`` and the names of the final ``steps`` not done (`mcgru.training.publish`'s
     `FINAL_STEPS`), in order; ``predictions``: the test step includes the predictions."""
 
     run_id: str
@@ -151,7 +150,8 @@ class Outbox:
         temporary = path.with_name(path.name + ".tmp")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            temporary.write_text(json.dumps(dataclasses.asdict(self) | {"tracking_uri": masking.masked(self.tracking_uri)}))
+            temporary.write_text(json.dumps(dataclasses.asdict(self)
+                                            | {"tracking_uri": masking.masked(self.tracking_uri)}))
             os.replace(temporary, path)
         except OSError as err:
             temporary.unlink(missing_ok=True)
@@ -182,6 +182,49 @@ def sync_command(run_id: str, checkpoint_root: str | Path) -> str:
     import shlex
 
     return shlex.join(["mcgru", "sync", run_id, "--checkpoint-dir", str(checkpoint_root)])
+
+
+def publish(client, pending: Outbox, folder: str | Path, steps: dict[str, Callable[[], object]], *,
+            tracking_uri: str, wait_s: float) -> bool:
+    """Log ``pending`` to its run: its metrics and tags, then its ``steps`` in order (each named
+    step of ``pending.steps`` made by its callable of ``steps``), each retried for up to
+    ``wait_s`` s while the tracking server does not answer (`retrying`). Whatever fails then (or
+    at once, a local store or a local file) stays in ``folder``'s outbox; the run is marked FAILED
+    with tag `mcgru.tracking.TAG_PENDING` where the store still answers, and a message says what
+    is not logged and how to log it. Whether everything is logged."""
+    from mlflow.entities import RunTag
+    from mlflow.exceptions import MlflowException
+
+    folder, run_id = Path(folder), pending.run_id
+    again = functools.partial(retrying, tracking_uri=tracking_uri, wait_s=wait_s)
+    try:
+        for start in range(0, len(pending.metrics), MAX_BATCH):
+            chunk = pending.metrics[start:start + MAX_BATCH]
+            again(lambda: client.log_batch(run_id, metrics=mlflow_metrics(chunk)), what="the run's metrics")
+        if pending.tags:
+            tags = [RunTag(k, v) for k, v in pending.tags.items()]
+            again(lambda: client.log_batch(run_id, tags=tags), what="the run's tags")
+        pending.metrics, pending.tags = [], {}
+        while pending.steps:
+            again(steps[pending.steps[0]], what=pending.steps[0])
+            pending.steps.pop(0)
+    except (OSError, MlflowException) as err:
+        command = sync_command(run_id, folder.parent)
+        try:
+            pending.save(folder)
+        except OSError as kept:
+            command = f"(nothing could be kept: {kept}) --resume {run_id} once there is space"
+        message = pending.report(folder, first_line(err), command)
+        if not isinstance(err, StoreUnavailable):  # the store answers: say so in the run itself
+            try:
+                client.set_tag(run_id, TAG_PENDING, message[:5000])
+                client.set_terminated(run_id, "FAILED")
+            except (OSError, MlflowException):
+                pass
+        print(message, file=sys.stderr)
+        return False
+    pending.save(folder)  # nothing pending: the file goes
+    return True
 
 
 QUIETED_LOGGERS = ("mlflow.store.db.utils",)

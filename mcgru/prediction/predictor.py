@@ -7,7 +7,7 @@ features (mass kg, stiffness N/m). Its inputs, its features and the PGA are chec
 ranges of the training data that the checkpoint carries; outside them a prediction is refused
 unless extrapolation is allowed (each problem is then a warning). Records are predicted at the
 step the model was trained at (`Predictor.dt`, 0.02 s); one at another step is resampled to it
-first, anti-aliased, as the datasets' records were (`mcgru.groundmotions.resample`).
+first, anti-aliased, as the datasets' records were (`mcgru.data.groundmotions.resample`).
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def structure_of(signature, given: Mapping[str, float], *, spell: Callable[[Iter
 def out_of_range(signature, ranges: dict, structure: Structure, pga: float) -> list[str]:
     """What lies outside the training ``ranges`` (`SurrogateModule.ranges`): the inputs (when
     given), the features not among them, the PGA (g); one line each."""
-    from mcgru import checkpoints
+    from mcgru.surrogate import checkpoints
 
     units = {q.name: q.unit for q in (*signature.inputs, *signature.features)} | {"pga": "g"}
     inputs = structure.inputs or {}
@@ -157,6 +157,16 @@ def truncation_drift_of(case: str) -> float | None:
     return None if drift is None else float(drift)
 
 
+def response_columns(signature) -> list[str]:
+    """CSV column names of the responses: ``<name>_<unit>`` (``displacement_m``, ``floor_1_m``;
+    the name alone for a dimensionless response)."""
+    from mcgru.units import DIMENSIONLESS
+
+    def plain(unit):
+        return "".join(c if c.isalnum() else "_" for c in unit.replace("²", "2")).strip("_")
+    return [r.name if r.unit in DIMENSIONLESS else f"{r.name}_{plain(r.unit)}" for r in signature.responses]
+
+
 class Predictor:
     """A trained surrogate with its signature and training ranges (`mcgru.load`).
 
@@ -170,7 +180,7 @@ class Predictor:
     """
 
     def __init__(self, module, source: str = ""):
-        from mcgru.groundmotions import DT
+        from mcgru.data.groundmotions import DT
 
         self.module, self.source = module, source
         self.signature, self.ranges, self.dt = module.signature, module.ranges(), DT
@@ -179,10 +189,10 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> Predictor:
-        """The predictor of a checkpoint file (`mcgru.checkpoints.load`: ValueError naming it)."""
-        from mcgru import checkpoints
+        """The predictor of a checkpoint file (`mcgru.surrogate.checkpoints.load_module`: ValueError naming it)."""
+        from mcgru.surrogate import checkpoints
 
-        return cls(checkpoints.load(path), str(path))
+        return cls(checkpoints.load_module(path), str(path))
 
     def __repr__(self) -> str:
         return (f"Predictor({self.model} on {self.case}: {', '.join(self.signature.input_names)} -> "
@@ -206,7 +216,7 @@ class Predictor:
 
     def at_model_step(self, ground_acceleration, dt: float) -> np.ndarray:
         """A record [T] (m/s²) at step ``dt`` (s) at the model's step `dt`: [T * dt / self.dt]."""
-        from mcgru.groundmotions import resample
+        from mcgru.data.groundmotions import resample
 
         return resample(ground_acceleration, dt, self.dt)
 
@@ -234,7 +244,10 @@ class Predictor:
 
         Args:
             ground_accelerations: [n, T] m/s² (n records of one length), at step ``dt`` (s).
+            dt: their step (s); another step than `dt` is resampled to it first (`at_model_step`).
             structures: n mappings, each as the keywords of `predict`.
+            allow_extrapolation: predict outside the training ranges too, with an
+                `ExtrapolationWarning` per problem (else ValueError naming each).
 
         Every pair is checked before any is predicted (`prepare`).
         """
@@ -247,7 +260,7 @@ class Predictor:
     def prepare(self, ground_accelerations, dt: float | Sequence[float], structures: Sequence[Mapping[str, float]],
                 *, allow_extrapolation: bool = False, hint: str = EXTRAPOLATION_HINT,
                 label: str = "sample") -> tuple[list[np.ndarray], list[Structure]]:
-        """n records at the model's step [T_i] (m/s²) and n `Structure`, each record's PGA and
+        """The n records at the model's step [T_i] (m/s²) and n `Structure`, each record's PGA and
         structure checked against the training ranges before any is returned: ValueError
         listing the pairs outside them ("<label> i", counted from 0) unless
         ``allow_extrapolation`` (then an `ExtrapolationWarning` each). ``dt``: one step (s)
@@ -270,9 +283,9 @@ def load(run_id_or_checkpoint: str | Path, tracking_uri: str | None = None) -> P
     """The `Predictor` of a checkpoint file (``best.pt``, a run's Lightning ``.ckpt``) or of an
     MLflow run id (its ``checkpoint/best.pt`` in the store of ``tracking_uri``, default: the
     configured one); ValueError naming the file or the store searched otherwise."""
-    from mcgru.cli import _common
+    from mcgru.tracking import checkpoint_source
 
-    path, run_id, _ = _common.checkpoint_source(str(run_id_or_checkpoint), tracking_uri)
+    path, run_id, _ = checkpoint_source(str(run_id_or_checkpoint), tracking_uri)
     predictor = Predictor.from_checkpoint(path)
     predictor.source = run_id or str(path)
     return predictor

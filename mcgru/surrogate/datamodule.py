@@ -3,7 +3,8 @@
 A sample is an index triple (structure, record, PGA) into arrays held once per split file:
 the unit-PGA records [n_gm, T] and the structures' features [n_s, F]; only the responses
 [N, T, R] are per sample (each is distinct). F, R and their names and units are the simulator's
-(`signature`, read from the dataset). A ground motion is scaled to its PGA when a sample is read.
+(`signature`, the case's declaration, which the dataset file must match). A ground motion is scaled
+to its PGA when a sample is read.
 Every analysis with a valid history is a sample: "ok" ones and, for the column, "collapsed"
 ones, each valid up to its ``valid_steps`` (the first step past the case's truncation drift,
 see `mcgru.data.cache`). "failed" and "timeout" analyses are left out, with a logged count;
@@ -33,10 +34,10 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from mcgru import simulate
+from mcgru.config import DataConfig, section
 from mcgru.data import cases
 from mcgru.data.cache import KEPT_STATUS, STATUS, build_dataset
 from mcgru.data.cases import SPLITS
-from mcgru.config import DataConfig, section
 from mcgru.data.scaling import Scalers
 
 logger = logging.getLogger(__name__)
@@ -114,7 +115,8 @@ def _read_split(path, split: str) -> dict:
 def _drift_lengths(split: dict) -> np.ndarray:
     """[n_s, D] float32: per structure the length input of each of the simulator's drifts."""
     lengths = [split["inputs"][drift.length] for drift in split["signature"].drifts]
-    return np.stack(lengths, axis=1).astype(np.float32) if lengths else np.zeros((len(split["structures"]), 0), np.float32)
+    return (np.stack(lengths, axis=1).astype(np.float32) if lengths
+            else np.zeros((len(split["structures"]), 0), np.float32))
 
 
 class CaseDataModule(pl.LightningDataModule):
@@ -131,13 +133,20 @@ class CaseDataModule(pl.LightningDataModule):
             puts one structure in every split (the paper's GRU/LSTM baselines).
         seed: seed of the training loader's shuffling.
         scalers: a `Scalers` or its state dict (from a trained module) instead of fitting.
+        batch_per_process: the samples each loader's batch holds (default: ``data.batch_size``,
+            the effective batch, which a training over several processes splits,
+            `mcgru.training.processes`).
     """
 
-    def __init__(self, case: str, data: DataConfig | None = None, *, seed: int = 0, scalers=None, **fields):
+    def __init__(self, case: str, data: DataConfig | None = None, *, seed: int = 0, scalers=None,
+                 batch_per_process: int | None = None, **fields):
         super().__init__()
-        data = section(DataConfig, {**(data or DataConfig()).model_dump(), **fields})
+        if data is None or fields:  # a config's section is valid already
+            data = section(DataConfig, {**(data or DataConfig()).model_dump(), **fields})
         cases.check_request(case, data.preset, data.ground_motion_set, data.fixed_structure)
         self.case, self.data, self.seed = case, data, seed
+        self.batch_per_process = data.batch_size if batch_per_process is None else batch_per_process
+        self.signature = cases.signature(case)
         self._given_scalers = None if scalers is None else (
             scalers if isinstance(scalers, Scalers) else Scalers.from_state(scalers))
         self._splits: dict[str, dict] = {}
@@ -168,6 +177,10 @@ class CaseDataModule(pl.LightningDataModule):
                                   else self._build(self.data.ground_motion_set))
         for split in SPLITS:
             self._splits[split] = _read_split(self.test_dataset_path if split == "test" else self.dataset_path, split)
+            if not self._splits[split]["signature"].same_quantities(self.signature):
+                raise ValueError(f"the dataset {self._splits[split]['path']} holds "
+                                 f"{self._splits[split]['signature'].to_dict()} but case {self.case} declares "
+                                 f"{self.signature.to_dict()}: delete the file to build it again")
             if self._splits[split]["excluded"]:
                 logger.warning("%s %s: %d %s analyses failed or timed out and are excluded",
                                self.case, self.preset, self._splits[split]["excluded"], split)
@@ -178,8 +191,9 @@ class CaseDataModule(pl.LightningDataModule):
         if self._given_scalers is not None:
             self.fitted_scalers = self._given_scalers
         else:
-            peaks = np.max(np.abs(train["records"]), axis=1)[train["cells"][:, 1]] * train["pga_g"][train["cells"][:, 2]]
-            scalings = [self.data.structure_scaling or f.scaling for f in train["signature"].features]
+            peaks = (np.max(np.abs(train["records"]), axis=1)[train["cells"][:, 1]]
+                     * train["pga_g"][train["cells"][:, 2]])
+            scalings = [self.data.structure_scaling or f.scaling for f in self.signature.features]
             self.fitted_scalers = Scalers.fit(peaks, train["structures"][np.unique(train["cells"][:, 0])],
                                               train["responses"], structure_log=[s == "log" for s in scalings])
         sc = self.fitted_scalers
@@ -207,14 +221,9 @@ class CaseDataModule(pl.LightningDataModule):
             return [float(np.min(values[used])), float(np.max(values[used]))]
 
         return {"inputs": {name: span(data["inputs"][name]) for name in self.signature.input_names},
-                "features": {name: span(data["structures"][:, i]) for i, name in enumerate(self.signature.feature_names)},
+                "features": {name: span(data["structures"][:, i])
+                             for i, name in enumerate(self.signature.feature_names)},
                 "pga": [float(np.min(pgas)), float(np.max(pgas))]}
-
-    @property
-    def signature(self) -> simulate.Signature:
-        """What the dataset's simulator takes and gives (`mcgru.simulate.Signature`)."""
-        self._require_setup()
-        return self._splits["train"]["signature"]
 
     @property
     def scalers(self) -> dict[str, torch.Tensor]:
@@ -258,7 +267,7 @@ class CaseDataModule(pl.LightningDataModule):
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
         generator = torch.Generator().manual_seed(self.seed) if shuffle else None
-        return DataLoader(self.dataset(split), batch_size=self.data.batch_size, shuffle=shuffle, generator=generator,
+        return DataLoader(self.dataset(split), batch_size=self.batch_per_process, shuffle=shuffle, generator=generator,
                           num_workers=self.data.num_workers, persistent_workers=self.data.num_workers > 0)
 
     def train_dataloader(self) -> DataLoader:
@@ -275,7 +284,7 @@ class CaseDataModule(pl.LightningDataModule):
         simulator's inputs and the network's features by name (an input and a feature of one
         name are one quantity)."""
         data = self._split_data(split)
-        signature = data["signature"]
+        signature = self.signature
         rows = []
         for s in dict.fromkeys(data["cells"][:, 0].tolist()):
             inputs = {name: float(values[s]) for name, values in data["inputs"].items()}

@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 
 from mcgru.config import TrainerConfig
-from mcgru.cores import usable_cores
+from mcgru.platform.cores import usable_cores
 
 MIN_BATCH_PER_PROCESS = 16
 """Fewest samples per process and step that the CPU layout splits a batch into: the compiled

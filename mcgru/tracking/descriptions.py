@@ -4,14 +4,14 @@ MLflow keeps a description as the tag `NOTE_TAG` (Markdown) of an experiment or 
 mode (GenAI: traces, judges, prompts; model training: runs, metrics, artifacts) comes in MLflow
 3.18 from the address (`WORKFLOW_QUERY`) or the UI's own toggle, and from the experiment tag
 `EXPERIMENT_KIND_TAG` (`MODEL_TRAINING`) only where the toggle is off: the project sets the tag
-and prints addresses with the query. The units come from `mcgru.metrics.UNITS`; figures are in mm and s.
+and prints addresses with the query. The units come from `mcgru.evaluation.metrics.UNITS`; figures are in mm and s.
 """
 
 from __future__ import annotations
 
 import json
 
-from mcgru.metrics import UNITS
+from mcgru.evaluation.metrics import UNITS
 
 NOTE_TAG = "mlflow.note.content"
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
@@ -157,6 +157,8 @@ def comparison_run(case: str, fixed_structure: str, structure: dict, models: lis
     """The description of a comparison run.
 
     Args:
+        case: the case's name (`mcgru.data.CASES`).
+        fixed_structure: the name of the case's fixed structure every model is scored on.
         structure: the fixed structure's row of `structure_table` (name, label: its inputs).
         models: one mapping per model: label, model, trained_on, run_id, run_name.
         existing: built from existing runs (`mcgru compare --runs`) rather than trained here.

@@ -15,7 +15,7 @@ import lightning.pytorch as pl
 import numpy as np
 import torch
 
-from mcgru.metrics import exceedance_scores, masked_pearson, r2_score, response_key
+from mcgru.evaluation.metrics import exceedance_scores, masked_pearson, r2_score, response_key
 from mcgru.simulate import Signature
 
 
@@ -26,10 +26,10 @@ class Evaluation:
     Attributes:
         metrics: `<prefix>/mse` (unit², m² for displacements), `<prefix>/mae` (unit),
             `<prefix>/r2` pooled over the valid steps of all samples and responses (with several
-            responses also per response, `mcgru.metrics.response_key`), `<prefix>/ci_mean`,
+            responses also per response, `mcgru.evaluation.metrics.response_key`), `<prefix>/ci_mean`,
             `<prefix>/ci_median` (the paper's correlation index CI, Pearson per sample over its
             valid steps, section 3.2), `<prefix>/n_samples`; where the case has a truncation drift
-            also the exceedance flagging of `mcgru.metrics.exceedance_scores`
+            also the exceedance flagging of `mcgru.evaluation.metrics.exceedance_scores`
             (`<prefix>/exceed_precision`, `..._recall`, `..._tp`, `..._fp`, `..._fn`, `..._tn`).
         prediction: [N, T, R] predicted responses, every step.
         target: [N, T, R] simulated responses, NaN after each sample's valid steps.
@@ -126,6 +126,9 @@ def evaluate(module, data, *, prefix: str = "test", accelerator: str = "auto") -
     test batches), every sample once.
 
     Args:
+        module: the trained `SurrogateModule`; its `evaluation` is filled and returned.
+        data: a `LightningDataModule` (its test split is scored), or the test batches (dataloaders of
+            `Trainer.test`).
         prefix: metric key prefix ("test", or e.g. "nearfield").
         accelerator: Lightning's accelerator of the one device ("auto": a GPU when there is one).
     """

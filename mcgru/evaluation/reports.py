@@ -20,9 +20,9 @@ import torch  # noqa: E402
 from torchmetrics.functional import mean_absolute_error, mean_squared_error  # noqa: E402
 
 from mcgru.data.cache import STATUS  # noqa: E402
-from mcgru.groundmotions import DT  # noqa: E402
+from mcgru.data.groundmotions import DT  # noqa: E402
 from mcgru.evaluation import Evaluation  # noqa: E402
-from mcgru.metrics import exceedance_scores, r2_score  # noqa: E402
+from mcgru.evaluation.metrics import exceedance_scores, r2_score  # noqa: E402
 from mcgru.simulate import Signature  # noqa: E402
 from mcgru.units import common_unit, display  # noqa: E402
 
@@ -33,9 +33,11 @@ def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame
     ``<response>/mae``, ``<response>/r2`` and ``<response>/ci_mean`` of each (over its valid
     steps), ci_mean (the mean of its samples' CI, all responses together), rank_mae; where the
     case has a truncation drift also the outcomes: n_collapsed, n_truncated (drift past the
-    truncation drift, collapses included) and the exceedance flagging (`mcgru.evaluation.exceedance_scores`: exceed_tp / fp / fn / tn, precision, recall).
+    truncation drift, collapses included) and the exceedance flagging
+    (`mcgru.evaluation.exceedance_scores`: exceed_tp / fp / fn / tn, precision, recall).
 
     Args:
+        evaluation: the `Evaluation` of the test set (`mcgru.evaluation.evaluate`), one row per sample.
         structures: `dm.structure_table("test")` rows (structure_id, name, label, inputs,
             features), one per structure.
     """
@@ -57,7 +59,8 @@ def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame
         if len(evaluation.signature.responses) > 1:
             for r, name in enumerate(evaluation.signature.response_names):
                 one = np.isfinite(evaluation.target[mask][..., r])
-                p, t = (torch.from_numpy(a[mask][..., r][one]).double() for a in (evaluation.prediction, evaluation.target))
+                p, t = (torch.from_numpy(a[mask][..., r][one]).double()
+                        for a in (evaluation.prediction, evaluation.target))
                 row |= {f"{name}/mae": float(mean_absolute_error(p, t)), f"{name}/r2": float(r2_score(p, t)),
                         f"{name}/ci_mean": float(np.nanmean(response_ci[r][mask]))}
         if outcomes:
@@ -97,7 +100,8 @@ def plot_mae_ranking(table: pd.DataFrame, path: str | Path, *, signature: Signat
     ax.bar(ranks, table["mae"] * factor, color="tab:blue")
     ax.set_xticks(ranks)
     upright = n <= 6
-    ax.set_xticklabels([f"{rank}{chr(10) if upright else ': '}{row['label'].replace(', ', chr(10) if upright else ', ')}"
+    ax.set_xticklabels([f"{rank}{chr(10) if upright else ': '}"
+                        f"{row['label'].replace(', ', chr(10) if upright else ', ')}"
                         for rank, (_, row) in zip(ranks, table.iterrows())],
                        rotation=0 if upright else 90, fontsize=8 if n <= 24 else 6)
     ax.set_xlim(0.4, n + 0.6)
@@ -130,6 +134,11 @@ def plot_time_histories(evaluation: Evaluation, table: pd.DataFrame, path: str |
     largest PGA, so each column of the figure shows one excitation on three structures.
 
     Args:
+        evaluation: the `Evaluation` of the test set (`mcgru.evaluation.evaluate`), one row per sample.
+        table: the `subset_table` of ``evaluation``, from which the best, median and worst subsets are taken.
+        path: the image file to write (its format by its suffix, e.g. ``.png``); its folder is created.
+        n_records: how many (record, PGA) pairs to show, one per column (fewer where the three subsets
+            share fewer).
         records: `dm.record_table("test")` rows, for the records' names in the titles.
     """
     names = record_names(records)
@@ -189,7 +198,7 @@ MODEL_COLORS = {"mcgru": "tab:red", "gru": "tab:blue", "lstm": "tab:green",
 
 
 def comparison_colors(models: dict[str, str]) -> dict[str, str]:
-    """label -> colour, for labels -> model names: the model's colour, another for a repeat."""
+    """Label -> colour, for labels -> model names: the model's colour, another for a repeat."""
     spare = iter(["tab:orange", "tab:brown", "tab:pink", "tab:gray", "tab:cyan"] * 4)
     colors, used = {}, set()
     for label, model in models.items():

@@ -1,6 +1,6 @@
 """The CPU cores this process may run on: its affinity mask (a `taskset` or SLURM share), not
 the machine's count. Torch-free, so the simulators' worker pools (`mcgru.simulate`) and the
-training layout (`mcgru.layout`) count the same cores."""
+training layout (`mcgru.training.processes`) count the same cores."""
 
 from __future__ import annotations
 

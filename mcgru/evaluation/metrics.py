@@ -15,6 +15,8 @@ import torch
 from torchmetrics import MeanAbsoluteError, MeanSquaredError, Metric, MetricCollection, R2Score
 from torchmetrics.functional.classification import binary_stat_scores
 
+from mcgru.units import DIMENSIONLESS, common_unit, display, squared
+
 TRAIN_LOSS = "train/loss"
 VAL_LOSS = "val/loss"
 VAL_MSE = "val/mse"
@@ -160,3 +162,45 @@ def exceedance_scores(exceeded, predicted, prefix: str) -> dict[str, float]:
             f"{prefix}/exceed_fn": float(fn), f"{prefix}/exceed_tn": float(tn),
             f"{prefix}/exceed_precision": tp / (tp + fp) if tp + fp else float("nan"),
             f"{prefix}/exceed_recall": tp / (tp + fn) if tp + fn else float("nan")}
+
+
+def metric_display(key: str, signature=None) -> tuple[float, str]:
+    """(factor from the logged SI value, unit) in which metric ``key`` is printed: MSE and MAE
+    in the unit of the responses (of ``signature``'s responses, else `mcgru.evaluation.metrics.UNITS`'
+    metres), metres as mm as the tables show them; the others as `UNITS` gives them ("1" for a
+    dimensionless one)."""
+    name, si = key.rsplit("/", 1)[-1], unit(key)
+    if name in ("mse", "mae") and signature is not None:
+        parts = key.split("/")  # test/mae, or test/<response>/mae of one response
+        units = [r.unit for r in signature.responses if len(parts) < 3 or r.name == parts[-2]]
+        si = common_unit(units or [r.unit for r in signature.responses])
+        si = squared(si) if name == "mse" else si
+    return display(si)
+
+
+def printed(text: str, unit: str) -> str:
+    """``49.31 mm``, ``-3.936 (-)``: a printed metric value and its unit, a dimensionless one
+    (`mcgru.units.DIMENSIONLESS`) as "(-)", as the comparison table heads its column "R² (-)"."""
+    return f"{text} (-)" if unit in DIMENSIONLESS else f"{text} {unit}"
+
+
+def metric(key: str, value: float, signature=None, spec: str = ".4g") -> str:
+    """``test/mae 49.31 mm``: a metric's name, its value (SI, as logged) in the unit of
+    `metric_display` formatted by ``spec``, and that unit."""
+    factor, unit = metric_display(key, signature)
+    return f"{key} {printed(format(value * factor, spec), unit)}"
+
+
+def metric_lines(metrics: dict, signature=None) -> list[str]:
+    """``test/mae   49.31 mm``: one line per metric, its name padded to the longest (18
+    characters at least), 4 significant digits as in the comparison table, its unit last
+    (`metric_display`); keys that are not numbers (``run_id``) with their value as it is."""
+    width = max([18, *map(len, metrics)])
+    lines = []
+    for key, value in metrics.items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            factor, unit = metric_display(key, signature)
+            lines.append(f"{key:{width}s} {printed(f'{value * factor:>10.4g}', unit)}")
+        else:
+            lines.append(f"{key:{width}s} {value}")
+    return lines

@@ -18,8 +18,7 @@ import lightning.pytorch as pl
 from lightning.pytorch.callbacks import Timer, TQDMProgressBar
 from lightning.pytorch.callbacks.progress.tqdm_progress import Tqdm
 
-from mcgru import terminal
-from mcgru.metrics import TRAIN_LOSS, VAL_MAE, VAL_R2
+from mcgru.evaluation.metrics import TRAIN_LOSS, VAL_MAE, VAL_R2, metric
 
 __all__ = ["EpochLine", "RunProgressBar", "callbacks", "eta_seconds", "format_duration", "plan"]
 
@@ -81,7 +80,7 @@ def plan(trainer: pl.Trainer) -> str:
 class EpochLine(pl.Callback):
     """Prints one flushed line per epoch to stdout on global rank 0: epoch N/max_epochs,
     `train/loss` (-), `val/r2` (-) and `val/mae` (in the responses' unit, metres as mm) of that
-    epoch, each with its unit (`mcgru.terminal.metric`), elapsed time, run ETA; led by `label`
+    epoch, each with its unit (`mcgru.evaluation.metrics.metric`), elapsed time, run ETA; led by `label`
     when given (the run's name, so the lines of trials that share a terminal can be told apart)."""
 
     def __init__(self, label: str | None = None):
@@ -102,11 +101,11 @@ class EpochLine(pl.Callback):
         if not trainer.is_global_zero:
             return
         epoch, total, metrics = trainer.current_epoch + 1, trainer.max_epochs, trainer.callback_metrics
-        parts = [f"epoch {epoch:>{len(str(total))}}/{total}", terminal.metric(TRAIN_LOSS, float(metrics[TRAIN_LOSS]))]
+        parts = [f"epoch {epoch:>{len(str(total))}}/{total}", metric(TRAIN_LOSS, float(metrics[TRAIN_LOSS]))]
         if self.validated_epoch == trainer.current_epoch:
             signature = pl_module.signature  # the unit of the responses
-            parts += [terminal.metric(VAL_R2, float(metrics[VAL_R2]), signature, ".3f"),
-                      terminal.metric(VAL_MAE, float(metrics[VAL_MAE]), signature, ".3g")]
+            parts += [metric(VAL_R2, float(metrics[VAL_R2]), signature, ".3f"),
+                      metric(VAL_MAE, float(metrics[VAL_MAE]), signature, ".3g")]
         else:
             parts.append("val not run this epoch")
         parts += [f"elapsed {format_duration(self.clock.elapsed())}", f"eta {self.clock.eta(trainer, epoch)}"]

@@ -1,0 +1,23 @@
+"""Predictions of a trained surrogate: the `Predictor` that the Python API (`mcgru.load`),
+`mcgru predict` and the MLflow model share (`predictor`), and the model in MLflow's own format
+that `mlflow models serve` runs (`serving`)."""
+
+from mcgru.prediction.predictor import (
+                                        EXTRAPOLATION_HINT,
+                                        ExtrapolationWarning,
+                                        HistorySummary,
+                                        Predictor,
+                                        Structure,
+                                        load,
+                                        out_of_range,
+                                        refuse_outside,
+                                        report,
+                                        response_columns,
+                                        structure_of,
+                                        summarize,
+                                        truncation_drift_of,
+)
+
+__all__ = ["EXTRAPOLATION_HINT", "ExtrapolationWarning", "HistorySummary", "Predictor", "Structure", "load",
+           "out_of_range", "refuse_outside", "report", "response_columns", "structure_of", "summarize",
+           "truncation_drift_of"]
