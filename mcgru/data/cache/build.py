@@ -49,7 +49,7 @@ from mcgru.data.cache.layout import (
     verify,
     write,
 )
-from mcgru.data.cache.paths import WriteError, fsync, resolve_data_dir, sidecar, stem, write_atomic, writing
+from mcgru.data.cache.paths import WriteError, replace_synced, resolve_data_dir, sidecar, stem, write_atomic, writing
 from mcgru.data.cache.summary import summarize
 from mcgru.data.cases import SPLITS, DatasetSpec
 from mcgru.platform import locking
@@ -184,8 +184,7 @@ def _build(case, preset, directory, ground_motion_set, fixed_structure, progress
     with writing(path, "the dataset", partial=tmp,
                  then=f"its analyses are saved in {sidecar(path, '.parts')}: make space and run it again to finish"):
         tmp.write_bytes(image)
-        fsync(tmp)  # on the disk before it gets its final name
-        os.replace(tmp, path)
+        replace_synced(tmp, path)  # on the disk before it gets its final name, the name on it after
     _publish(path, key)
     return path, True
 

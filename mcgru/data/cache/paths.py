@@ -4,6 +4,7 @@ one-line error of a write that failed (a full disk, a file-size limit, an unwrit
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -34,6 +35,27 @@ def fsync(path: Path) -> None:
         os.fsync(raw.fileno())
 
 
+def fsync_folder(folder: Path) -> None:
+    """Flush a folder's entries to the disk, so a rename in it survives a power loss. A filesystem
+    that cannot sync a folder (EINVAL, ENOTSUP: some network and FUSE ones) keeps what it keeps."""
+    fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        os.fsync(fd)
+    except OSError as err:
+        if err.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+            raise
+    finally:
+        os.close(fd)
+
+
+def replace_synced(temporary: Path, path: Path) -> None:
+    """Rename the written ``temporary`` over ``path`` durably: the file's data on the disk first
+    (a power loss cannot leave ``path`` empty), then the folder's entry (nor undo the rename)."""
+    fsync(temporary)
+    os.replace(temporary, path)
+    fsync_folder(path.parent)
+
+
 class WriteError(OSError):
     """A file of a dataset could not be written; the message is one line naming it and why."""
 
@@ -57,8 +79,9 @@ def writing(path: Path, what: str = "", then: str = "", partial: Path | None = N
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a per-process temporary file (readers may write it too)."""
+    """Write ``text`` to ``path`` through a per-process temporary file (readers may write it too),
+    synced before and after its rename (`replace_synced`)."""
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     with writing(path, partial=tmp):
         tmp.write_text(text)
-        os.replace(tmp, path)
+        replace_synced(tmp, path)
