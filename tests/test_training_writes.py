@@ -8,6 +8,7 @@ takes files again: `--resume` for the fit, `mcgru sync` for the artifacts."""
 from __future__ import annotations
 
 import contextlib
+import os
 import re
 import resource
 import signal
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import lightning.pytorch as pl
 import pytest
+import torch
 from mlflow import MlflowClient
 from mlflow.utils.file_utils import local_file_uri_to_path
 
@@ -132,3 +134,32 @@ def test_an_artifact_write_that_fails_leaves_the_run_unfinished_and_mcgru_sync_c
                                                                      tracking.PREDICTIONS_ARTIFACT}
     assert [a.path for a in client.list_artifacts(run_id, "checkpoint")] == [tracking.CHECKPOINT_ARTIFACT]
     assert outbox.Outbox.load(folder) is None
+
+
+class MakesFolder:
+    """Unpickled, it makes the folder ``path`` (what a pickled object can do: anything)."""
+
+    def __init__(self, path: Path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return os.makedirs, (self.path,)
+
+
+def test_resume_refuses_a_pickled_object_even_when_the_environment_asks_torch_to_unpickle(tmp_path, data_dir,
+                                                                                            monkeypatch):
+    config = load_config("linear", "mcgru", "smoke", _overrides(tmp_path, data_dir))
+    store = tracking.Store.from_config(config)
+    run_id = tracking.open_run(store, config)
+    last = store.checkpoint_dir / run_id / LAST_CHECKPOINT
+    last.parent.mkdir(parents=True)
+    made = tmp_path / "made-by-unpickling"
+    torch.save({"state_dict": {}, "hyper_parameters": {}, "epoch": 0, "global_step": 0, "loops": MakesFolder(made)},
+               last)
+    monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
+    with pytest.raises(Exception) as refused:
+        train(config, resume_run_id=run_id)
+    assert not made.exists(), "resuming unpickled the checkpoint's object"
+    message = str(refused.value)
+    assert isinstance(refused.value, ValueError) and str(last) in message and "\n" not in message, message
+    assert MlflowClient(config.tracking.tracking_uri).get_run(run_id).info.status == "FAILED"

@@ -85,7 +85,8 @@ def fit(made: Setup, *, parent_run_id: str | None = None, run_name: str | None =
     resume_from = (retrying(lambda: _last_checkpoint(client, resume_run_id), what=f"for run {resume_run_id}")
                    if resume_run_id is not None else None)
     try:
-        made.trainer.fit(made.module, datamodule=made.datamodule, ckpt_path=resume_from)
+        # weights_only explicit: TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD turns an unset one into full unpickling
+        made.trainer.fit(made.module, datamodule=made.datamodule, ckpt_path=resume_from, weights_only=True)
     except BaseException as err:
         stopped = isinstance(err, NonFiniteLossError) or (  # spawned ranks' errors come wrapped
             made.leader and isinstance(err, Exception) and stop_reason(client, run_id, made.best.dirpath) is not None)
