@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import yaml
@@ -339,6 +341,64 @@ def test_read_at2_rejects_a_bad_file(tmp_path, units, npts_dt_line, message):
     path = tmp_path / "bad.AT2"
     path.write_text(f"PEER\ntitle\nACCELERATION TIME SERIES IN {units}\n{npts_dt_line}\n{_VALUES_G}")
     with pytest.raises(ValueError, match=message):
+        gm.read_at2(path)
+
+
+_HEADER = "PEER NGA STRONG MOTION DATABASE RECORD\ntitle\n"
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        # no units line: never read as g silently
+        (_HEADER + "ACCELERATION TIME SERIES\nNPTS=      5, DT=   .0050 SEC\n" + _VALUES_G,
+         "header line 3 gives no 'UNITS OF'; mcgru reads accelerations in g only ('UNITS OF G'"),
+        (_HEADER + "NPTS=      5, DT=   .0050 SEC\n" + _VALUES_G + _VALUES_G,
+         "header line 3 gives no 'UNITS OF'"),
+        # a DT that the pattern takes but is no number
+        (_HEADER + "UNITS OF G\nNPTS=      5, DT=   .00.50 SEC\n" + _VALUES_G,
+         "header line 4: DT '.00.50' is not a number of seconds"),
+        (_HEADER + "UNITS OF G\nNPTS=      5, DT=   . SEC\n" + _VALUES_G, "DT '.' is not a number of seconds"),
+        (_HEADER + "UNITS OF G\nNPTS=      1, DT=   .0050 SEC\n  .1E-02\n", "1 value"),
+    ],
+)
+def test_read_at2_names_the_file_and_the_header_it_lacks(tmp_path, content, message):
+    path = tmp_path / "bad.AT2"
+    path.write_text(content)
+    with pytest.raises(ValueError) as refused:
+        gm.read_at2(path)
+    text = str(refused.value)
+    assert str(path) in text and message in text and "\n" not in text, text
+
+
+def test_read_at2_refuses_a_file_that_is_not_utf8_naming_it(tmp_path):
+    path = tmp_path / "latin1.AT2"
+    path.write_bytes(("PEER\nD\xfczce, 11/12/1999\nUNITS OF G\nNPTS=5, DT=0.005\n" + _VALUES_G).encode("latin-1"))
+    with pytest.raises(ValueError) as refused:
+        gm.read_at2(path)
+    text = str(refused.value)
+    assert str(path) in text and "not UTF-8 text" in text and "byte 6" in text and "\n" not in text, text
+
+
+def test_read_at2_refuses_a_file_over_the_size_cap_before_reading_it(tmp_path, monkeypatch):
+    path = tmp_path / "huge.AT2"
+    with open(path, "wb") as f:  # sparse: no disk space taken
+        f.write(f"PEER\ntitle\nUNITS OF G\nNPTS=5, DT=0.005\n{_VALUES_G}".encode())
+        f.truncate(60 * 2**20)
+    opened = []
+    monkeypatch.setattr(gm, "open", lambda *a, **k: opened.append(a) or open(*a, **k), raising=False)
+    with pytest.raises(ValueError) as refused:
+        gm.read_at2(path)
+    text = str(refused.value)
+    assert str(path) in text and "60 MB" in text and "the cap of 50 MB" in text, text
+    assert gm.MAX_AT2_BYTES == 50 * 2**20 and not opened
+
+
+@pytest.mark.parametrize("make, message", [(lambda p: None, "no such file"), (lambda p: p.mkdir(), "is a directory")])
+def test_read_at2_of_no_file_is_one_line_naming_it(tmp_path, make, message):
+    path = tmp_path / "absent.AT2"
+    make(path)
+    with pytest.raises(ValueError, match=re.escape(f"{path}: {message}")):
         gm.read_at2(path)
 
 

@@ -282,42 +282,89 @@ _AT2_UNITS = re.compile(r"UNITS\s+OF\s+([A-Z/*^0-9.]+)", re.IGNORECASE)
 _AT2_NPTS = re.compile(r"NPTS\s*=\s*(\d+)", re.IGNORECASE)
 _AT2_DT = re.compile(r"DT\s*=\s*([0-9.]+(?:[EeDd][+-]?\d+)?)", re.IGNORECASE)
 _AT2_OLD = re.compile(r"^\s*(\d+)\s+([0-9.]+(?:[EeDd][+-]?\d+)?)\s+NPTS\s*,?\s*DT", re.IGNORECASE)
+MAX_AT2_BYTES = 50 * 2**20
+"""The largest ``.AT2`` file `read_at2` reads (bytes, 50 MB): some 3 million values, 30 times the
+longest NGA record (about 1.5 MB)."""
+
+
+def _at2_text(path: Path) -> str:
+    """The text of an ``.AT2`` file, its size checked before it is read; ValueError naming it."""
+    if not path.is_file():
+        raise ValueError(f"{path}: {'is a directory' if path.is_dir() else 'no such file'}")
+    too_large = (f"{path}: {path.stat().st_size / 2**20:.0f} MB is over the cap of {MAX_AT2_BYTES // 2**20} MB "
+                 "for an .AT2 file (a PEER record is at most a few MB)")
+    if path.stat().st_size > MAX_AT2_BYTES:
+        raise ValueError(too_large)
+    with open(path, "rb") as file:
+        raw = file.read(MAX_AT2_BYTES + 1)
+    if len(raw) > MAX_AT2_BYTES:  # it grew since
+        raise ValueError(too_large)
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not UTF-8 text (byte {err.start} is {raw[err.start:err.start + 1]!r}); an .AT2 "
+                         "file is plain text, as PEER writes it") from None
+
+
+def _at2_seconds(path: Path, text: str) -> float:
+    try:
+        return float(text.replace("D", "E").replace("d", "e"))
+    except ValueError:
+        raise ValueError(f"{path}: header line 4: DT {text!r} is not a number of seconds") from None
+
+
+def _at2_header(path: Path, lines: list[str]) -> tuple[int, float]:
+    """(NPTS, DT s) of the 4 header lines, the units (line 3) being g; ValueError naming the file,
+    the line and what is accepted."""
+    if len(lines) < 5:
+        raise ValueError(f"{path}: an AT2 file has 4 header lines and then data; found {len(lines)} lines")
+    units = _AT2_UNITS.search(lines[2])
+    if units is None:
+        raise ValueError(f"{path}: header line 3 gives no 'UNITS OF'; mcgru reads accelerations in g only "
+                         f"('UNITS OF G', as PEER writes it); found {lines[2][:80]!r}")
+    if units.group(1).upper() != "G":
+        raise ValueError(f"{path}: accelerations must be in units of g ('UNITS OF G'), header says {units.group(1)!r}")
+    npts_dt = lines[3]
+    old = _AT2_OLD.search(npts_dt)
+    npts, dt = _AT2_NPTS.search(npts_dt), _AT2_DT.search(npts_dt)
+    if npts and dt:
+        return int(npts.group(1)), _at2_seconds(path, dt.group(1))
+    if old:
+        return int(old.group(1)), _at2_seconds(path, old.group(2))
+    raise ValueError(
+        f"{path}: header line 4 must give NPTS and DT, as 'NPTS=  5000, DT=   .0050 SEC' "
+        f"or '5000  .0050  NPTS, DT'; found {npts_dt[:80]!r}"
+    )
 
 
 def read_at2(path: str | Path) -> tuple[np.ndarray, float, dict]:
     """Read a PEER NGA ``.AT2`` file -> (acceleration [NPTS] in m/s², dt in s, metadata dict).
 
-    Format: 4 header lines (title, event / station / component, units (g), then NPTS and DT as
-    ``NPTS=  5000, DT=   .0050 SEC`` (NGA-West2) or ``5000  .0050  NPTS, DT`` (NGA-West1)),
-    then the accelerations in g, any number per line. Metadata: id ("user/<file stem>"), name,
-    path, title (header line 2), header (the 4 lines), npts, original_dt, original_pga_g.
+    Format: UTF-8 (ASCII) text of at most `MAX_AT2_BYTES`: 4 header lines (title, event /
+    station / component, units, which must say ``UNITS OF G``, then NPTS and DT as
+    ``NPTS=  5000, DT=   .0050 SEC`` (NGA-West2) or ``5000  .0050  NPTS, DT`` (NGA-West1)), then
+    the accelerations in g, any number per line. Metadata: id ("user/<file stem>"), name, path,
+    title (header line 2), header (the 4 lines), npts, original_dt, original_pga_g.
+
+    Raises:
+        ValueError: one line naming the file and what is wrong with it (missing, too large, not
+            UTF-8, a header line, a value, NPTS against the values).
     """
     path = Path(path)
-    lines = path.read_text().splitlines()
-    if len(lines) < 5:
-        raise ValueError(f"{path}: an AT2 file has 4 header lines and then data; found {len(lines)} lines")
-    units = _AT2_UNITS.search(lines[2])
-    if units and units.group(1).upper() != "G":
-        raise ValueError(f"{path}: accelerations must be in units of g, header says {units.group(1)!r}")
-    npts_dt = lines[3]
-    old = _AT2_OLD.search(npts_dt)
-    npts, dt = _AT2_NPTS.search(npts_dt), _AT2_DT.search(npts_dt)
-    if npts and dt:
-        npts, dt = int(npts.group(1)), float(dt.group(1).replace("D", "E").replace("d", "e"))
-    elif old:
-        npts, dt = int(old.group(1)), float(old.group(2).replace("D", "E").replace("d", "e"))
-    else:
-        raise ValueError(
-            f"{path}: header line 4 must give NPTS and DT, as 'NPTS=  5000, DT=   .0050 SEC' "
-            f"or '5000  .0050  NPTS, DT'; found {npts_dt!r}"
-        )
+    lines = _at2_text(path).splitlines()
+    npts, dt = _at2_header(path, lines)
     try:
         values_g = np.array(" ".join(lines[4:]).replace("D", "E").split(), dtype=float)
     except ValueError as err:
-        raise ValueError(f"{path}: the data lines hold a value that is not a number ({err})") from None
+        raise ValueError(f"{path}: the data lines hold a value that is not a number ({str(err)[:120]})") from None
     if values_g.size != npts:
         raise ValueError(f"{path}: header says NPTS = {npts} but the file holds {values_g.size} values")
-    acceleration, dt = _check_record(values_g * G), _seconds(f"{path}: DT", dt)
+    if npts < 2:
+        raise ValueError(f"{path}: a record needs at least 2 values; the file holds {npts} value{'s' * (npts != 1)}")
+    try:
+        acceleration, dt = _check_record(values_g * G), _seconds(f"{path}: DT", dt)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}" if str(path) not in str(err) else str(err)) from None
     metadata = {
         "id": f"user/{path.stem}",
         "name": path.stem,
