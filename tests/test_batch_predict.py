@@ -10,6 +10,7 @@ from unittest import mock
 
 import numpy as np
 import pytest
+import torch
 
 from mcgru import simulate, tracking
 from mcgru.cli import main
@@ -149,3 +150,85 @@ def test_a_bad_batch_is_refused_in_one_line_naming_the_problem(content, argv, me
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "out").exists()
+
+
+# --- files a batch leaves: an earlier run's, summary.csv as a whole, no formulas -----------------
+
+
+@pytest.fixture
+def tiny(tmp_path):
+    """An untrained tiny network of the linear case (no training: the files around it are tested),
+    its training ranges wide enough for every structure here."""
+    import lightning
+
+    from mcgru.data import cases
+    from mcgru.surrogate.module import SurrogateModule
+
+    module = SurrogateModule({"name": "gru", "hidden_size": 2, "num_layers": 1}, signature=cases.signature("linear"),
+                             config={"case": "linear"})
+    module.train_ranges.copy_(torch.tensor([[0.0, 1e9]] * 4 + [[0.0, 10.0]], dtype=torch.float64))
+    return checkpoints.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                             "pytorch-lightning_version": lightning.__version__}, tmp_path / "tiny.pt")
+
+
+def crossed(tiny, tmp_path, n_records: int, out, *flags) -> list[str]:
+    records = tmp_path / f"records{n_records}"
+    if not records.exists():
+        at2_records(records, n_records)
+    structures = tmp_path / "structures.csv"
+    structures.write_text("mass,stiffness\n1,100\n")
+    return ["predict", str(tiny), "--records", str(records), "--structures", str(structures), "--pga", "0.3",
+            "--out", str(out), *flags]
+
+
+def test_out_into_the_folder_of_an_earlier_batch_is_refused_unless_overwrite(tiny, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(crossed(tiny, tmp_path, 3, out)) == 0
+    (out / "notes.txt").write_text("mine")
+    (out / "histories" / "plot.png").write_bytes(b"mine too")
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    capsys.readouterr()
+    with mock.patch("mcgru.surrogate.checkpoints.load_module", wraps=checkpoints.load_module) as loads:
+        assert main(crossed(tiny, tmp_path, 1, out)) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and str(out) in err and "--overwrite" in err, err
+    assert loads.call_count == 0  # refused before the checkpoint is read
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+    assert main(crossed(tiny, tmp_path, 1, out, "--overwrite")) == 0
+    assert [r["history"] for r in read_summary(out / "summary.csv")] == ["histories/1.csv"]
+    assert sorted(p.name for p in (out / "histories").iterdir()) == ["1.csv", "plot.png"]  # no stale 2.csv, 3.csv
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_the_summary_is_written_whole_or_not_at_all(tiny, tmp_path, monkeypatch):
+    import os
+
+    renamed = []
+    real = os.replace
+
+    def replace(source, target, **kwargs):
+        renamed.append((os.path.basename(source), os.path.basename(target)))
+        real(source, target, **kwargs)
+
+    monkeypatch.setattr(os, "replace", replace)
+    out = tmp_path / "out"
+    assert main(crossed(tiny, tmp_path, 2, out)) == 0
+    assert [target for _, target in renamed if target == "summary.csv"] == ["summary.csv"], renamed
+    assert sorted(p.name for p in out.iterdir()) == ["histories", "summary.csv"]  # no temporary file left
+
+
+def test_a_text_cell_that_a_spreadsheet_would_run_is_neutralised_and_numbers_are_not(tiny, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    names = ["=1+2.AT2", "+SUM(A1).AT2", "-2+3.AT2", "@cmd.AT2", "plain.AT2"]
+    rng = np.random.default_rng(2)
+    for name in names:
+        write_at2(tmp_path / name, np.convolve(rng.standard_normal(3000), np.ones(5) / 5, "same"), 0.01)
+    (tmp_path / "rows.csv").write_text("record,pga,mass,stiffness\n" + "".join(f"{n},0.3,1,100\n" for n in names))
+    assert main(["predict", str(tiny), "--batch", "rows.csv", "--out", "out"]) == 0
+    with open(tmp_path / "out" / "summary.csv", newline="") as f:
+        header, *rows = list(csv.reader(f))
+    assert [row[header.index("record")] for row in rows] == ["'=1+2.AT2", "'+SUM(A1).AT2", "'-2+3.AT2", "'@cmd.AT2",
+                                                             "plain.AT2"]
+    numbers = [cell for row in rows for name, cell in zip(header, row) if name not in ("record", "history")]
+    assert all(float(cell) == float(cell) for cell in numbers)  # every one a number, none prefixed

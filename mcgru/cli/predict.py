@@ -7,6 +7,14 @@ are derived as the dataset derived them; or directly by the network's features (
 ``--records DIR --structures CSV`` (every .AT2 file of DIR under every structure and --pga).
 Every one is checked against the model's training ranges before any is predicted
 (`mcgru.prediction`, which the Python API shares).
+
+A batch's --out folder: one that holds an earlier batch's outputs (``summary.csv``,
+``histories/<n>.csv``) is refused before the checkpoint is read, unless --overwrite; then those
+outputs alone are removed, once the new predictions are made, and nothing else there is touched
+(refusing by default, rather than clearing: an earlier batch is computed work, and stale
+histories of a larger one must not sit beside a new summary). ``summary.csv`` is written last and
+whole (a temporary file renamed), so its presence means a complete batch; its text cells that a
+spreadsheet would read as a formula (`FORMULA_STARTS`) begin with ``'``.
 """
 
 from __future__ import annotations
@@ -22,6 +30,9 @@ RECORD_COLUMN, PGA_COLUMN = "record", "pga"
 SUMMARY_FILE, HISTORIES_DIR = "summary.csv", "histories"
 """What a batch writes under --out."""
 ALLOW_HINT = "pass --allow-extrapolation"
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+"""How a CSV cell that a spreadsheet runs as a formula begins (OWASP, CSV injection): a text cell
+of the summary beginning so is written with a leading ``'``; numbers are written as they are."""
 
 
 def register(subparsers) -> None:
@@ -53,6 +64,9 @@ def register(subparsers) -> None:
     predict.add_argument("--out", required=True, type=Path,
                          help=f"CSV file to write (--record); a folder with {SUMMARY_FILE} and "
                               f"{HISTORIES_DIR}/ (--batch, --records)")
+    predict.add_argument("--overwrite", action="store_true",
+                         help=f"with --batch or --records: replace an earlier batch's {SUMMARY_FILE} and "
+                              f"{HISTORIES_DIR}/<n>.csv in --out (nothing else there is touched)")
     predict.add_argument("--allow-extrapolation", action="store_true",
                          help="predict even outside the training ranges (with a warning)")
     _common.tracking_arguments(predict)
@@ -164,6 +178,7 @@ def _predict(args) -> int:
     from mcgru.tracking import checkpoint_source
 
     rows, batch = _rows(args)
+    earlier = _check_out(args.out, batch, args.overwrite)  # before any work
     path, _, _ = checkpoint_source(args.source, _common.tracking_uri(args))
     predictor = Predictor.from_checkpoint(path)  # once, for every row
     spelling = {} if batch else {"spell": _common.flags}  # a batch's names are its CSV's columns
@@ -197,6 +212,8 @@ def _predict(args) -> int:
             print(line)
         print(f"wrote {args.out} ({ground.shape[1]} steps of {predictor.dt} s)")
         return 0
+    for old in earlier:  # --overwrite: the summary first, so no summary names a history not of its batch
+        old.unlink(missing_ok=True)
     width = len(str(len(rows)))
     names = [f"{n:0{width}d}.csv" for n in range(1, len(rows) + 1)]
     for name, g, r in zip(names, ground, responses):
@@ -207,6 +224,37 @@ def _predict(args) -> int:
           + (f" ({exceeded} past the truncation drift {100 * predictor.truncation_drift:.3g} %)"
              if predictor.truncation_drift is not None else ""))
     return 0
+
+
+def _earlier_outputs(out: Path) -> list[Path]:
+    """What an earlier batch wrote in ``out``: its summary, then its histories (``<n>.csv``)."""
+    histories = out / HISTORIES_DIR
+    numbered = sorted(p for p in histories.glob("*.csv") if p.stem.isdigit()) if histories.is_dir() else []
+    return [p for p in (out / SUMMARY_FILE,) if p.is_file()] + numbered
+
+
+def _check_out(out: Path, batch: bool, overwrite: bool) -> list[Path]:
+    """The earlier batch's outputs in ``out`` that --overwrite replaces ([] if none); ValueError
+    for a folder that holds some without --overwrite, a file as a batch's --out, or --overwrite
+    without a batch."""
+    if not batch:
+        if overwrite:
+            raise ValueError("--overwrite goes with --batch or --records (a folder of outputs); --record writes "
+                             "the one file --out names")
+        return []
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; a batch writes a folder ({SUMMARY_FILE} and {HISTORIES_DIR}/)")
+    earlier = _earlier_outputs(out)
+    if earlier and not overwrite:
+        raise ValueError(f"--out {out} holds an earlier batch's outputs ({len(earlier)} files: {SUMMARY_FILE}, "
+                         f"{HISTORIES_DIR}/<n>.csv); pass --overwrite to replace them (nothing else in it is touched) "
+                         "or give another folder")
+    return earlier
+
+
+def _text_cell(text: str) -> str:
+    """A text cell of the summary, with a leading ``'`` when a spreadsheet would run it (`FORMULA_STARTS`)."""
+    return f"'{text}" if text.startswith(FORMULA_STARTS) else text
 
 
 def _write_history(path: Path, predictor, ground, responses) -> None:
@@ -224,9 +272,13 @@ def _write_history(path: Path, predictor, ground, responses) -> None:
 def _write_summary(path: Path, predictor, rows: list[Row], structures, summaries, histories: list[str]) -> None:
     """One line per row: its number, record, PGA (g), structure (as given, and the derived
     features), peak and residual of every response, peak and residual drift (ratios), whether
-    the peak drift passes the case's truncation drift, and its history's file."""
+    the peak drift passes the case's truncation drift, and its history's file. Written whole: a
+    temporary file renamed over ``path`` (`mcgru.data.cache.paths.write_atomic`); text cells
+    neutralised (`_text_cell`), numbers as they are."""
     import csv
+    import io
 
+    from mcgru.data.cache.paths import write_atomic
     from mcgru.prediction.predictor import response_columns
 
     signature = predictor.signature
@@ -237,13 +289,14 @@ def _write_summary(path: Path, predictor, rows: list[Row], structures, summaries
               *[f"{kind}_{c}" for c in columns for kind in ("peak", "residual")]]
     if signature.drifts:
         header += ["peak_drift", "residual_drift", "exceeds_truncation_drift"]
-    with open(path, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow([*header, "history"])
-        for n, (row, structure, summary, history) in enumerate(zip(rows, structures, summaries, histories), start=1):
-            values = [n, row.record, row.pga, *(row.given[k] for k in given), *(structure.features[k] for k in derived),
-                      *[float(v) for pair in zip(summary.peak, summary.residual) for v in pair]]
-            if signature.drifts:
-                values += [summary.peak_drift, summary.residual_drift, summary.exceeded]
-            writer.writerow([*("" if v is None else f"{v:.10g}" if isinstance(v, float) else v for v in values),
-                             f"{HISTORIES_DIR}/{history}"])
+    text = io.StringIO()
+    writer = csv.writer(text)
+    writer.writerow([*header, "history"])
+    for n, (row, structure, summary, history) in enumerate(zip(rows, structures, summaries, histories), start=1):
+        values = [n, row.record, row.pga, *(row.given[k] for k in given), *(structure.features[k] for k in derived),
+                  *[float(v) for pair in zip(summary.peak, summary.residual) for v in pair]]
+        if signature.drifts:
+            values += [summary.peak_drift, summary.residual_drift, summary.exceeded]
+        writer.writerow([*("" if v is None else f"{v:.10g}" if isinstance(v, float) else
+                           _text_cell(v) if isinstance(v, str) else v for v in values), f"{HISTORIES_DIR}/{history}"])
+    write_atomic(path, text.getvalue())
