@@ -13,6 +13,10 @@ holds one artifact, the run's ``best.pt`` (scalers and training ranges inside). 
 * output, one row per input row: one array column per response, named as `mcgru predict`'s CSV
   columns (``displacement_m``), at the model's step, and that step ``dt`` (s).
 
+A request is bounded by the limits of `mcgru.prediction.predictor` (rows, dt, record length and
+duration, steps in all) and checked against them before any work; a refusal is HTTP 400 with one
+line, an internal error HTTP 500 with one line (its traceback only in the server's log).
+
 The model is logged with explicit `MlflowClient` calls (a LoggedModel linked to the run, never
 the global MLflow state, as everywhere in `mcgru.tracking`). A store without a model registry
 (a plain file store) gets the model without the registration, with a warning that says so.
@@ -32,6 +36,7 @@ import numpy as np
 import pandas as pd
 from mlflow.exceptions import MlflowException
 from mlflow.models import Model, ModelSignature
+from mlflow.protos.databricks_pb2 import INTERNAL_ERROR
 from mlflow.types.schema import Array, ColSpec, ParamSchema, ParamSpec, Schema
 
 CHECKPOINT_KEY = "checkpoint"
@@ -42,6 +47,8 @@ MODEL_NAME = "model"
 """The LoggedModel's name in its run."""
 MODEL_CODE = Path(__file__).with_name("serving_model.py")
 """The model's code (MLflow's models from code, instead of a pickled object)."""
+
+_logger = logging.getLogger(__name__)
 
 
 @contextlib.contextmanager
@@ -81,21 +88,27 @@ class SurrogateModel(mlflow.pyfunc.PythonModel):
         self.predictor = Predictor.from_checkpoint(context.artifacts[CHECKPOINT_KEY])
 
     def predict(self, context, model_input: pd.DataFrame, params: dict | None = None) -> pd.DataFrame:
-        """Responses of every row (the range check of every row first); a bad row is
-        MLflow's INVALID_PARAMETER_VALUE (HTTP 400) with the one-line reason."""
+        """Responses of every row, every row checked first (`Predictor.prepare`: the limits of a
+        request, the training ranges). A bad request (a missing column, a value of the wrong
+        type, out of bounds or not finite) is MLflow's INVALID_PARAMETER_VALUE (HTTP 400) with
+        a one-line reason; anything else is INTERNAL_ERROR (HTTP 500) with one line naming the
+        error's type, its traceback in the server's log, never in the answer."""
         try:
-            return self._predict(model_input, bool((params or {}).get(ALLOW, False)))
-        except ValueError as err:
-            raise MlflowException.invalid_parameter_value(str(err)) from None
+            return self._predict(model_input, _allowed(params))
+        except (ValueError, KeyError, TypeError, IndexError) as err:
+            raise MlflowException.invalid_parameter_value(_one_line(err)) from None
+        except Exception as err:
+            _logger.error("mcgru model: unexpected %s on a request", type(err).__name__, exc_info=True)
+            raise MlflowException(f"the mcgru model failed on this request ({type(err).__name__}); "
+                                  "the server's log has the details", error_code=INTERNAL_ERROR) from None
 
     def _predict(self, model_input: pd.DataFrame, allow: bool) -> pd.DataFrame:
         from mcgru.prediction.predictor import response_columns
 
         predictor = self.predictor
-        records, structures = predictor.prepare(
-            [np.asarray(g, dtype=float) for g in model_input[GROUND]], [float(dt) for dt in model_input[DT]],
-            model_input[list(predictor.signature.input_names)].to_dict("records"),
-            allow_extrapolation=allow, hint=f"pass the param {ALLOW}=true", label="row")
+        records, dts, structures = _request(model_input, predictor.signature.input_names)
+        records, structures = predictor.prepare(records, dts, structures, allow_extrapolation=allow,
+                                                hint=f"pass the param {ALLOW}=true", label="row")
         responses: list = [None] * len(records)
         for length in {len(r) for r in records}:  # one batch per record length
             rows = [i for i, r in enumerate(records) if len(r) == length]
@@ -105,6 +118,41 @@ class SurrogateModel(mlflow.pyfunc.PythonModel):
         columns = response_columns(predictor.signature)
         return pd.DataFrame({**{c: [h[:, r].tolist() for h in responses] for r, c in enumerate(columns)},
                              DT: [predictor.dt] * len(responses)})
+
+
+def _allowed(params: dict | None) -> bool:
+    """The param `ALLOW` (a boolean, default false); ValueError naming another value."""
+    value = (params or {}).get(ALLOW, False)
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"the param {ALLOW} = {value!r:.40} is not valid; valid: true or false")
+    return bool(value)
+
+
+def _request(model_input, input_names: tuple[str, ...]) -> tuple[list, list, list[dict]]:
+    """A request's (records, steps, structures), as given, one per row; ValueError naming the
+    missing columns and the model's columns, or the rows past `MAX_ROWS`, before any is read."""
+    from mcgru.prediction.predictor import MAX_ROWS
+
+    if not isinstance(model_input, pd.DataFrame):
+        raise ValueError(f"the request is a {type(model_input).__name__}, not a table; valid: one row per "
+                         f"prediction with the columns {', '.join([GROUND, DT, *input_names])}")
+    columns = [GROUND, DT, *input_names]
+    missing = [c for c in columns if c not in model_input.columns]
+    if missing:
+        raise ValueError(f"the request lacks the column(s) {', '.join(missing)}; valid: the columns "
+                         f"{', '.join(columns)}")
+    if not 1 <= len(model_input) <= MAX_ROWS:
+        raise ValueError(f"the request has {len(model_input)} rows; valid: 1 to {MAX_ROWS} rows per request")
+    structures = [dict(zip(input_names, values)) for values in zip(*(model_input[c] for c in input_names))]
+    return list(model_input[GROUND]), list(model_input[DT]), structures
+
+
+def _one_line(err: BaseException) -> str:
+    """The first line of an error's message (its type where it has none), at most 400 characters."""
+    text = (str(err).strip().splitlines() or [""])[0]
+    if isinstance(err, KeyError) or not text:
+        text = f"{type(err).__name__}: {text}".rstrip(": ")
+    return text if len(text) <= 400 else f"{text[:400]}..."
 
 
 def model_signature(predictor) -> ModelSignature:
