@@ -17,6 +17,12 @@ A request is bounded by the limits of `mcgru.prediction.predictor` (rows, dt, re
 duration, steps in all) and checked against them before any work; a refusal is HTTP 400 with one
 line, an internal error HTTP 500 with one line (its traceback only in the server's log).
 
+The model carries the mcgru it was trained with as a wheel (`package_wheel`: the package's
+files, ``mcgru-<version>+<digest>``), and its requirements name that file
+(``wheels/mcgru-...whl``) and this MLflow: an environment MLflow builds for it (``mlflow models
+serve`` without ``--env-manager local``) installs this code, never a package of that name from a
+registry, and mcgru's dependencies as its metadata states them.
+
 The model is logged with explicit `MlflowClient` calls (a LoggedModel linked to the run, never
 the global MLflow state, as everywhere in `mcgru.tracking`). A store without a model registry
 (a plain file store) gets the model without the registration, with a warning that says so.
@@ -47,6 +53,11 @@ MODEL_NAME = "model"
 """The LoggedModel's name in its run."""
 MODEL_CODE = Path(__file__).with_name("serving_model.py")
 """The model's code (MLflow's models from code, instead of a pickled object)."""
+WHEELS_DIR = "wheels"
+"""The model's folder of the mcgru wheel (its requirements name the file relative to the model)."""
+WHEEL_SUFFIXES = (".py", ".yaml", ".cpp")
+"""The files of the package folder that the wheel holds: the modules and the package data that
+pyproject.toml ships (the configs' YAML, the compiled CPU scan's C++ source)."""
 
 _logger = logging.getLogger(__name__)
 
@@ -72,6 +83,56 @@ def _quiet_saving():
             os.environ.pop(MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR.name, None)
         else:
             os.environ[MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR.name] = bar
+
+
+def package_wheel(folder: Path) -> Path:
+    """A wheel of the mcgru that runs here, written into ``folder``: the files of its package
+    folder (`WHEEL_SUFFIXES`) and its installed metadata's dependencies, version
+    ``<__version__>+<12 hex digits of the files' sha256>`` (the same files give the same wheel,
+    byte for byte); ``mcgru-<version>-py3-none-any.whl``. Tens of ms for mcgru's 1 MB of files."""
+    import base64
+    import hashlib
+    import importlib.metadata
+    import zipfile
+
+    import mcgru
+
+    root = Path(mcgru.__file__).parent
+    files = sorted(Path(directory, name) for directory, _, names in os.walk(root, followlinks=True)  # configs: a link
+                   if "__pycache__" not in Path(directory).parts for name in names
+                   if Path(name).suffix in WHEEL_SUFFIXES)
+    contents = {f"mcgru/{p.relative_to(root).as_posix()}": p.read_bytes() for p in files}
+    digest = hashlib.sha256(b"".join(name.encode() + b"\0" + data for name, data in contents.items())).hexdigest()
+    version = f"{mcgru.__version__}+{digest[:12]}"
+    info = f"mcgru-{version}.dist-info"
+    contents[f"{info}/METADATA"] = _wheel_metadata(version, importlib.metadata).encode()
+    contents[f"{info}/WHEEL"] = b"Wheel-Version: 1.0\nGenerator: mcgru\nRoot-Is-Purelib: true\nTag: py3-none-any\n"
+    contents[f"{info}/entry_points.txt"] = b"[console_scripts]\nmcgru = mcgru.cli:main\n"
+    record = [f"{name},sha256={base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b'=').decode()},"
+              f"{len(data)}" for name, data in contents.items()]
+    contents[f"{info}/RECORD"] = "\n".join([*record, f"{info}/RECORD,,", ""]).encode()
+    path = Path(folder) / f"mcgru-{version}-py3-none-any.whl"
+    with zipfile.ZipFile(path, "w") as wheel:
+        for name, data in contents.items():
+            entry = zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0))  # reproducible
+            entry.compress_type, entry.external_attr = zipfile.ZIP_DEFLATED, 0o644 << 16
+            wheel.writestr(entry, data)
+    return path
+
+
+def _wheel_metadata(version: str, metadata) -> str:
+    """The wheel's METADATA: the installed distribution's requirements, extras and Python
+    (none, with a warning, where mcgru runs from a folder that is not installed)."""
+    lines = ["Metadata-Version: 2.1", "Name: mcgru", f"Version: {version}"]
+    try:
+        installed = metadata.metadata("mcgru")
+    except metadata.PackageNotFoundError:
+        warnings.warn("mcgru is not installed here (no metadata): the model's wheel lists none of its "
+                      "dependencies", RuntimeWarning, stacklevel=3)
+        return "\n".join([*lines, ""])
+    for key in ("Requires-Python", "Provides-Extra", "Requires-Dist"):
+        lines += [f"{key}: {value}" for value in installed.get_all(key) or []]
+    return "\n".join([*lines, ""])
 
 
 def registered_name(case: str, model: str) -> str:
@@ -183,7 +244,6 @@ def log_model(client, run_id: str, checkpoint: str | Path, dm) -> str:
     and an input example (`input_example` of ``dm``), and register it as
     `registered_name`; returns the model's URI (``models:/<name>/<version>``, or
     ``models:/<model id>`` where the store has no registry, with a warning)."""
-    import mcgru
     from mcgru.prediction import Predictor
 
     predictor = Predictor.from_checkpoint(checkpoint)
@@ -192,11 +252,14 @@ def log_model(client, run_id: str, checkpoint: str | Path, dm) -> str:
                                         tags={"case": predictor.case, "model": predictor.model})
     with tempfile.TemporaryDirectory(prefix="mcgru-model-") as tmp, _quiet_saving():
         path = Path(tmp) / MODEL_NAME
+        wheel = package_wheel(Path(tmp))
         mlflow.pyfunc.save_model(
             path, python_model=str(MODEL_CODE), artifacts={CHECKPOINT_KEY: str(checkpoint)},
             signature=model_signature(predictor), input_example=input_example(predictor, dm),
             mlflow_model=Model(artifact_path=logged.artifact_location, run_id=run_id, model_id=logged.model_id),
-            pip_requirements=[f"mcgru=={mcgru.__version__}", f"mlflow=={mlflow.__version__}"])
+            pip_requirements=[f"{WHEELS_DIR}/{wheel.name}", f"mlflow=={mlflow.__version__}"])
+        (path / WHEELS_DIR).mkdir()
+        wheel.rename(path / WHEELS_DIR / wheel.name)
         client.log_model_artifacts(logged.model_id, str(path))
     client.finalize_logged_model(logged.model_id, "READY")
     client.log_outputs(run_id, [mlflow.entities.LoggedModelOutput(logged.model_id, step=0)])
