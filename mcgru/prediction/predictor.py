@@ -35,8 +35,9 @@ EXTRAPOLATION_HINT = "pass allow_extrapolation=True"
 
 MAX_ROWS = 1000
 """The most (record, structure) pairs of one call (one request of the served model): 1000
-records of 30 s are 1.5 million network steps, about 10 s on one core for the paper's network
-(hidden 64, 2 layers); more is a batch job for `mcgru predict --batch`, in requests of this size."""
+records of 30 s are 1.5 million network steps, about 4 s on one core for the default network
+(MC-GRU, hidden 64, 2 layers; measured with one torch thread on a shared 2-core machine); more
+is a batch for `mcgru predict --batch`, or several requests."""
 
 MIN_DT_S = 1e-4
 """The finest record step accepted, s (10 kHz): ten times finer than the finest strong-motion
@@ -58,7 +59,8 @@ longest strong-motion records; it bounds the resampled length whatever the step.
 
 MAX_REQUEST_STEPS = 3_000_000
 """The most network steps of one call: the records' lengths at the model's step, summed (twice
-`MAX_ROWS` records of the datasets' 1500 steps); the answer then holds that many values per response."""
+`MAX_ROWS` records of the datasets' 1500 steps): about 9 s on one core for the default network
+(as `MAX_ROWS`); the answer then holds that many values per response (24 MB of float64)."""
 
 EXTRAPOLATION_LIMIT = 100.0
 """How far beyond its training range a quantity may lie even when extrapolation is allowed: a
