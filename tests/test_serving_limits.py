@@ -120,6 +120,21 @@ def test_a_crafted_request_is_refused_in_one_line_before_any_work(linear, crafte
     assert time.perf_counter() - started < 2.0  # a 10^6-sample list into a DataFrame is most of it
 
 
+def test_mcgru_predict_refuses_an_at2_record_past_the_limits_before_resampling_it(linear, tmp_path, capsys):
+    from mcgru.cli import main
+    from mcgru.data import groundmotions
+
+    _, predictor, _ = linear
+    path = groundmotions.write_at2(tmp_path / "slow.AT2", np.sin(np.arange(400) * 0.3), 2.0)  # dt 2 s
+    structure = ["--mass", str(predictor.ranges["inputs"]["mass"][0]),
+                 "--stiffness", str(predictor.ranges["inputs"]["stiffness"][0])]
+    with mock.patch("mcgru.data.groundmotions.resample_poly", side_effect=AssertionError("resampled")):
+        assert main(["predict", predictor.source, "--record", str(path), "--pga", "0.3", *structure,
+                     "--out", str(tmp_path / "out.csv")]) == 2
+    assert f"{path}: dt = 2 s is above the limit 0.1 s; valid: [0.0001, 0.1] s" in capsys.readouterr().err
+    assert not (tmp_path / "out.csv").exists()
+
+
 def test_the_count_of_rows_and_of_steps_is_bounded_before_any_work(linear, no_work):
     model, predictor, _ = linear
     row = good_row(predictor)

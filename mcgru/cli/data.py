@@ -73,10 +73,15 @@ def _check_positive(name: str, value) -> None:
 def load_record(record: str):
     """A unit-PGA record [T] (m/s² at 1 g) and its dt (s): a groundmotions id or an .AT2 path."""
     from mcgru.data import groundmotions
+    from mcgru.prediction.predictor import record_within_limits
 
     path = Path(record)
     if path.suffix.lower() == ".at2" or path.is_file():
         acceleration, dt, _ = groundmotions.read_at2(path)
+        try:  # the limits of a prediction, before the record is resampled (as the served model's)
+            record_within_limits(acceleration, dt)
+        except ValueError as err:
+            raise ValueError(f"{path}: {err}") from None
         return groundmotions.prepare_record(acceleration, dt), groundmotions.DT
     set_name = record.split("/")[0]
     if set_name not in groundmotions.SETS:

@@ -63,8 +63,10 @@ SPLIT_SIZES = {"train": 20, "val": 16, "test": 6}
 """Components per split (paper Section 4.1, Case 1: 20 / 16 / 6 of 42 records)."""
 
 
-_MAX_RATIO_DENOMINATOR = 1000
-_RATIO_TOLERANCE = 1e-4  # relative error of up/down vs dt/dt_out: < 0.15 steps of drift over 1500
+MAX_RATIO_DENOMINATOR = 1000
+"""The largest denominator of the rational ratio dt / dt_out that `resample` uses."""
+RATIO_TOLERANCE = 1e-4
+"""Largest relative error of that ratio against dt / dt_out: under 0.15 steps of drift over 1500."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -105,6 +107,16 @@ def _check_record(acceleration) -> np.ndarray:
     return acceleration
 
 
+def resampling_ratio(dt: float, dt_out: float = DT) -> Fraction:
+    """The ratio up / down = ``dt / dt_out`` (s / s) that `resample` uses: a fraction whose denominator is
+    at most `MAX_RATIO_DENOMINATOR`, within `RATIO_TOLERANCE` of the ratio; ValueError if none is."""
+    ratio = Fraction(dt / dt_out).limit_denominator(MAX_RATIO_DENOMINATOR)
+    if ratio == 0 or abs(float(ratio) * dt_out / dt - 1) > RATIO_TOLERANCE:
+        raise ValueError(f"dt = {dt} s cannot be resampled to dt_out = {dt_out} s: their ratio is not a "
+                         f"fraction of integers <= {MAX_RATIO_DENOMINATOR}")
+    return ratio
+
+
 def resample(acceleration, dt: float, dt_out: float = DT) -> np.ndarray:
     """Anti-aliased resampling of a record [N] from ``dt`` to ``dt_out`` (s) -> [~N * dt / dt_out].
 
@@ -112,13 +124,7 @@ def resample(acceleration, dt: float, dt_out: float = DT) -> np.ndarray:
     ValueError when that ratio is not a fraction with denominator <= 1000 (relative error 1e-4).
     """
     acceleration = _check_record(acceleration)
-    dt, dt_out = _seconds("dt", dt), _seconds("dt_out", dt_out)
-    ratio = Fraction(dt / dt_out).limit_denominator(_MAX_RATIO_DENOMINATOR)
-    if ratio == 0 or abs(float(ratio) * dt_out / dt - 1) > _RATIO_TOLERANCE:
-        raise ValueError(
-            f"dt = {dt} s cannot be resampled to dt_out = {dt_out} s: their ratio is not a "
-            f"fraction of integers <= {_MAX_RATIO_DENOMINATOR}"
-        )
+    ratio = resampling_ratio(_seconds("dt", dt), _seconds("dt_out", dt_out))
     if ratio == 1:
         return acceleration.copy()
     return resample_poly(acceleration, ratio.numerator, ratio.denominator)

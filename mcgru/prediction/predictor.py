@@ -25,7 +25,6 @@ import math
 import threading
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -388,6 +387,20 @@ def record_values(record) -> np.ndarray:
     return values
 
 
+def record_within_limits(record, dt) -> tuple[np.ndarray, float]:
+    """A record as given [N] (m/s²) and its step ``dt`` (s), checked before any resampling:
+    (its values, float64 [N]; dt). ValueError (one line: the value, the limit, the valid range)
+    unless dt is a number in [`MIN_DT_S`, `MAX_DT_S`] and the record holds 2 to
+    `MAX_RECORD_SAMPLES` finite values lasting at most `MAX_DURATION_S`."""
+    step = _within("dt", _number("dt", dt, "s"), "s", MIN_DT_S, MAX_DT_S)
+    values = record_values(record)
+    duration = len(values) * step
+    if duration > MAX_DURATION_S:
+        raise ValueError(f"the record lasts {len(values)} x {step:g} s = {duration:g} s, above the limit "
+                         f"{MAX_DURATION_S:g} s; valid: up to {MAX_DURATION_S:g} s")
+    return values, step
+
+
 def _shown(value) -> str:
     text = repr(value)
     return text if len(text) <= 40 else f"{text[:40]}..."
@@ -482,24 +495,18 @@ class Predictor:
 
     def check_record(self, record, dt) -> tuple[np.ndarray, float, int]:
         """A record as given [N] (m/s²) at step ``dt`` (s), checked before anything is done with
-        it: (its values, float64 [N]; dt; its length at the model's step). ValueError (one line:
-        the value, the limit, the valid range) unless dt is a number in [`MIN_DT_S`,
-        `MAX_DT_S`] that resamples to the model's step and the record holds 2 to
-        `MAX_RECORD_SAMPLES` finite values lasting at most `MAX_DURATION_S`."""
-        from mcgru.data.groundmotions import _MAX_RATIO_DENOMINATOR, _RATIO_TOLERANCE  # resample's own test
+        it (`record_within_limits`, and a step that resamples to the model's): (its values,
+        float64 [N]; dt; its length at the model's step). ValueError (one line: the value, the
+        limit, the valid range) otherwise."""
+        from mcgru.data.groundmotions import MAX_RATIO_DENOMINATOR, resampling_ratio
 
-        step = _within("dt", _number("dt", dt, "s"), "s", MIN_DT_S, MAX_DT_S)
-        values = record_values(record)
-        duration = len(values) * step
-        if duration > MAX_DURATION_S:
-            raise ValueError(f"the record lasts {len(values)} x {step:g} s = {duration:g} s, above the limit "
-                             f"{MAX_DURATION_S:g} s; valid: up to {MAX_DURATION_S:g} s "
-                             f"({round(MAX_DURATION_S / self.dt)} steps at the model's {self.dt:g} s)")
-        ratio = Fraction(step / self.dt).limit_denominator(_MAX_RATIO_DENOMINATOR)
-        if abs(float(ratio) * self.dt / step - 1) > _RATIO_TOLERANCE:
+        values, step = record_within_limits(record, dt)
+        try:
+            ratio = resampling_ratio(step, self.dt)
+        except ValueError:
             raise ValueError(f"dt = {step!r} s does not resample to the model's {self.dt:g} s: their ratio is not a "
-                             f"fraction of integers up to {_MAX_RATIO_DENOMINATOR}; valid: a step such as 0.005, "
-                             f"0.01 or 0.025 s")
+                             f"fraction of integers up to {MAX_RATIO_DENOMINATOR}; valid: a step such as 0.005, "
+                             f"0.01 or 0.025 s") from None
         return values, step, -(-len(values) * ratio.numerator // ratio.denominator)  # resample_poly's length
 
     def predict(self, ground_acceleration, dt: float, *, allow_extrapolation: bool = False,
