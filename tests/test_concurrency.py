@@ -11,8 +11,10 @@ import contextlib
 import logging
 import os
 import signal
+import stat
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -123,6 +125,39 @@ def test_lock_of_a_dead_builder_is_taken_over(tmp_path, smoke_data, caplog):
     assert built and cache.verify(path) is None
     assert f"taking over the build of {name} from pid {holder.pid}" in caplog.text
     assert "waiting" not in caplog.text and locking.read_owner(lock) is None
+
+
+def test_the_lock_owner_record_is_private_and_names_the_holder_without_its_credentials(tmp_path, caplog):
+    """The holder's command line, a credentialed storage URL in it, is masked in its owner record
+    (mode 0600) and in the line of a process that waits for it."""
+    secret = "Pg-s3cret/with@chars"
+    lock = tmp_path / "linear-smoke.lock"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from mcgru.platform import locking\n"
+         "with locking.exclusive(sys.argv[1], 'a build'):\n"
+         "    print('held', flush=True); time.sleep(600)", str(lock),
+         "--storage", f"postgresql://mcgru:{secret}@db-host/optuna"],
+        stdout=subprocess.PIPE, text=True, env=ENV)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        record = locking.owner_path(lock)
+        assert stat.S_IMODE(record.stat().st_mode) == 0o600
+        assert secret not in record.read_text()
+        assert "postgresql://mcgru:***@db-host/optuna" in locking.read_owner(lock)["command"]
+        waiter = threading.Thread(target=_take, args=(lock,), daemon=True)
+        waiter.start()
+        wait_until(lambda: "waiting for the build" in caplog.text, [], "the waiting line")
+    finally:
+        holder.kill()
+        holder.wait()
+    waiter.join(timeout=60)
+    assert f"by pid {holder.pid}" in caplog.text and "postgresql://mcgru:***@db-host/optuna" in caplog.text
+    assert secret not in caplog.text
+
+
+def _take(lock: Path) -> None:
+    with locking.exclusive(lock, "the build"):
+        pass
 
 
 def _store_args(root: Path, data: Path) -> list[str]:

@@ -5,9 +5,11 @@ the Windows equivalent elsewhere) that stays in place after release, so every pr
 same inode; never delete it by hand while a process may use it. The operating system releases
 the lock of a process that dies, however it dies, so a dead holder's lock is taken over at once;
 no timeout is involved. The holder writes who it is (pid, host, start time, command) to
-``<lock>.owner`` and removes it on release: a waiter names the holder ("waiting for the build of
-X by pid N on host H"), and a process that finds an owner record on acquiring knows that the
-previous holder died holding the lock and says so.
+``<lock>.owner`` (mode 0600, its command line masked: `mcgru.platform.masking.masked_command`,
+so that ``--storage postgresql://user:pw@db/...`` leaves no password there) and removes it on
+release: a waiter names the holder ("waiting for the build of X by pid N on host H"), and a
+process that finds an owner record on acquiring knows that the previous holder died holding the
+lock and says so.
 
 No torch here: `mcgru data` imports this.
 """
@@ -25,6 +27,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import filelock
+
+from mcgru.platform import masking
 
 logger = logging.getLogger(__name__)
 QUIET_WAIT_S = 1.0
@@ -45,11 +49,25 @@ def read_owner(lock: Path) -> dict | None:
 
 
 def describe(owner: dict | None) -> str:
-    """"pid N on host H (since T)", or "another process" without a record."""
+    """"pid N on host H (since T: command)", or "another process" without a record (the command
+    masked again: a record of an older mcgru may hold it as it was typed)."""
     if not owner:
         return "another process"
     host = "" if owner.get("host") == socket.gethostname() else f" on host {owner.get('host')}"
-    return f"pid {owner.get('pid')}{host} (since {owner.get('since')}: {owner.get('command')})"
+    return masking.masked(f"pid {owner.get('pid')}{host} (since {owner.get('since')}: {owner.get('command')})")
+
+
+def _write_record(lock: Path) -> None:
+    """Write this process's owner record of `lock` (pid, host, since, its masked command line),
+    readable by its owner only from the first byte on, in one step (a temporary file renamed)."""
+    record = {"pid": os.getpid(), "host": socket.gethostname(),
+              "since": datetime.datetime.now().isoformat(timespec="seconds"),
+              "command": masking.masked_command([Path(sys.argv[0]).name, *sys.argv[1:]])[:300]}
+    tmp = owner_path(lock).with_name(f"{owner_path(lock).name}.{os.getpid()}.tmp")
+    tmp.unlink(missing_ok=True)
+    with os.fdopen(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600), "w") as f:
+        f.write(json.dumps(record))
+    os.replace(tmp, owner_path(lock))
 
 
 @contextlib.contextmanager
@@ -72,18 +90,13 @@ def exclusive(lock: str | os.PathLike, what: str, *, log: logging.Logger = logge
         try:
             handle.acquire(timeout=QUIET_WAIT_S, poll_interval=0.05)
         except filelock.Timeout:
-            log.log(level, "waiting for %s by %s", what, describe(read_owner(lock)))
+            log.log(level, "waiting for %s by %s", masking.masked(what), describe(read_owner(lock)))
             handle.acquire(timeout=-1, poll_interval=0.1)
     except (OSError, NotImplementedError) as err:
         raise OSError(f"cannot lock {lock} for {what}: {err}") from err
     try:
         stale = read_owner(lock)
-        record = {"pid": os.getpid(), "host": socket.gethostname(),
-                  "since": datetime.datetime.now().isoformat(timespec="seconds"),
-                  "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])[:300]}
-        tmp = owner_path(lock).with_name(f"{owner_path(lock).name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(record))
-        os.replace(tmp, owner_path(lock))
+        _write_record(lock)
         yield stale
     finally:
         owner_path(lock).unlink(missing_ok=True)
