@@ -22,8 +22,11 @@ RUNS    ?=
 VENV    ?= .venv
 # the home's store folder, <MCGRU_HOME or the project root>/mlruns (mcgru.platform.home), whatever folder make runs in
 STORE_DIR = $(shell $(PY) -c 'from mcgru.platform import home; print(home.store_folder())')
-# make ui: the local store the UI serves (default: mcgru's own, as `mcgru train` uses it)
+# make ui: the local store the UI serves (default: mcgru's own, as `mcgru train` uses it), on
+# 127.0.0.1:UI_PORT; `mlflow ui` gets it in its environment, never on a command line (ps shows those
+# to every user: give a database password in the environment, UI_STORE=... make ui, not after make)
 UI_STORE ?=
+UI_PORT  ?= 5000
 # make server: the shared MLflow tracking server (README "Beyond one machine", mcgru.tracking.server);
 # on an address other than loopback it runs MLflow's basic-auth app, the admin's password from
 # $MLFLOW_AUTH_ADMIN_PASSWORD or SERVER_PASSWORD_FILE, or refuses to start unless SERVER_OPEN=1
@@ -96,17 +99,21 @@ tune: $(STAMP) ## Optuna study, 2 workers for 1 h on the quick preset: make tune
 	$(MCGRU) tune $(CASE) --model $(MODEL) --preset $(TUNE_PRESET) $(if $(TRIALS),--trials $(TRIALS)) \
 		$(if $(TIMEOUT),--timeout $(TIMEOUT)) --workers $(WORKERS)
 
-ui: $(STAMP) ## the MLflow UI on 127.0.0.1:5000 over mcgru's store, or UI_STORE=sqlite:///... as train prints
-	@$(PY) -c 'import sys; from mcgru.tracking import ui; ui.serve_ui(sys.argv[1] or None)' "$(UI_STORE)"
+ui: export UI_STORE := $(UI_STORE)
+ui: $(STAMP) ## the MLflow UI on 127.0.0.1:5000 over mcgru's store, or UI_STORE=sqlite:///... as train prints (UI_PORT=)
+	@$(PY) -c 'import os; from mcgru.tracking import ui; ui.serve_ui(os.environ.get("UI_STORE") or None, $(UI_PORT))'
 
 .PHONY: ui-check
 ui-check: $(TEST_STAMP) ## the MLflow UI in headless Chromium (a smoke comparison) -> screenshots in ui-check/
 	MCGRU_UI_SCREENSHOTS=ui-check $(PY) -m pytest -q -s tests/test_ui.py
 
-# the recipe is not echoed: SERVER_STORE may hold a database password
+# the stores reach `mcgru server` in its environment, as MLflow's command line reads them, never on
+# a command line: SERVER_STORE may hold a database password (give it in the environment, not after make)
+server: export MLFLOW_BACKEND_STORE_URI = $(SERVER_STORE)
+server: export MLFLOW_ARTIFACTS_DESTINATION = $(SERVER_ARTIFACTS)
 server: $(STAMP) ## MLflow tracking server: SERVER_HOST=0.0.0.0 (needs MLFLOW_AUTH_ADMIN_PASSWORD, SERVER_PASSWORD_FILE= or SERVER_OPEN=1) SERVER_PORT= SERVER_STORE= SERVER_ARTIFACTS=
-	@$(MCGRU) server --backend-store-uri '$(SERVER_STORE)' --artifacts-destination '$(SERVER_ARTIFACTS)' \
-		--host $(SERVER_HOST) --port $(SERVER_PORT) $(if $(SERVER_PASSWORD_FILE),--password-file '$(SERVER_PASSWORD_FILE)') \
+	@$(MCGRU) server --host $(SERVER_HOST) --port $(SERVER_PORT) \
+		$(if $(SERVER_PASSWORD_FILE),--password-file '$(SERVER_PASSWORD_FILE)') \
 		$(if $(filter-out 0,$(SERVER_OPEN)),--open) $(if $(SERVER_OPTS),-- $(SERVER_OPTS))
 
 bench: $(STAMP) ## speed benchmarks: MC-GRU vs GRU training step, surrogate vs simulator per response -> bench.json

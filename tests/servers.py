@@ -151,9 +151,14 @@ def make_command(target: str, **variables: str) -> str:
     return result.stdout.strip()
 
 
-def make_server_command(**variables: str) -> str:
-    """The shell command that `make server` runs: the tests start the server users start."""
-    return make_command("server", **variables)
+def make_server_command(**variables: str) -> list[str]:
+    """`make server` with these Makefile variables, to run (the environment's stamp taken as up to
+    date): the tests start the server users start, make handing it the stores in its environment."""
+    if shutil.which("make") is None:
+        pytest.skip("'make' not found: the test runs `make server`")
+    venv = Path(sys.executable).parent.parent
+    return ["make", "-s", "-f", str(REPOSITORY / "Makefile"), "-o", str(venv / ".installed"), "server",
+            f"VENV={venv}", *(f"{key}={value}" for key, value in variables.items())]
 
 
 def _mlflow_server_command(root: Path, port: int) -> tuple[list[str], str, dict]:
@@ -165,7 +170,7 @@ def _mlflow_server_command(root: Path, port: int) -> tuple[list[str], str, dict]
                                   SERVER_PORT=str(port), SERVER_OPTS="--workers 1")
     # no GenAI job runner (its consumer processes): tracking needs none of it
     environment = {**os.environ, "MLFLOW_TRACKING_URI": "", "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
-    return ["bash", "-c", f"exec {command}"], url, environment
+    return command, url, environment
 
 
 @contextlib.contextmanager
@@ -282,6 +287,6 @@ def basic_auth_server(root: Path, admin_password: str) -> Iterator[str]:
                                   SERVER_PORT=str(port), SERVER_OPTS="--workers 1")
     environment = {**os.environ, "MLFLOW_TRACKING_URI": "", "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false",
                    "MLFLOW_AUTH_ADMIN_PASSWORD": admin_password}
-    with serving(["bash", "-c", f"exec {command}"], f"{url}/health", root / "server.log", "mlflow server (basic-auth)",
+    with serving(command, f"{url}/health", root / "server.log", "mlflow server (basic-auth)",
                  cwd=root, env=environment, start_s=120):
         yield url

@@ -96,7 +96,7 @@ def test_basic_auth_settings_are_private_and_the_password_is_only_in_them(tmp_pa
     assert command.environment[tracking_server.SECRET_KEY_ENV] == key.read_text().strip()
     # a restart over the same folder keeps the key (the UI's sessions) and, once the users
     # exist, stays authenticated without any password, on any address
-    (tmp_path / tracking_server.AUTH_DATABASE).touch()
+    (tmp_path / tracking_server.AUTH_DATABASE).write_bytes(b"SQLite format 3\0")
     again = tracking_server.server_command(store, str(tmp_path / "artifacts"), "127.0.0.1", 5000, environ={})
     assert "basic-auth" in again.arguments and again.environment[tracking_server.SECRET_KEY_ENV] == \
         command.environment[tracking_server.SECRET_KEY_ENV]
@@ -138,6 +138,74 @@ def test_loopback_is_open_without_a_password_and_open_elsewhere_only_when_asked(
     asked = tracking_server.server_command(store, artifacts, "0.0.0.0", 5000, serve_open=True, environ={})
     assert "--app-name" not in asked.arguments and "open to anyone who reaches it" in asked.description
     assert not list(tmp_path.iterdir())  # an open server writes no auth settings
+
+
+DB_SECRET = "Pg/s3cret@with:chars"  # a database password, unescaped as SQLAlchemy takes it
+
+
+@pytest.mark.parametrize("options, named", [
+    (["--host", "0.0.0.0"], "--host"), (["--workers", "1", "--host=0.0.0.0"], "--host"),
+    (["-h", "0.0.0.0"], "--host"), (["-h0.0.0.0"], "--host"), (["--port", "80"], "--port"), (["-p80"], "--port"),
+    (["--app-name", "basic-auth"], "--password-file"), (["--app-name=basic-auth"], "--password-file"),
+    (["--uvicorn-opts", "--host 0.0.0.0"], "--host"), (["--uvicorn-opts=--workers 2 --uds /tmp/s"], "--host"),
+    (["--gunicorn-opts", "--bind 0.0.0.0:80"], "--uvicorn-opts"), (["--waitress-opts=--listen=*:80"], "--uvicorn-opts"),
+    (["--backend-store-uri", "sqlite:///other.db"], "--backend-store-uri"),
+    (["--artifacts-destination", "/elsewhere"], "--artifacts-destination"),
+    (["--registry-store-uri", f"postgresql://u:{DB_SECRET}@db/registry"], "$MLFLOW_REGISTRY_STORE_URI"),
+])
+def test_mlflow_options_that_move_the_server_or_hold_a_secret_are_refused_before_anything(
+        tmp_path, monkeypatch, capsys, options, named):
+    """`mcgru server -- --host 0.0.0.0` bound every address without the basic-auth app (mcgru
+    checked its own --host only): every spelling of an option that changes the address or the
+    app, or that would put a credential on the process list, is refused in one line naming what
+    to use instead, before anything is written or started."""
+    served = []
+    monkeypatch.setattr(tracking_server, "serve", served.append)
+    code = main(["server", "--backend-store-uri", f"sqlite:///{tmp_path}/store/mlflow.db",
+                 "--artifacts-destination", str(tmp_path / "store" / "artifacts"), "--", *options])
+    [line] = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and not served and line.startswith("mcgru server: error: the MLflow option "), line
+    assert named in line and DB_SECRET not in line, line
+    assert not (tmp_path / "store").exists()
+
+
+def test_mlflow_options_from_the_environment_are_held_to_the_same_rules(tmp_path):
+    store, artifacts = f"sqlite:///{tmp_path}/mlflow.db", str(tmp_path / "artifacts")
+    for environ in ({"MLFLOW_UVICORN_OPTS": "--host 0.0.0.0"}, {"MLFLOW_GUNICORN_OPTS": "--workers 2"}):
+        with pytest.raises(ValueError, match="MLFLOW_(UVICORN|GUNICORN)_OPTS"):
+            tracking_server.server_command(store, artifacts, "127.0.0.1", 5000, environ=environ)
+    harmless = tracking_server.server_command(store, artifacts, "127.0.0.1", 5000,
+                                              ["--workers", "2", "--uvicorn-opts", "--timeout-keep-alive 30",
+                                               "--expose-prometheus", str(tmp_path / "metrics")], environ={})
+    assert harmless.arguments[-6:] == ["--workers", "2", "--uvicorn-opts", "--timeout-keep-alive 30",
+                                       "--expose-prometheus", str(tmp_path / "metrics")]
+
+
+def test_the_server_takes_its_stores_through_the_environment_and_makes_its_files_private(tmp_path, monkeypatch):
+    """No store on `mlflow server`'s command line (`ps` shows it to every user); the SQLite store and
+    the users' database are made mode 0600 before MLflow writes into them."""
+    database = f"postgresql://mcgru:{DB_SECRET}@db-host/mlflow"
+    command = tracking_server.server_command(database, f"s3://key:{DB_SECRET}@bucket/a", "127.0.0.1", 5000, environ={})
+    assert DB_SECRET not in " ".join(command.arguments) and DB_SECRET not in command.description
+    assert command.environment["MLFLOW_BACKEND_STORE_URI"] == database
+    assert command.environment["MLFLOW_ARTIFACTS_DESTINATION"] == f"s3://key:{DB_SECRET}@bucket/a"
+    started = []
+    monkeypatch.setattr(os, "execve", lambda path, argv, env: started.append((argv, env)))
+    local = tracking_server.server_command(f"sqlite:///{tmp_path}/mlflow.db", str(tmp_path / "artifacts"),
+                                           "0.0.0.0", 5000, environ={tracking_server.ADMIN_PASSWORD_ENV: SECRET})
+    tracking_server.serve(local)
+    [(argv, env)] = started
+    assert env["MLFLOW_BACKEND_STORE_URI"] == f"sqlite:///{tmp_path}/mlflow.db"
+    assert "--artifacts-destination" not in argv and env["MLFLOW_ARTIFACTS_DESTINATION"] == str(tmp_path / "artifacts")
+    for name in ("mlflow.db", tracking_server.AUTH_DATABASE, tracking_server.AUTH_CONFIG,
+                 tracking_server.SECRET_KEY_FILE):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o600, name
+    # an empty users' database is no users yet: without a password, beyond loopback, still refused
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "elsewhere" / tracking_server.AUTH_DATABASE).touch()
+    with pytest.raises(ValueError, match="refusing to serve"):
+        tracking_server.server_command(f"sqlite:///{tmp_path}/elsewhere/mlflow.db", str(tmp_path / "artifacts"),
+                                       "0.0.0.0", 5000, environ={})
 
 
 # -- with a server ---------------------------------------------------------------------------------

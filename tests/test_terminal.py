@@ -10,6 +10,7 @@ import dataclasses
 import logging
 import os
 import re
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -122,12 +123,27 @@ def test_the_tuning_summary_gives_the_studys_metric_its_unit(tmp_path):
 def test_make_ui_serves_the_store_it_is_given(comparison, monkeypatch, capsys):
     store = f"sqlite:///{comparison.root}/mlflow.db"
     served = []
-    monkeypatch.setattr(os, "execv", lambda path, argv: served.append(argv))
+    monkeypatch.setattr(os, "execve", lambda path, argv, env: served.append((argv, env)))
     tracking.serve_ui(store)
-    [argv] = served
-    assert argv[1:4] == ["ui", "--backend-store-uri", store] and argv[argv.index("--port") + 1] == "5000"
-    assert argv[argv.index("--default-artifact-root") + 1] == (comparison.root / "artifacts").as_uri()
+    [(argv, env)] = served
+    assert argv[1:] == ["ui", "--host", "127.0.0.1", "--port", "5000"]
+    assert env["MLFLOW_BACKEND_STORE_URI"] == store
+    assert env["MLFLOW_DEFAULT_ARTIFACT_ROOT"] == (comparison.root / "artifacts").as_uri()
     experiment = comparison.experiment.experiment_id
     assert capsys.readouterr().out.startswith(f"open http://127.0.0.1:5000/#/experiments/{experiment}/runs?")
     with pytest.raises(ValueError, match="tracking server"):
         tracking.serve_ui("http://host:5000")
+
+
+def test_serve_ui_puts_no_store_on_the_command_line_and_creates_a_private_store(tmp_path, monkeypatch, capsys):
+    """`mlflow ui`'s command line is the process list's: the store (a database password in it)
+    goes through its environment; a store the UI creates is readable by its owner only."""
+    store = f"sqlite:///{tmp_path}/mlruns/mlflow.db"
+    served = []
+    monkeypatch.setattr(os, "execve", lambda path, argv, env: served.append((argv, env)))
+    tracking.serve_ui(store, port=5123)
+    [(argv, env)] = served
+    assert not [a for a in argv if str(tmp_path) in a] and argv[-2:] == ["--port", "5123"]
+    assert env["MLFLOW_BACKEND_STORE_URI"] == store
+    assert capsys.readouterr().out.startswith("open http://127.0.0.1:5123/#/experiments/")
+    assert stat.S_IMODE((tmp_path / "mlruns" / "mlflow.db").stat().st_mode) == 0o600

@@ -53,13 +53,17 @@ _ADMITTED: set[str] = set()  # the servers that accepted this process's credenti
 
 def create_store(tracking_uri: str) -> None:
     """Make sure the store of `tracking_uri` exists, creating a local SQLite one (MLflow's table
-    migrations) under the lock `<db>.lock`, once per process; other URIs are left to MLflow."""
+    migrations) under the lock `<db>.lock`, once per process; other URIs are left to MLflow. A new
+    database file is made mode 0600 before MLflow writes into it (SQLite gives its journal the
+    same mode): the runs' params and tags are its owner's only."""
     if not tracking_uri.startswith(_SQLITE) or tracking_uri in _CREATED_STORES:
         return
     db = Path(tracking_uri[len(_SQLITE):])
     db.parent.mkdir(parents=True, exist_ok=True)
     lock = db.with_name(db.name + ".lock")
     with locking.exclusive(lock, f"the creation of the MLflow store {db}", level=logging.INFO):
+        with contextlib.suppress(FileExistsError):  # an empty file is an empty SQLite database
+            os.close(os.open(db, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
         MlflowClient(tracking_uri)  # builds the store: creates and migrates its tables if needed
     _CREATED_STORES.add(tracking_uri)
 
