@@ -151,14 +151,30 @@ def make_command(target: str, **variables: str) -> str:
     return result.stdout.strip()
 
 
-def make_server_command(**variables: str) -> list[str]:
-    """`make server` with these Makefile variables, to run (the environment's stamp taken as up to
-    date): the tests start the server users start, make handing it the stores in its environment."""
+def make_run(target: str, **variables: str) -> list[str]:
+    """`make TARGET` with these Makefile variables, to run in any folder (the environment's stamp
+    taken as up to date): the tests start the servers users start, make handing them the stores in
+    their environment."""
     if shutil.which("make") is None:
-        pytest.skip("'make' not found: the test runs `make server`")
+        pytest.skip(f"'make' not found: the test runs `make {target}`")
     venv = Path(sys.executable).parent.parent
-    return ["make", "-s", "-f", str(REPOSITORY / "Makefile"), "-o", str(venv / ".installed"), "server",
+    return ["make", "-s", "-f", str(REPOSITORY / "Makefile"), "-o", str(venv / ".installed"), target,
             f"VENV={venv}", *(f"{key}={value}" for key, value in variables.items())]
+
+
+def make_server_command(**variables: str) -> list[str]:
+    """`make server` with these Makefile variables (`make_run`)."""
+    return make_run("server", **variables)
+
+
+def command_lines() -> list[str]:
+    """The command line of every process of this machine, as `ps -eo args` shows them to any user
+    (its arguments joined by spaces)."""
+    lines = []
+    for path in Path("/proc").glob("[0-9]*/cmdline"):
+        with contextlib.suppress(OSError):
+            lines.append(path.read_bytes().replace(b"\0", b" ").decode(errors="replace").strip())
+    return [line for line in lines if line]
 
 
 def _mlflow_server_command(root: Path, port: int) -> tuple[list[str], str, dict]:

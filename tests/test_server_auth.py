@@ -25,6 +25,7 @@ import stat
 import subprocess
 import sys
 import urllib.error
+import urllib.parse
 import urllib.request
 from pathlib import Path
 
@@ -33,7 +34,7 @@ import pytest
 import yaml
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
-from servers import REPOSITORY, basic_auth_server, free_port
+from servers import REPOSITORY, basic_auth_server, command_lines, free_port, make_run, postgres_server, serving
 
 from mcgru import tracking
 from mcgru.cli import main
@@ -319,6 +320,12 @@ def test_a_training_with_credentials_in_its_uri_logs_its_run_and_no_secret(serve
     assert run.data.params["tracking.tracking_uri"] == masked
     assert yaml.safe_load(files["config.yaml"])["tracking"]["tracking_uri"] == masked
     assert masked.encode() in files["checkpoint/best.pt"] and masked.encode() in kept["server/mlflow.db"]
+    # the server's files, made at its first start, are its owner's only; no process shows the
+    # password (the server has it in its environment)
+    for name in ("mlflow.db", tracking_server.AUTH_DATABASE, tracking_server.AUTH_CONFIG,
+                 tracking_server.SECRET_KEY_FILE):
+        assert stat.S_IMODE((root / name).stat().st_mode) == 0o600, name
+    assert [line for line in command_lines() if SECRET in line] == []
     print(f"\nno secret in run {run_id}: {len(shown)} metadata groups, {len(files)} artifact files, "
           f"{len(kept)} server and checkpoint files searched")
 
@@ -356,3 +363,32 @@ def test_environment_credentials_evaluate_the_run_and_another_user_reads_but_may
         MlflowClient(url).set_tag(run_id, "written-by", USER)
     assert refused.value.get_http_status_code() == 403
     assert "written-by" not in MlflowClient(url).get_run(run_id).data.tags
+
+
+@pytest.mark.long  # a PostgreSQL server, `make ui` and `make server` over it
+def test_ui_and_server_over_a_credentialed_database_keep_its_password_off_the_process_list(tmp_path):
+    """`make ui` and `make server` over a PostgreSQL store whose URL holds a password, given in the
+    environment as the Makefile says (UI_STORE=, SERVER_STORE=): while both serve, no process's
+    command line (`ps`), no log and no file of theirs shows it, escaped or not (`mlflow ui` had it
+    on its command line)."""
+    password = "Pg/s3cret@e2e:ui"
+    secrets = (password, urllib.parse.quote(password, safe=""))
+    environment = {**os.environ, "MLFLOW_TRACKING_URI": "", "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false",
+                   "MLFLOW_WORKERS": "1"}
+    ui_port, server_port = free_port(), free_port()
+    with postgres_server("mlflow") as url:  # it trusts local logins: the password is carried, not checked
+        store = url.replace("mcgru@", f"mcgru:{secrets[1]}@")
+        ui = make_run("ui", UI_PORT=str(ui_port))
+        server = make_run("server", SERVER_PORT=str(server_port), SERVER_OPTS="--workers 1",
+                          SERVER_ARTIFACTS=str(tmp_path / "artifacts"))
+        with serving(ui, f"http://127.0.0.1:{ui_port}/health", tmp_path / "ui.log", "make ui", cwd=tmp_path,
+                     env={**environment, "UI_STORE": store}, start_s=300), \
+                serving(server, f"http://127.0.0.1:{server_port}/health", tmp_path / "server.log", "make server",
+                        cwd=tmp_path, env={**environment, "SERVER_STORE": store}, start_s=300):
+            lines = command_lines()
+            shown = [line for line in lines if any(secret in line for secret in secrets)]
+            served = [line for line in lines if " ui --host 127.0.0.1" in line or " server --host 127.0.0.1" in line]
+    assert shown == [], shown
+    assert len(served) >= 2, lines  # the two MLflow processes were there to look at
+    holding = [name for name, data in _files(tmp_path).items() if any(s.encode() in data for s in secrets)]
+    assert holding == [], f"the password is in {holding}"
