@@ -167,14 +167,14 @@ def make_server_command(**variables: str) -> list[str]:
     return make_run("server", **variables)
 
 
-def command_lines() -> list[str]:
-    """The command line of every process of this machine, as `ps -eo args` shows them to any user
-    (its arguments joined by spaces)."""
-    lines = []
+def command_lines() -> dict[int, str]:
+    """The command line of every process of this machine by pid, as `ps -eo pid,args` shows them
+    to any user (its arguments joined by spaces)."""
+    lines = {}
     for path in Path("/proc").glob("[0-9]*/cmdline"):
         with contextlib.suppress(OSError):
-            lines.append(path.read_bytes().replace(b"\0", b" ").decode(errors="replace").strip())
-    return [line for line in lines if line]
+            lines[int(path.parent.name)] = path.read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+    return {pid: line for pid, line in lines.items() if line}
 
 
 def _mlflow_server_command(root: Path, port: int) -> tuple[list[str], str, dict]:

@@ -6,21 +6,24 @@ race for the last trials (SQLite and PostgreSQL)."""
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import threading
 import time
+import urllib.parse
 
 import optuna
 import pytest
 from budget_race import race_for_trials
 from mlflow import MlflowClient
 from optuna.trial import TrialState
-from servers import postgres_server, restartable_postgres_server
+from servers import command_lines, postgres_server, restartable_postgres_server
 
 from mcgru import tuning
 from mcgru.data import build_dataset
@@ -138,6 +141,48 @@ def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial
     assert all(children[n].info.status == "FINISHED" for n in states if n != killed)
     print(f"\nPostgreSQL study: --trials 5 requested, {len(trials)} stored, states "
           f"{dict(sorted(state_counts(trials).items()))}, killed trial {killed}")
+
+
+@pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
+def test_a_study_on_a_credentialed_postgresql_url_leaves_its_password_nowhere(postgres, tmp_path):
+    """`mcgru tune --storage postgresql://mcgru:<password>@...` (2 workers, 2 trials, a dataset and
+    a store to make, each under its lock): while it runs, the locks' owner records (mode 0600) and
+    the command lines of its processes (but its own, as typed) hold no password, escaped or not;
+    nor do what it printed and any file it left (store, checkpoints, tuned YAML, dataset)."""
+    password = "Pg/s3cret:e2e/tune"  # unescaped, as SQLAlchemy takes it (it reads up to the "@")
+    secrets = (password, urllib.parse.quote(password, safe=""))
+    space = tmp_path / "space.yaml"
+    space.write_text(SPACE)
+    log = tmp_path / "tune.log"
+    command = [
+        sys.executable, "-m", "mcgru", "tune", "linear", "--model", "mcgru", "--preset", "smoke", "--trials", "2",
+        "--workers", "2", "--storage", postgres.replace("mcgru@", f"mcgru:{password}@"), "--study", "credentialed",
+        "--search-space", str(space), "--tuned-dir", str(tmp_path / "tuned"),
+        "--set", f"tracking.tracking_uri=sqlite:///{tmp_path}/mlruns/mlflow.db",
+        "--set", f"data.data_dir={tmp_path / 'data'}",
+    ]
+    tune = subprocess.Popen(command, env=_env(), stdout=open(log, "w"), stderr=subprocess.STDOUT, cwd=tmp_path)
+    records, shown = {}, []
+    try:
+        while tune.poll() is None:
+            for record in tmp_path.rglob("*.owner"):
+                with contextlib.suppress(OSError):
+                    records[record.name] = (stat.S_IMODE(record.stat().st_mode), record.read_text())
+            shown += [line for pid, line in command_lines().items()
+                      if pid != tune.pid and any(secret in line for secret in secrets)]
+            time.sleep(0.1)
+    finally:
+        _kill_leftovers([tune])
+    assert tune.returncode == 0, log.read_text()
+    assert shown == [], shown
+    assert records and [name for name, (_, text) in records.items() if any(s in text for s in secrets)] == []
+    assert all("mcgru:***@127.0.0.1" in text for _, text in records.values()), records
+    assert {mode for mode, _ in records.values()} == {0o600}, records
+    files = {str(p.relative_to(tmp_path)): p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    holding = [name for name, data in files.items() if any(secret.encode() in data for secret in secrets)]
+    assert holding == [], f"the password is in {holding}"
+    assert any(name.endswith(".yaml") and name.startswith("tuned") for name in files), sorted(files)
+    print(f"\ncredentialed study: {len(files)} files, {len(records)} owner records ({sorted(records)}) searched")
 
 
 def _has_study(storage, name: str = "shared") -> bool:

@@ -325,7 +325,7 @@ def test_a_training_with_credentials_in_its_uri_logs_its_run_and_no_secret(serve
     for name in ("mlflow.db", tracking_server.AUTH_DATABASE, tracking_server.AUTH_CONFIG,
                  tracking_server.SECRET_KEY_FILE):
         assert stat.S_IMODE((root / name).stat().st_mode) == 0o600, name
-    assert [line for line in command_lines() if SECRET in line] == []
+    assert [line for line in command_lines().values() if SECRET in line] == []
     print(f"\nno secret in run {run_id}: {len(shown)} metadata groups, {len(files)} artifact files, "
           f"{len(kept)} server and checkpoint files searched")
 
@@ -385,7 +385,7 @@ def test_ui_and_server_over_a_credentialed_database_keep_its_password_off_the_pr
                      env={**environment, "UI_STORE": store}, start_s=300), \
                 serving(server, f"http://127.0.0.1:{server_port}/health", tmp_path / "server.log", "make server",
                         cwd=tmp_path, env={**environment, "SERVER_STORE": store}, start_s=300):
-            lines = command_lines()
+            lines = list(command_lines().values())
             shown = [line for line in lines if any(secret in line for secret in secrets)]
             served = [line for line in lines if " ui --host 127.0.0.1" in line or " server --host 127.0.0.1" in line]
     assert shown == [], shown
