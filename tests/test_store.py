@@ -182,3 +182,21 @@ def test_tuned_reads_the_file_of_its_preset_and_names_the_one_missing(tmp_path, 
     with pytest.raises(SystemExit):
         main(["train", "linear", "--tuned", "smok"])
     assert "argument --tuned: invalid choice: 'smok'" in capsys.readouterr().err
+
+
+def test_the_stores_mcgru_creates_are_their_owners_only(tmp_path):
+    """A new MLflow SQLite store and a new Optuna SQLite storage: mode 0600 (runs' params, studies'
+    trials), whatever the umask; a file that exists already is left as it is."""
+    import stat
+
+    from mcgru import tuning
+
+    tracking.create_store(f"sqlite:///{tmp_path}/mlruns/mlflow.db")
+    tuning.open_storage(f"sqlite:///{tmp_path}/mlruns/optuna.db")
+    for name in ("mlflow.db", "optuna.db"):
+        assert stat.S_IMODE((tmp_path / "mlruns" / name).stat().st_mode) == 0o600, name
+    shared = tmp_path / "shared.db"
+    shared.touch(mode=0o644)
+    shared.chmod(0o644)
+    home.create_private(shared)
+    assert stat.S_IMODE(shared.stat().st_mode) == 0o644

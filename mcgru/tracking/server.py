@@ -212,16 +212,6 @@ def _uvicorn_bind(opts: str | None) -> str | None:
     return next((word for word in words if word.partition("=")[0] in UVICORN_BINDS), None)
 
 
-def create_private(path: Path) -> None:
-    """Create ``path`` empty, mode 0600 (its folders as needed), unless it exists (then it is left
-    as it is)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
-    except FileExistsError:
-        pass
-
-
 def server_command(backend_store_uri: str, artifacts: str, host: str, port: int, options: Sequence[str] = (),
                    *, password_file: str | os.PathLike | None = None, serve_open: bool = False,
                    environ: dict | None = None) -> ServerCommand:
@@ -288,6 +278,6 @@ def serve(command: ServerCommand) -> None:
     process with its ``mlflow server``."""
     print(f"mcgru server: {command.description}", file=sys.stderr, flush=True)
     for path in command.private_files:
-        create_private(path)
+        home.create_private(path)
     mlflow = str(Path(sys.executable).with_name("mlflow"))
     os.execve(mlflow, [mlflow, *command.arguments], {**os.environ, **command.environment})

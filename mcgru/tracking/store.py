@@ -62,8 +62,7 @@ def create_store(tracking_uri: str) -> None:
     db.parent.mkdir(parents=True, exist_ok=True)
     lock = db.with_name(db.name + ".lock")
     with locking.exclusive(lock, f"the creation of the MLflow store {db}", level=logging.INFO):
-        with contextlib.suppress(FileExistsError):  # an empty file is an empty SQLite database
-            os.close(os.open(db, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        home.create_private(db)  # an empty file is an empty SQLite database
         MlflowClient(tracking_uri)  # builds the store: creates and migrates its tables if needed
     _CREATED_STORES.add(tracking_uri)
 

@@ -369,6 +369,8 @@ def open_storage(url: str, *, budget: int | None = None, deadline: float | None 
         lock = (locking.exclusive(db.with_name(db.name + ".lock"), f"the creation of the Optuna storage {db}",
                                   level=logging.INFO) if dialect == "sqlite" else _creation_lock(url))
         with lock, warnings.catch_warnings():
+            if dialect == "sqlite":
+                home.create_private(db)  # the study's trials and attributes: its owner's only
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
             return StudyStorage(
                 url, budget=budget, deadline=deadline, min_trial_s=min_trial_s, wait_s=float(wait_s),
