@@ -54,6 +54,18 @@ def _file_kind(path: Path) -> str:
     return "a text file" if b"\0" not in head else "binary data, not a torch file"
 
 
+def _tensors_of(path: Path, map_location="cpu"):
+    """What a torch file holds, tensors and plain containers only (``weights_only=True`` passed:
+    TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD overrides only an unset one); ValueError in one line."""
+    if not path.is_file():
+        raise ValueError(f"checkpoint {path}: {'is a directory' if path.is_dir() else 'no such file'}")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # torch raises many types, with messages of many lines
+        raise ValueError(f"checkpoint {path} is {_file_kind(path)}: torch.load(weights_only=True) "
+                         f"cannot read it ({type(err).__name__})") from None
+
+
 def read(path: str | Path) -> dict:
     """A checkpoint's content, loaded with ``weights_only=True``; the simulator it names checked.
 
@@ -64,13 +76,7 @@ def read(path: str | Path) -> dict:
             when it names a simulator that is not one of `trusted_simulators`.
     """
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"checkpoint {path}: {'is a directory' if path.is_dir() else 'no such file'}")
-    try:  # weights_only passed: TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD overrides only an unset one
-        content = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many types, with messages of many lines
-        raise ValueError(f"checkpoint {path} is {_file_kind(path)}: torch.load(weights_only=True) "
-                         f"cannot read it ({type(err).__name__})") from None
+    content = _tensors_of(path)
     if not isinstance(content, dict):
         raise ValueError(f"checkpoint {path} holds a {type(content).__name__}, not an mcgru checkpoint")
     missing = [key for key in REQUIRED_KEYS if key not in content]
@@ -212,10 +218,11 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         save(checkpoint, path)
 
     def load_checkpoint(self, path, map_location=None, weights_only=None) -> dict:
-        """What Lightning resumes from (``trainer.fit(ckpt_path=...)``: ``--resume``): `read`, so
-        tensors and plain containers only whatever ``weights_only`` or TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD
-        ask, on the CPU (the optimiser's state follows its parameters' device), ValueError in one line."""
-        return read(path)
+        """What Lightning reads back: the checkpoint it resumes from (``trainer.fit(ckpt_path=...)``:
+        ``--resume``) and the weights a ``ddp_spawn`` fit hands its parent (``.temp.ckpt``, a bare
+        state): tensors and plain containers only, whatever ``weights_only`` or
+        TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD ask (`_tensors_of`), ValueError in one line."""
+        return _tensors_of(Path(path), map_location if map_location is not None else "cpu")
 
 
 RANGE_TOLERANCE = 1e-9
