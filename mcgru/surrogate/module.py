@@ -5,13 +5,13 @@ by the case's `mcgru.simulate.Signature` (``structure_size`` = its features F, `
 its responses R: the head predicts every response), saves its hyper-parameters (plain
 containers, the signature included: names, units, scalings, the drift, the model options), and
 holds the data's `Scalers` and training ranges as buffers, so a Lightning checkpoint alone
-rebuilds a model that predicts in the responses' units and knows what it was trained on:
-``SurrogateModule.load_from_checkpoint(path)``. The network maps ground motion [B, T, 1] and
-structure [B, F] to the normalised responses [B, T, R]. The loss is the MSE on normalised data
-and the optimiser Adam, as in the paper (section 2.3); metrics are in physical units
-(`mcgru.evaluation.metrics`). Loss and metrics see the valid steps of each sample only (the batch's
-``mask``). ``test_step`` collects an `mcgru.evaluation.Evaluation`; ``predict_step`` maps
-physical inputs to physical responses.
+rebuilds a model that predicts in the responses' units and knows what it was trained on
+(`mcgru.surrogate.checkpoints.load_module`, which reads a checkpoint as data). The network
+maps ground motion [B, T, 1] and structure [B, F] to the normalised responses [B, T, R]. The
+loss is the MSE on normalised data and the optimiser Adam, as in the paper (section 2.3);
+metrics are in physical units (`mcgru.evaluation.metrics`). Loss and metrics see the valid
+steps of each sample only (the batch's ``mask``). ``test_step`` collects an
+`mcgru.evaluation.Evaluation`; ``predict_step`` maps physical inputs to physical responses.
 """
 
 from __future__ import annotations
