@@ -8,10 +8,10 @@ training: seconds."""
 from __future__ import annotations
 
 import os
-import stat
 import sys
 from pathlib import Path
 
+import disk_events as disk
 import lightning.pytorch as pl
 import numpy as np
 import pytest
@@ -162,38 +162,13 @@ def test_a_pickled_object_is_refused_when_the_environment_asks_torch_to_unpickle
 
 @pytest.fixture
 def disk_events(monkeypatch):
-    """[(what, inode)]: each os.fsync ("fsync file" / "fsync dir") and os.replace (its target)."""
-    events = []
-    real_fsync, real_replace = os.fsync, os.replace
-
-    def fsync(fd):
-        kind = "dir" if stat.S_ISDIR(os.fstat(fd).st_mode) else "file"
-        events.append((f"fsync {kind}", os.fstat(fd).st_ino))
-        real_fsync(fd)
-
-    def replace(source, target, **kwargs):
-        real_replace(source, target, **kwargs)
-        events.append(("replace", os.stat(target).st_ino))
-
-    monkeypatch.setattr(os, "fsync", fsync)
-    monkeypatch.setattr(os, "replace", replace)
-    return events
-
-
-def synced_in_order(events, path) -> bool:
-    """The file ``path`` fsynced, renamed to its name at once, then its folder fsynced at once (a
-    power loss after the rename cannot leave it empty, nor undo the rename); its last rename counts
-    (inode numbers are reused)."""
-    file, folder = path.stat().st_ino, path.parent.stat().st_ino
-    renames = [i for i, event in enumerate(events) if event == ("replace", file)]
-    return bool(renames) and events[renames[-1] - 1:renames[-1] + 2] == [
-        ("fsync file", file), ("replace", file), ("fsync dir", folder)]
+    return disk.record(monkeypatch)
 
 
 def test_last_ckpt_is_synced_before_its_rename_and_its_folder_after(disk_events, tmp_path):
     last = tmp_path / "run" / "last.ckpt"
     checkpoints.AtomicCheckpointIO().save_checkpoint(tiny_content(), last)
-    assert synced_in_order(disk_events, last), disk_events
+    assert disk.synced_in_order(disk_events, last), disk_events
     disk_events.clear()
     checkpoints.save(tiny_content(), last)  # over an earlier one
-    assert synced_in_order(disk_events, last), disk_events
+    assert disk.synced_in_order(disk_events, last), disk_events

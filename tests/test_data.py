@@ -16,6 +16,7 @@ import signal
 import subprocess
 import sys
 
+import disk_events as disk
 import h5py
 import numpy as np
 import pytest
@@ -383,45 +384,15 @@ def test_a_build_on_a_full_disk_says_which_file_marks_nothing_and_resumes(
             np.testing.assert_array_equal(a[split]["responses"][...], b[split]["responses"][...])
 
 
-def _disk_events(monkeypatch) -> list[tuple[str, int]]:
-    """[(what, inode)]: each os.fsync ("fsync file" / "fsync dir") and os.replace (its target's inode)."""
-    import stat
-
-    events = []
-    real_fsync, real_replace = os.fsync, os.replace
-
-    def fsync(fd):
-        events.append(("fsync dir" if stat.S_ISDIR(os.fstat(fd).st_mode) else "fsync file", os.fstat(fd).st_ino))
-        real_fsync(fd)
-
-    def replace(source, target, **kwargs):
-        real_replace(source, target, **kwargs)
-        events.append(("replace", os.stat(target).st_ino))
-
-    monkeypatch.setattr(os, "fsync", fsync)
-    monkeypatch.setattr(os, "replace", replace)
-    return events
-
-
-def _synced_in_order(events, path) -> bool:
-    """The file ``path`` fsynced, renamed to its name at once, then its folder fsynced at once (a
-    power loss after the rename cannot leave it empty, nor undo the rename); its last rename counts
-    (inode numbers are reused)."""
-    file, folder = path.stat().st_ino, path.parent.stat().st_ino
-    renames = [i for i, event in enumerate(events) if event == ("replace", file)]
-    return bool(renames) and events[renames[-1] - 1:renames[-1] + 2] == [
-        ("fsync file", file), ("replace", file), ("fsync dir", folder)]
-
-
 def test_the_dataset_its_summary_and_its_marker_are_synced_around_their_renames(tmp_path, monkeypatch):
-    events = _disk_events(monkeypatch)
+    events = disk.record(monkeypatch)
     path = build_dataset("linear", "smoke", data_dir=tmp_path, progress=False)
     for written in (path, path.with_name(path.name + ".summary.json"), path.with_name(path.name + ".inputs")):
-        assert _synced_in_order(events, written), (written.name, events)
+        assert disk.synced_in_order(events, written), (written.name, events)
     events.clear()
     marker = tmp_path / "marker.inputs"
     cache.paths.write_atomic(marker, "key")
-    assert _synced_in_order(events, marker) and marker.read_text() == "key", events
+    assert disk.synced_in_order(events, marker) and marker.read_text() == "key", events
 
 
 def test_an_unwritable_data_folder_is_one_line_naming_it_for_data_and_train(tmp_path, capsys):

@@ -20,6 +20,7 @@ from mcgru.cli import main
 from mcgru.config import TrackingConfig, load_config
 from mcgru.data.cache import resolve_data_dir
 from mcgru.platform import home
+from mcgru.platform.files import create_private
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -198,5 +199,5 @@ def test_the_stores_mcgru_creates_are_their_owners_only(tmp_path):
     shared = tmp_path / "shared.db"
     shared.touch(mode=0o644)
     shared.chmod(0o644)
-    home.create_private(shared)
+    create_private(shared)
     assert stat.S_IMODE(shared.stat().st_mode) == 0o644

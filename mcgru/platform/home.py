@@ -68,14 +68,3 @@ def tuned_path(case: str, model: str, preset: str, folder: str | os.PathLike | N
     """``<folder>/<case>-<model>-<preset>.yaml`` (default folder `tuned_dir`): the best parameters
     of the study of ``case`` x ``model`` whose trials trained on ``preset``."""
     return Path(folder or tuned_dir()) / f"{case}-{model}-{preset}.yaml"
-
-
-def create_private(path: Path) -> None:
-    """Create ``path`` empty, mode 0600, its folders as needed, unless it exists (it is then left
-    as it is): a store, a database of password hashes or a study, its owner's only before anything
-    writes into it (SQLite gives its journal the database's mode)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
-    except FileExistsError:
-        pass

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import filelock
 
-from mcgru.platform import masking
+from mcgru.platform import files, masking
 
 logger = logging.getLogger(__name__)
 QUIET_WAIT_S = 1.0
@@ -63,11 +63,7 @@ def _write_record(lock: Path) -> None:
     record = {"pid": os.getpid(), "host": socket.gethostname(),
               "since": datetime.datetime.now().isoformat(timespec="seconds"),
               "command": masking.masked_command([Path(sys.argv[0]).name, *sys.argv[1:]])[:300]}
-    tmp = owner_path(lock).with_name(f"{owner_path(lock).name}.{os.getpid()}.tmp")
-    tmp.unlink(missing_ok=True)
-    with os.fdopen(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600), "w") as f:
-        f.write(json.dumps(record))
-    os.replace(tmp, owner_path(lock))
+    files.write_private(owner_path(lock), json.dumps(record))
 
 
 @contextlib.contextmanager

@@ -29,7 +29,7 @@ import yaml
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from mcgru import simulate
-from mcgru.data.cache.paths import replace_synced
+from mcgru.platform.files import replace_synced
 from mcgru.surrogate.module import OLD_CHECKPOINT, SurrogateModule
 from mcgru.units import with_unit
 

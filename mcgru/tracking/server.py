@@ -41,7 +41,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from mcgru.platform import home, masking
+from mcgru.platform import files, home, masking
 
 ADMIN_USER_ENV = "MLFLOW_AUTH_ADMIN_USERNAME"
 ADMIN_PASSWORD_ENV = "MLFLOW_AUTH_ADMIN_PASSWORD"
@@ -139,7 +139,7 @@ def write_auth_config(folder: Path, admin: str, password: str | None) -> Path:
     parser["mlflow"] = settings
     text = io.StringIO()
     parser.write(text)
-    return _write_private(folder / AUTH_CONFIG, text.getvalue())
+    return files.write_private(folder / AUTH_CONFIG, text.getvalue())
 
 
 def secret_key(folder: Path, environ: dict) -> str:
@@ -149,19 +149,8 @@ def secret_key(folder: Path, environ: dict) -> str:
         return environ[SECRET_KEY_ENV]
     path = folder / SECRET_KEY_FILE
     if not path.is_file():
-        _write_private(path, secrets.token_hex(32))
+        files.write_private(path, secrets.token_hex(32))
     return path.read_text().strip()
-
-
-def _write_private(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path``, readable by its owner only (from the first byte on)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.unlink(missing_ok=True)
-    with os.fdopen(os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600), "w") as f:
-        f.write(text)
-    os.replace(temporary, path)
-    return path
 
 
 def refused_option(options: Sequence[str], environ: dict) -> str | None:
@@ -278,6 +267,6 @@ def serve(command: ServerCommand) -> None:
     process with its ``mlflow server``."""
     print(f"mcgru server: {command.description}", file=sys.stderr, flush=True)
     for path in command.private_files:
-        home.create_private(path)
+        files.create_private(path)
     mlflow = str(Path(sys.executable).with_name("mlflow"))
     os.execve(mlflow, [mlflow, *command.arguments], {**os.environ, **command.environment})

@@ -35,7 +35,7 @@ from mlflow.utils.mlflow_tags import MLFLOW_GIT_COMMIT, MLFLOW_PARENT_RUN_ID, ML
 
 from mcgru.config import Config, TrackingConfig, validate
 from mcgru.evaluation import Evaluation, reports
-from mcgru.platform import home, locking, masking
+from mcgru.platform import files, home, locking, masking
 from mcgru.tracking import descriptions
 
 _SQLITE = "sqlite:///"
@@ -62,7 +62,7 @@ def create_store(tracking_uri: str) -> None:
     db.parent.mkdir(parents=True, exist_ok=True)
     lock = db.with_name(db.name + ".lock")
     with locking.exclusive(lock, f"the creation of the MLflow store {db}", level=logging.INFO):
-        home.create_private(db)  # an empty file is an empty SQLite database
+        files.create_private(db)  # an empty file is an empty SQLite database
         MlflowClient(tracking_uri)  # builds the store: creates and migrates its tables if needed
     _CREATED_STORES.add(tracking_uri)
 

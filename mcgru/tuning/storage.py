@@ -50,7 +50,7 @@ import optuna
 import sqlalchemy
 from sqlalchemy.engine import make_url
 
-from mcgru.platform import home, locking, masking
+from mcgru.platform import files, home, locking, masking
 
 HEARTBEAT_S = 60
 """Default heartbeat interval of a running trial (s); a trial silent for 3 x this is FAIL."""
@@ -370,7 +370,7 @@ def open_storage(url: str, *, budget: int | None = None, deadline: float | None 
                                   level=logging.INFO) if dialect == "sqlite" else _creation_lock(url))
         with lock, warnings.catch_warnings():
             if dialect == "sqlite":
-                home.create_private(db)  # the study's trials and attributes: its owner's only
+                files.create_private(db)  # the study's trials and attributes: its owner's only
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
             return StudyStorage(
                 url, budget=budget, deadline=deadline, min_trial_s=min_trial_s, wait_s=float(wait_s),

@@ -49,10 +49,11 @@ from mcgru.data.cache.layout import (
     verify,
     write,
 )
-from mcgru.data.cache.paths import WriteError, replace_synced, resolve_data_dir, sidecar, stem, write_atomic, writing
+from mcgru.data.cache.paths import WriteError, resolve_data_dir, sidecar, stem, write_atomic, writing
 from mcgru.data.cache.summary import summarize
 from mcgru.data.cases import SPLITS, DatasetSpec
 from mcgru.platform import locking
+from mcgru.platform.files import replace_synced
 
 logger = logging.getLogger("mcgru.data.cache")
 SCHEDULER_ENV = "MCGRU_SCHEDULER"

@@ -4,12 +4,12 @@ one-line error of a write that failed (a full disk, a file-size limit, an unwrit
 from __future__ import annotations
 
 import contextlib
-import errno
 import os
 from collections.abc import Iterator
 from pathlib import Path
 
 from mcgru.platform import home
+from mcgru.platform.files import replace_synced
 
 DATA_DIR_ENV = "MCGRU_DATA_DIR"
 
@@ -27,33 +27,6 @@ def stem(case: str, preset: str, variant: str) -> str:
 def sidecar(path: Path, suffix: str) -> Path:
     """``<file><suffix>`` next to a dataset (``.inputs``, ``.summary.json``, ``.parts``, ``.tmp``)."""
     return path.with_name(path.name + suffix)
-
-
-def fsync(path: Path) -> None:
-    """Flush a written file to the disk, so a rename never publishes a file still in the cache."""
-    with open(path, "rb") as raw:
-        os.fsync(raw.fileno())
-
-
-def fsync_folder(folder: Path) -> None:
-    """Flush a folder's entries to the disk, so a rename in it survives a power loss. A filesystem
-    that cannot sync a folder (EINVAL, ENOTSUP: some network and FUSE ones) keeps what it keeps."""
-    fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    try:
-        os.fsync(fd)
-    except OSError as err:
-        if err.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
-            raise
-    finally:
-        os.close(fd)
-
-
-def replace_synced(temporary: Path, path: Path) -> None:
-    """Rename the written ``temporary`` over ``path`` durably: the file's data on the disk first
-    (a power loss cannot leave ``path`` empty), then the folder's entry (nor undo the rename)."""
-    fsync(temporary)
-    os.replace(temporary, path)
-    fsync_folder(path.parent)
 
 
 class WriteError(OSError):
