@@ -225,15 +225,19 @@ def extrapolation_range(low: float, high: float) -> tuple[float, float]:
     return low - width, high + width
 
 
+def _checked(ranges: dict, structure: Structure, pga: float | None) -> tuple[dict, dict]:
+    """({name: value}, {name: its training [min, max]}) of what the range checks cover: the inputs
+    of ``structure`` when given, its features not among them (derived), and ``pga`` (g) when given."""
+    values = {**(structure.inputs or {}), **_derived_only(structure), **({"pga": pga} if pga is not None else {})}
+    spans = {**ranges["inputs"], **ranges["features"], "pga": ranges["pga"]}
+    return values, {name: spans[name] for name in values}
+
+
 def beyond_extrapolation(signature, ranges: dict, structure: Structure, pga: float | None = None) -> list[str]:
     """What of ``structure`` (its inputs when given, its features not among them) and ``pga``
     (g, when given) lies beyond `extrapolation_range` of the training ``ranges``: one line each."""
-    units, inputs = _units(signature), structure.inputs or {}
-    spans = [(ranges["inputs"].get(name), name, value) for name, value in inputs.items()]
-    spans += [(ranges["features"].get(name), name, value) for name, value in _derived_only(structure).items()]
-    spans += [(ranges["pga"], "pga", pga)] if pga is not None else []
-    return [line for span, name, value in spans if span is not None
-            for line in [_limit(units, name, value, span)] if line]
+    units, (values, spans) = _units(signature), _checked(ranges, structure, pga)
+    return [line for name, value in values.items() for line in [_limit(units, name, value, spans[name])] if line]
 
 
 def refuse_beyond(problems: Sequence[str], prefix: str = "") -> None:
@@ -247,14 +251,10 @@ def out_of_range(signature, ranges: dict, structure: Structure, pga: float | Non
     given), the features not among them, the PGA (g; None: not checked); one line each."""
     from mcgru.surrogate import checkpoints
 
-    units = _units(signature)
-    inputs = structure.inputs or {}
-    problems = checkpoints.outside_training(ranges["inputs"], inputs, units) if structure.inputs else []
-    problems += checkpoints.outside_training(
-        ranges["features"], {k: v for k, v in structure.features.items() if k not in inputs}, units)
-    if pga is None:
-        return problems
-    return problems + checkpoints.outside_training({"pga": ranges["pga"]}, {"pga": pga}, units)
+    values, spans = _checked(ranges, structure, pga)
+    return checkpoints.outside_training(spans, values, _units(signature))
+
+
 def refuse_outside(problems: Sequence[list[str]], *, allow_extrapolation: bool, hint: str = EXTRAPOLATION_HINT,
                    labels: Sequence[str] | None = None) -> list[str]:
     """The warnings of the samples' range ``problems`` (one list per sample, named by ``labels``
