@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import re
 import tempfile
 from pathlib import Path
 
@@ -237,8 +238,16 @@ def comparison_table(compared: list[Compared]) -> pd.DataFrame:
         rows.append({"model": entry.label, "trained on": entry.trained_on,
                      **{column: float(f"{scores[name] * factor:.4g}")
                         for name, (column, factor) in columns.items()},
+                     **coverage_columns(scores),
                      "samples": int(scores["n_samples"]), "run id": entry.run_id})
     return pd.DataFrame(rows)
+
+
+def coverage_columns(scores) -> dict[str, float]:
+    """``coverage 90 % (-)`` and ``peak coverage 90 % (-)`` of a model's calibrated bands, from its
+    scores by name (``coverage_90``, `mcgru.evaluation.intervals`); none for a model without bands."""
+    return {f"{name.replace('_', ' ').rsplit(' ', 1)[0]} {name.rsplit('_', 1)[1]} % (-)": float(f"{scores[name]:.4g}")
+            for name in scores.keys() if re.fullmatch(r"(peak_)?coverage_[\d.]+", name)}
 
 
 def every_test_structure(client, compared: list[Compared]) -> pd.DataFrame:
@@ -258,6 +267,7 @@ def every_test_structure(client, compared: list[Compared]) -> pd.DataFrame:
             row.update({key: subset[key] for key in signature.input_names if key in subset})
             row.update({column: float(f"{subset[name] * factor:.4g}") for name, (column, factor)
                         in table_columns(signature).items() if name in subset})
+            row.update(coverage_columns(subset))
             row["samples"] = int(subset["n_samples"])
             row.update({key: subset[key] for key in ("n_truncated", "exceed_tp", "exceed_fn", "exceed_fp")
                         if key in subset})

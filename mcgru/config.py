@@ -42,6 +42,9 @@ from mcgru.simulate.signature import SCALINGS
 
 PRECISIONS = ("32-true", "16-mixed", "bf16-mixed", "16-true", "bf16-true", "64-true", 16, 32, 64)
 SCHEDULERS = ("none", "cosine", "plateau")
+INTERVAL_METHODS = ("scaled", "split")
+"""How a band's step width is scaled (`mcgru.evaluation.intervals`): by the prediction's envelope
+(the default), or one width per response."""
 _DURATION = re.compile(r"\d{2}:\d{2}:\d{2}:\d{2}")
 
 
@@ -189,6 +192,14 @@ def model_schema(name: str) -> type[Section]:
     return create_model(f"ModelConfig_{name}", __base__=Section, name=(Literal[name], name), **fields)
 
 
+class IntervalConfig(Section):
+    """`intervals`: the prediction band every training calibrates on its validation structures
+    (`mcgru.evaluation.intervals`)."""
+
+    level: float = Field(0.9, gt=0, lt=1)  # nominal level: 0.9 logs test/coverage_90, ..._lo/_hi at 90 %
+    method: _one_of(INTERVAL_METHODS) = INTERVAL_METHODS[0]
+
+
 class Config(Section):
     """A whole training config: the case, the seed and one typed section per concern."""
 
@@ -199,6 +210,7 @@ class Config(Section):
     optim: OptimConfig = OptimConfig()
     trainer: TrainerConfig = TrainerConfig()
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)  # made per config: the home may differ
+    intervals: IntervalConfig = IntervalConfig()
 
     @property
     def network_kwargs(self) -> dict:
@@ -278,7 +290,7 @@ def _message(err: ValidationError, prefix: str) -> str:
 
 def _keys(where: str, err: ValidationError) -> str:
     schema = {"": Config, "data": DataConfig, "optim": OptimConfig, "trainer": TrainerConfig,
-              "tracking": TrackingConfig}.get(where)
+              "tracking": TrackingConfig, "intervals": IntervalConfig}.get(where)
     if schema is None and where == "model":
         schema = model_schema(err.title.removeprefix("ModelConfig_"))
     return ", ".join(sorted(schema.model_fields)) if schema else "?"

@@ -65,8 +65,10 @@ def test_train_returns_the_runs_id_and_its_test_metrics(trained, store):
     run = MlflowClient(store["tracking"]["tracking_uri"]).get_run(trained.run_id)
     assert run.info.status == "FINISHED" and run.data.tags["case"] == "linear"
     assert run.data.params["data.preset"] == "smoke"
-    for key in ("test/mse", "test/mae", "test/r2", "test/ci_mean"):
+    for key in ("test/mse", "test/mae", "test/r2", "test/ci_mean", "test/coverage_90", "test/peak_coverage_90",
+                "test/width_90"):
         assert trained.metrics[key] == pytest.approx(run.data.metrics[key], rel=1e-6)
+    assert 0 <= run.data.metrics["test/coverage_90"] <= 1 and run.data.metrics["test/width_90"] > 0
     run_id, metrics = trained  # a named tuple
     assert run_id == trained.run_id and "run_id" not in metrics
 
@@ -126,6 +128,24 @@ def test_load_by_run_id_or_checkpoint_predicts_as_mcgru_predict(trained, store, 
     assert set(predictor.ranges) == {"inputs", "features", "pga"} and predictor.dt == 0.02
     with pytest.raises(ValueError, match=f"no run '0123456789abcdef' in {re.escape(uri)}"):
         mcgru.load("0123456789abcdef", tracking_uri=uri)
+
+
+def test_predict_band_returns_a_band_around_the_point_prediction_as_mcgru_predict_writes_it(predictor, tmp_path):
+    responses, band = predictor.predict_band([record()], 0.02, [{"mass": 200, "stiffness": 60e3}])
+    np.testing.assert_array_equal(responses[0], predictor.predict(record(), 0.02, mass=200, stiffness=60e3))
+    assert band.level == 0.9 and band.lower.shape == band.upper.shape == responses.shape
+    assert np.all(band.lower < responses) and np.all(responses < band.upper)
+    peak = np.abs(responses).max(axis=1)
+    assert np.all(band.peak_lower <= peak) and np.all(peak <= band.peak_upper)
+    _, wider = predictor.predict_band([record()], 0.02, [{"mass": 200, "stiffness": 60e3}], level=0.99)
+    assert np.all(wider.upper - wider.lower >= band.upper - band.lower)
+    with pytest.raises(ValueError, match=r"level = 1.0 is not valid: a band's nominal level lies in \(0, 1\)"):
+        predictor.predict_band([record()], 0.02, [{"mass": 200, "stiffness": 60e3}], level=1.0)
+    out = tmp_path / "cli.csv"
+    with pytest.raises(SystemExit):
+        main(["predict", str(predictor.source), "--record", "farfield/12a", "--pga", "0.4", "--mass", "200",
+              "--stiffness", "60000", "--out", str(out), "--level", "1.5"])
+    assert not out.exists()
 
 
 def test_a_record_at_another_step_is_resampled_to_the_models(predictor):

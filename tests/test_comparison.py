@@ -60,7 +60,7 @@ def test_compare_logs_one_parent_with_the_papers_table_and_figures_of_all_models
     # the table: models x metrics with units, 4 significant digits, the same as the children's scores
     table = read_csv(comparison, parent.info.run_id, "compare/table.csv")
     assert list(table.columns) == ["model", "trained on", *(c for c, _ in TABLE_COLUMNS.values()),
-                                   "samples", "run id"]
+                                   "coverage 90 % (-)", "peak coverage 90 % (-)", "samples", "run id"]
     assert list(table["model"]) == MODELS
     assert list(table["trained on"]) == ["baseline", "baseline", "training structures"]
     assert table["samples"].nunique() == 1  # every model on the fixed structure's test records
@@ -69,6 +69,7 @@ def test_compare_logs_one_parent_with_the_papers_table_and_figures_of_all_models
         assert row[-1] == children[row[0]].info.run_id
         for (name, (column, factor)), value in zip(TABLE_COLUMNS.items(), row[2:7]):
             assert value == float(f"{scores[f'compare/{name}'] * factor:.4g}"), column
+        assert row[7] == float(f"{scores['compare/coverage_90']:.4g}")  # each model's band on the same records
     mlflow_table = json.loads(tracking.download(store(comparison), parent.info.run_id,
                                                 "compare/table.json").read_text())
     assert mlflow_table["columns"] == list(table.columns) and len(mlflow_table["data"]) == 3
@@ -80,6 +81,9 @@ def test_compare_logs_one_parent_with_the_papers_table_and_figures_of_all_models
     assert list(every["R² (-)"]) == [float(f"{v:.4g}") for v in own["r2"]]
     assert list(every["MAE (mm)"]) == [float(f"{v * 1e3:.4g}") for v in own["mae"]]
     assert list(every["CI mean (-)"]) == [float(f"{v:.4g}") for v in own["ci_mean"]]
+    assert list(every["coverage 90 % (-)"]) == [float(f"{v:.4g}") for v in own["coverage_90"]]
+    assert own[["coverage_90", "peak_coverage_90"]].apply(lambda c: c.between(0, 1)).all().all()
+    assert (own["width_90"] > 0).all()
     index = own["name"].iloc[0].rpartition("/")[2]
     assert parent.data.metrics[f"mcgru/test/{index}/r2"] == pytest.approx(own["r2"].iloc[0], rel=1e-3)
 
@@ -235,6 +239,24 @@ def test_single_run_figures_label_ranks_with_structures_records_by_id_and_units(
     assert {ax.get_ylabel() for ax in histories} == {"displacement (mm)"}
     assert histories[-1].get_xlabel() == "time (s)"
     assert ci[0].get_xlabel().endswith("(1)") and ci[0].get_ylabel() == "probability density (1)"
+
+
+def test_the_time_histories_shade_the_calibrated_band(figures):
+    from mcgru.evaluation.intervals import calibrate
+
+    evaluation = _with_features(synthetic_evaluation(1.0))
+    validation = _with_features(synthetic_evaluation(2.0))
+    evaluation.calibrate(calibrate(validation, np.zeros((1, 2)), [0.5, 0.5], dt=0.02), "test")
+    reports.plot_time_histories(evaluation, reports.subset_table(evaluation, STRUCTURES), "histories.png")
+    [histories] = figures
+    shaded = [c for ax in histories.axes for c in ax.collections if c.get_label() == "90 % band"]
+    assert len(shaded) == len(histories.axes)
+    assert "90 % band" in [t.get_text() for t in histories.axes[0].get_legend().get_texts()]
+
+
+def _with_features(evaluation):
+    evaluation.features = np.zeros((len(evaluation.pga), 2))
+    return evaluation
 
 
 def test_comparison_figures_put_every_model_on_shared_axes(figures):

@@ -63,7 +63,8 @@ def test_every_training_registers_its_model_with_a_signature_and_an_input_exampl
         folder = model_folder(version)
         saved = Model.load(folder)
         assert saved.signature.inputs.input_names() == ["ground_acceleration", "dt", "mass", "stiffness"]
-        assert saved.signature.outputs.input_names() == ["displacement_m", "dt"]
+        assert saved.signature.outputs.input_names() == ["displacement_m", "displacement_m_lo", "displacement_m_hi",
+                                                         "novelty", "dt"]
         assert [p.name for p in saved.signature.params] == ["allow_extrapolation"]
         example = json.loads((folder / "serving_input_example.json").read_text())["dataframe_split"]
         assert example["columns"] == ["ground_acceleration", "dt", "mass", "stiffness"]
@@ -80,7 +81,7 @@ def test_mlflow_serves_the_registered_model_as_mcgru_predict_answers(comparison,
     out = tmp_path / "cli.csv"
     assert main(["predict", run_id, "--tracking-uri", uri, "--record", "farfield/12a", "--pga", repr(pga),
                  "--mass", repr(mass), "--stiffness", repr(stiffness), "--out", str(out)]) == 0
-    cli = np.loadtxt(out, delimiter=",", skiprows=1)  # time_s, ground_acceleration_m_s2, displacement_m
+    cli = np.loadtxt(out, delimiter=",", skiprows=1)  # time_s, ground_acceleration_m_s2, displacement_m, _lo, _hi
     columns = ["ground_acceleration", "dt", "mass", "stiffness"]
     request = {"dataframe_split": {"columns": columns, "data": [[cli[:, 1].tolist(), 0.02, mass, stiffness]]}}
     far = {"dataframe_split": {"columns": columns, "data": [[cli[:, 1].tolist(), 0.02, 10 * mass, stiffness]]}}
@@ -93,6 +94,10 @@ def test_mlflow_serves_the_registered_model_as_mcgru_predict_answers(comparison,
         [prediction] = answer["predictions"]
         assert prediction["dt"] == 0.02
         np.testing.assert_allclose(prediction["displacement_m"], cli[:, 2], rtol=1e-6, atol=1e-9)
+        lower, upper = np.array(prediction["displacement_m_lo"]), np.array(prediction["displacement_m_hi"])
+        assert np.all(lower < cli[:, 2]) and np.all(cli[:, 2] < upper)  # the band holds the point prediction
+        np.testing.assert_allclose(np.stack([lower, upper], 1), cli[:, 3:5], rtol=1e-6, atol=1e-9)
+        assert prediction["novelty"] >= 0
 
         status, refused = post(url, far)
         assert status == 400 and "outside the training range" in refused["message"], refused

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 from mcgru.data.cases import PRESETS
 
 
@@ -120,3 +122,18 @@ def structure_values(args) -> dict[str, float]:
 def flags(names) -> str:
     """``--height --axial-ratio``: the flags of some names."""
     return ", ".join(map(_flag, names)) or "(none)"
+
+
+def band_level(text: str) -> float:
+    """--level: a calibrated band's nominal level, a float in (0, 1); argparse's one-line error otherwise."""
+    from mcgru.evaluation.intervals import check_level
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"level = {text!r} is not a number; valid: a level in (0, 1), "
+                                         "e.g. 0.9") from None
+    try:
+        return check_level(value)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None

@@ -18,13 +18,16 @@ def register(subparsers) -> None:
     evaluate.add_argument("source", metavar="RUN_ID_OR_CHECKPOINT")
     evaluate.add_argument("--ground-motions", default="farfield", choices=GROUND_MOTION_SETS,
                           help="nearfield: the out-of-distribution near-field records")
+    evaluate.add_argument("--level", type=_common.band_level, metavar="L",
+                          help="score the calibrated band at this nominal level in (0, 1) (default: the run's, "
+                               "0.9 unless its intervals.level said otherwise)")
     _common.tracking_arguments(evaluate)
     evaluate.set_defaults(handler=_evaluate)
 
 
 def _evaluate(args) -> int:
     from mcgru.config import validate
-    from mcgru.evaluation import evaluate
+    from mcgru.evaluation import calibrate_on_validation, evaluate
     from mcgru.evaluation.metrics import metric_lines
     from mcgru.surrogate import checkpoints
     from mcgru.tracking import checkpoint_source
@@ -33,6 +36,13 @@ def _evaluate(args) -> int:
     path, run_id, store = checkpoint_source(args.source, _common.tracking_uri(args))
     module = checkpoints.load_module(path)
     config = validate(module.hparams.config)
+    if module.calibration is None:  # trained before bands: calibrated now, on its validation structures
+        print(f"{path} carries no calibrated band: calibrating one on its validation structures", file=sys.stderr)
+        module.calibration = calibrate_on_validation(
+            module, datamodule(config, scalers=module.scalers), level=config.intervals.level,
+            method=config.intervals.method, accelerator=config.trainer.accelerator)
+    if args.level is not None:
+        module.calibration.level = args.level
     dm = datamodule(config, scalers=module.scalers, ground_motion_set=args.ground_motions)
     dm.prepare_data()
     evaluation = evaluate(module, dm, prefix=args.ground_motions, accelerator=config.trainer.accelerator)

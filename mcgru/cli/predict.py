@@ -67,6 +67,9 @@ def register(subparsers) -> None:
     predict.add_argument("--overwrite", action="store_true",
                          help=f"with --batch or --records: replace an earlier batch's {SUMMARY_FILE} and "
                               f"{HISTORIES_DIR}/<n>.csv in --out (nothing else there is touched)")
+    predict.add_argument("--level", type=_common.band_level, metavar="L",
+                         help="nominal level of the calibrated band, in (0, 1) (default: the one the run was "
+                              "scored at, 0.9 unless its intervals.level said otherwise)")
     predict.add_argument("--allow-extrapolation", action="store_true",
                          help="predict even outside the training ranges (with a warning)")
     _common.tracking_arguments(predict)
@@ -177,7 +180,7 @@ def _predict(args) -> int:
     from mcgru.prediction import Predictor, refuse_outside, report, summarize
     from mcgru.tracking import checkpoint_source
 
-    rows, batch = _rows(args)
+    rows, batch = _rows(args)  # --level was checked by argparse
     earlier = _check_out(args.out, batch, args.overwrite)  # before any work
     path, _, _ = checkpoint_source(args.source, _common.tracking_uri(args))
     predictor = Predictor.from_checkpoint(path)  # once, for every row
@@ -204,11 +207,16 @@ def _predict(args) -> int:
         print(f"mcgru predict: warning: extrapolating: {line}", file=sys.stderr)
     ground = np.stack([records[row.record] * row.pga for row in rows])  # [n, T] m/s² at each PGA
     responses = predictor.responses(ground, checked)  # [n, T, R]
+    band = predictor.band(responses, checked, [row.pga for row in rows], args.level) if predictor.calibrated else None
+    if band is None:
+        print(f"mcgru predict: {args.source} carries no calibrated band (trained before bands existed): the "
+              "responses alone are written", file=sys.stderr)
     summaries = [summarize(predictor.signature, r, s, predictor.dt, predictor.truncation_drift)
                  for r, s in zip(responses, checked)]
     if not batch:
-        _write_history(args.out, predictor, ground[0], responses[0])
-        for line in report(predictor.signature, summaries[0], predictor.truncation_drift, spell=_common.flags):
+        _write_history(args.out, predictor, ground[0], responses[0], band, 0)
+        for line in report(predictor.signature, summaries[0], predictor.truncation_drift, spell=_common.flags,
+                           band=band):
             print(line)
         print(f"wrote {args.out} ({ground.shape[1]} steps of {predictor.dt} s)")
         return 0
@@ -216,12 +224,13 @@ def _predict(args) -> int:
         old.unlink(missing_ok=True)
     width = len(str(len(rows)))
     names = [f"{n:0{width}d}.csv" for n in range(1, len(rows) + 1)]
-    for name, g, r in zip(names, ground, responses):
-        _write_history(args.out / HISTORIES_DIR / name, predictor, g, r)
-    _write_summary(args.out / SUMMARY_FILE, predictor, rows, checked, summaries, names)
+    for n, (name, g, r) in enumerate(zip(names, ground, responses)):
+        _write_history(args.out / HISTORIES_DIR / name, predictor, g, r, band, n)
+    _write_summary(args.out / SUMMARY_FILE, predictor, rows, checked, summaries, names, band)
     exceeded = sum(bool(s.exceeded) for s in summaries)
+    likely = "" if band is None else f", {int(band.likely_exceeded.sum())} by the band's upper bound"
     print(f"wrote {len(rows)} histories to {args.out / HISTORIES_DIR} and {args.out / SUMMARY_FILE}"
-          + (f" ({exceeded} past the truncation drift {100 * predictor.truncation_drift:.3g} %)"
+          + (f" ({exceeded} past the truncation drift {100 * predictor.truncation_drift:.3g} %{likely})"
              if predictor.truncation_drift is not None else ""))
     return 0
 
@@ -252,27 +261,42 @@ def _check_out(out: Path, batch: bool, overwrite: bool) -> list[Path]:
     return earlier
 
 
+def _known(value) -> float | None:
+    """A band's value for the summary: None (an empty cell) where it is unknown (NaN)."""
+    return None if value != value else float(value)
+
+
 def _text_cell(text: str) -> str:
     """A text cell of the summary, with a leading ``'`` when a spreadsheet would run it (`FORMULA_STARTS`)."""
     return f"'{text}" if text.startswith(FORMULA_STARTS) else text
 
 
-def _write_history(path: Path, predictor, ground, responses) -> None:
-    """CSV: time_s, ground_acceleration_m_s2 and one column per response (`response_columns`)."""
+def _write_history(path: Path, predictor, ground, responses, band=None, index: int = 0) -> None:
+    """CSV: time_s, ground_acceleration_m_s2 and one column per response (`response_columns`),
+    each followed by its band's ``<response>_lo`` and ``<response>_hi`` (the ``index``-th of ``band``)."""
     import numpy as np
 
     from mcgru.prediction.predictor import response_columns
 
+    names, columns = [], []
+    for r, name in enumerate(response_columns(predictor.signature)):
+        names.append(name)
+        columns.append(responses[:, r])
+        if band is not None:
+            names += [f"{name}_lo", f"{name}_hi"]
+            columns += [band.lower[index, :, r], band.upper[index, :, r]]
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savetxt(path, np.column_stack([np.arange(len(ground)) * predictor.dt, ground, responses]), delimiter=",",
-               header=",".join(["time_s", "ground_acceleration_m_s2", *response_columns(predictor.signature)]),
-               comments="")
+    np.savetxt(path, np.column_stack([np.arange(len(ground)) * predictor.dt, ground, *columns]), delimiter=",",
+               header=",".join(["time_s", "ground_acceleration_m_s2", *names]), comments="")
 
 
-def _write_summary(path: Path, predictor, rows: list[Row], structures, summaries, histories: list[str]) -> None:
+def _write_summary(path: Path, predictor, rows: list[Row], structures, summaries, histories: list[str],
+                   band=None) -> None:
     """One line per row: its number, record, PGA (g), structure (as given, and the derived
     features), peak and residual of every response, peak and residual drift (ratios), whether
-    the peak drift passes the case's truncation drift, and its history's file. Written whole: a
+    the peak drift passes the case's truncation drift, and its history's file; with a ``band``
+    each peak's and the peak drift's band (``_lo``, ``_hi``), the probability of passing the
+    truncation drift, whether the band's upper bound passes it, and the out-of-range score. Written whole: a
     temporary file renamed over ``path`` (`mcgru.data.cache.paths.write_atomic`); text cells
     neutralised (`_text_cell`), numbers as they are."""
     import csv
@@ -285,18 +309,27 @@ def _write_summary(path: Path, predictor, rows: list[Row], structures, summaries
     given = list(rows[0].given)
     derived = [name for name in signature.feature_names if name not in given]
     columns = response_columns(signature)
-    header = ["row", RECORD_COLUMN, "pga_g", *given, *derived,
-              *[f"{kind}_{c}" for c in columns for kind in ("peak", "residual")]]
+    kinds = ("peak", "peak_lo", "peak_hi", "residual") if band is not None else ("peak", "residual")
+    header = ["row", RECORD_COLUMN, "pga_g", *given, *derived, *[f"{kind}_{c}" for c in columns for kind in kinds]]
     if signature.drifts:
-        header += ["peak_drift", "residual_drift", "exceeds_truncation_drift"]
+        header += ["peak_drift", *(["peak_drift_lo", "peak_drift_hi"] if band is not None else []),
+                   "residual_drift", "exceeds_truncation_drift"]
+        header += ["exceedance_probability", "likely_exceeds_truncation_drift"] if band is not None else []
+    header += ["novelty"] if band is not None else []
     text = io.StringIO()
     writer = csv.writer(text)
     writer.writerow([*header, "history"])
     for n, (row, structure, summary, history) in enumerate(zip(rows, structures, summaries, histories), start=1):
+        i = n - 1
+        per_response = ([summary.peak, band.peak_lower[i], band.peak_upper[i], summary.residual] if band is not None
+                        else [summary.peak, summary.residual])
         values = [n, row.record, row.pga, *(row.given[k] for k in given), *(structure.features[k] for k in derived),
-                  *[float(v) for pair in zip(summary.peak, summary.residual) for v in pair]]
+                  *[float(v) for group in zip(*per_response) for v in group]]
         if signature.drifts:
-            values += [summary.peak_drift, summary.residual_drift, summary.exceeded]
+            drift_band = [] if band is None else [_known(band.peak_drift_lower[i]), _known(band.peak_drift_upper[i])]
+            values += [summary.peak_drift, *drift_band, summary.residual_drift, summary.exceeded]
+            values += [] if band is None else [_known(band.exceedance_probability[i]), bool(band.likely_exceeded[i])]
+        values += [] if band is None else [float(band.novelty[i])]
         writer.writerow([*("" if v is None else f"{v:.10g}" if isinstance(v, float) else
                            _text_cell(v) if isinstance(v, str) else v for v in values), f"{HISTORIES_DIR}/{history}"])
     write_atomic(path, text.getvalue())

@@ -11,6 +11,8 @@ scores whether a surrogate sees a structure pass the truncation drift (collapses
 
 from __future__ import annotations
 
+import re
+
 import torch
 from torchmetrics import MeanAbsoluteError, MeanSquaredError, Metric, MetricCollection, R2Score
 from torchmetrics.functional.classification import binary_stat_scores
@@ -50,6 +52,21 @@ UNITS: dict[str, tuple[str, str]] = {
     "exceed_tn": ("count", "samples within the truncation drift, not flagged"),
     "exceed_precision": ("1", "exceedance flagging precision tp / (tp + fp)"),
     "exceed_recall": ("1", "exceedance flagging recall tp / (tp + fn)"),
+    "coverage": ("1", "share of the valid steps inside the calibrated band (coverage_90: the 90 % band, "
+                 "mcgru.evaluation.intervals)"),
+    "peak_coverage": ("1", "share of the samples whose peak |response| lies inside its calibrated peak band"),
+    "drift_coverage": ("1", "share of the samples whose peak drift lies inside its calibrated band"),
+    "width": ("m", "mean width of the calibrated band over the valid steps (m: displacements; in general the "
+              "responses' unit)"),
+    "relative_width": ("1", "mean width of the calibrated band over the RMS of the simulated responses"),
+    "novelty_mean": ("1", "mean out-of-range score (1: as far from the training structures as they are from "
+                     "each other)"),
+    "band_exceed_tp": ("count", "samples past the truncation drift, flagged by the band's upper bound"),
+    "band_exceed_fp": ("count", "samples within the truncation drift, flagged by the band's upper bound"),
+    "band_exceed_fn": ("count", "samples past the truncation drift, not flagged by the band's upper bound"),
+    "band_exceed_tn": ("count", "samples within the truncation drift, not flagged by the band's upper bound"),
+    "band_exceed_precision": ("1", "precision of exceedance flagged by the band's upper bound"),
+    "band_exceed_recall": ("1", "recall of exceedance flagged by the band's upper bound"),
     "best_epoch": ("epoch", "epoch of the best checkpoint (lowest val/loss)"),
     "epoch": ("epoch", "Lightning's epoch counter"),
 }
@@ -68,9 +85,18 @@ def val_r2_key(structure: str) -> str:
     return VAL_R2_OF.format(structure.rpartition("/")[2])
 
 
+_LEVEL = re.compile(r"_\d+(?:\.\d+)?$|(?<=^band)\d+(?:\.\d+)?")
+
+
+def base_name(key: str) -> str:
+    """A metric's name after its prefix without the band's level: ``test/coverage_90`` ->
+    ``coverage``, ``test/band90_exceed_recall`` -> ``band_exceed_recall``."""
+    return _LEVEL.sub("", key.rsplit("/", 1)[-1])
+
+
 def unit(key: str) -> str:
     """Unit of metric ``key`` (``"test/mae"`` -> ``"m"``); ``"?"`` for a key not in `UNITS`."""
-    return UNITS.get(key.rsplit("/", 1)[-1], ("?", ""))[0]
+    return UNITS.get(base_name(key), ("?", ""))[0]
 
 
 class PooledR2(R2Score):
@@ -169,8 +195,8 @@ def metric_display(key: str, signature=None) -> tuple[float, str]:
     in the unit of the responses (of ``signature``'s responses, else `mcgru.evaluation.metrics.UNITS`'
     metres), metres as mm as the tables show them; the others as `UNITS` gives them ("1" for a
     dimensionless one)."""
-    name, si = key.rsplit("/", 1)[-1], unit(key)
-    if name in ("mse", "mae") and signature is not None:
+    name, si = base_name(key), unit(key)
+    if name in ("mse", "mae", "width") and signature is not None:
         parts = key.split("/")  # test/mae, or test/<response>/mae of one response
         units = [r.unit for r in signature.responses if len(parts) < 3 or r.name == parts[-2]]
         si = common_unit(units or [r.unit for r in signature.responses])

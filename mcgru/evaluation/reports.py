@@ -22,6 +22,7 @@ from torchmetrics.functional import mean_absolute_error, mean_squared_error  # n
 from mcgru.data.cache import STATUS  # noqa: E402
 from mcgru.data.groundmotions import DT  # noqa: E402
 from mcgru.evaluation import Evaluation  # noqa: E402
+from mcgru.evaluation.intervals import suffix  # noqa: E402
 from mcgru.evaluation.metrics import exceedance_scores, r2_score  # noqa: E402
 from mcgru.simulate import Signature  # noqa: E402
 from mcgru.units import common_unit, display  # noqa: E402
@@ -34,7 +35,9 @@ def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame
     steps), ci_mean (the mean of its samples' CI, all responses together), rank_mae; where the
     case has a truncation drift also the outcomes: n_collapsed, n_truncated (drift past the
     truncation drift, collapses included) and the exceedance flagging
-    (`mcgru.evaluation.exceedance_scores`: exceed_tp / fp / fn / tn, precision, recall).
+    (`mcgru.evaluation.exceedance_scores`: exceed_tp / fp / fn / tn, precision, recall); with
+    calibrated bands their scores (`Evaluation.band_scores`: coverage_90, peak_coverage_90,
+    width_90, ..., novelty_mean, the structure's out-of-range score).
 
     Args:
         evaluation: the `Evaluation` of the test set (`mcgru.evaluation.evaluate`), one row per sample.
@@ -68,6 +71,8 @@ def subset_table(evaluation: Evaluation, structures: list[dict]) -> pd.DataFrame
             row["n_truncated"] = int(evaluation.exceeded[mask].sum())
             row.update({key.split("/", 1)[1]: value for key, value in exceedance_scores(
                 evaluation.exceeded[mask], evaluation.predicted_exceeded[mask], "subset").items()})
+        if evaluation.lower is not None:
+            row.update({key.split("/", 1)[1]: value for key, value in evaluation.band_scores("subset", mask).items()})
         rows.append(row)
     table = pd.DataFrame(rows)
     table["rank_mae"] = table["mae"].rank(method="first").astype(int)
@@ -160,6 +165,10 @@ def plot_time_histories(evaluation: Evaluation, table: pd.DataFrame, path: str |
             ax = axes[row, col]
             ax.plot(time, evaluation.target[index, :, shown] * factor, "k-", lw=1.0, label="ground truth")
             ax.plot(time, evaluation.prediction[index, :, shown] * factor, "r--", lw=1.0, label="prediction")
+            if evaluation.lower is not None:
+                ax.fill_between(time, evaluation.lower[index, :, shown] * factor,
+                                evaluation.upper[index, :, shown] * factor, color="tab:red", alpha=0.2, lw=0,
+                                label=f"{suffix(evaluation.level)} % band")
             _mark_end(ax, evaluation, index)
             ax.set_title(f"{label} subset (rank {int(subset['rank_mae'])}): {subset['label']}; "
                          f"{_record_name(names, record)} at {pga:g} g", fontsize=8)

@@ -15,6 +15,8 @@ import lightning.pytorch as pl
 import numpy as np
 import torch
 
+from mcgru.config import INTERVAL_METHODS
+from mcgru.evaluation.intervals import LEVEL, Calibration, calibrate, peak_drifts, peaks, suffix
 from mcgru.evaluation.metrics import exceedance_scores, masked_pearson, r2_score, response_key
 from mcgru.simulate import Signature
 
@@ -41,6 +43,9 @@ class Evaluation:
         ci: [N] correlation index of each sample.
         structure_id, record_id: [N] int; pga: [N] (g).
         signature: the names and units of the responses (`mcgru.simulate.Signature`).
+        features: [N, F] the structure's features as the network takes them (normalised).
+        calibration: the `mcgru.evaluation.intervals.Calibration` of the bands, once `calibrate` ran;
+        lower, upper: [N, T, R] its band of every step; novelty: [N] the out-of-range score.
     """
 
     metrics: dict[str, float]
@@ -55,6 +60,12 @@ class Evaluation:
     record_id: np.ndarray
     pga: np.ndarray
     signature: Signature
+    features: np.ndarray | None = None
+    calibration: Calibration | None = None
+    level: float | None = None
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+    novelty: np.ndarray | None = None
 
     @classmethod
     def from_batches(cls, parts: list[dict[str, np.ndarray]], scores: dict[str, float], prefix: str,
@@ -98,6 +109,60 @@ class Evaluation:
                        response_key(prefix, name, "ci_mean"): float(np.nanmean(self.response_ci(r)))}
         return scores
 
+    def calibrate(self, calibration: Calibration, prefix: str, level: float | None = None) -> dict[str, float]:
+        """Set the bands of ``calibration`` at ``level`` (default: its own) and add their scores
+        to `metrics` (`band_scores`); those scores."""
+        self.calibration, self.level = calibration, calibration.level if level is None else level
+        self.novelty = calibration.novelty(self.features, self.pga)
+        self.lower, self.upper = calibration.band(self.prediction, self.novelty, self.level)
+        scores = self.band_scores(prefix, np.ones(len(self.pga), dtype=bool))
+        self.metrics.update(scores)
+        return scores
+
+    def band_scores(self, prefix: str, samples: np.ndarray) -> dict[str, float]:
+        """The bands' scores over ``samples`` [N] bool, keys ``<prefix>/<name>_<level>``:
+        coverage (share of valid steps inside the step band), peak_coverage (share of samples
+        whose peak lies in its peak band), width (mean width of the step band, the responses'
+        unit), relative_width (width over the RMS of the simulated responses), per response where
+        there are several; with drifts drift_coverage (the peak drift
+        band's) and band_exceed_* (exceedance flagged where the drift band's upper bound passes
+        the truncation drift); novelty_mean (the out-of-range score)."""
+        level, tag = self.level, suffix(self.level)
+        valid = np.isfinite(self.target[samples])  # [n, T, R]
+        target, lower, upper = self.target[samples], self.lower[samples], self.upper[samples]
+        inside = (lower <= target) & (target <= upper)
+        steps = valid[..., 0]
+        peak = peaks(self.target[samples], steps)
+        low, high = self.calibration.peak_band(peaks(self.prediction[samples], steps), self.novelty[samples], level)
+        in_peak = (low <= peak) & (peak <= high)  # [n, R]
+        width = upper - lower
+        scores = {f"{prefix}/coverage_{tag}": float(inside[valid].mean()),
+                  f"{prefix}/peak_coverage_{tag}": float(in_peak.mean()),
+                  f"{prefix}/width_{tag}": float(width[valid].mean()),
+                  f"{prefix}/relative_width_{tag}": float(width[valid].mean() / np.sqrt(np.mean(target[valid] ** 2))),
+                  f"{prefix}/novelty_mean": float(self.novelty[samples].mean())}
+        if len(self.signature.responses) > 1:
+            for r, name in enumerate(self.signature.response_names):
+                scores |= {response_key(prefix, name, f"coverage_{tag}"): float(inside[..., r][valid[..., r]].mean()),
+                           response_key(prefix, name, f"peak_coverage_{tag}"): float(in_peak[:, r].mean()),
+                           response_key(prefix, name, f"width_{tag}"): float(width[..., r][valid[..., r]].mean())}
+        if self.signature.drifts:
+            true, predicted = peak_drifts(self)
+            low, high = self.calibration.peak_band(predicted[samples], self.novelty[samples], level, kind="drift")
+            scores[f"{prefix}/drift_coverage_{tag}"] = float(((low <= true[samples]) & (true[samples] <= high)).mean())
+        if self.truncates:
+            scores |= {key.replace("/exceed_", f"/band{tag}_exceed_"): value for key, value in exceedance_scores(
+                self.exceeded[samples], self.band_exceeded[samples], prefix).items()}
+        return scores
+
+    @property
+    def band_exceeded(self) -> np.ndarray:
+        """[N] bool: the upper bound of the peak-drift band (on the prediction's every step)
+        passes the truncation drift: an exceedance flagged so that a likely one is not missed."""
+        _, predicted = peak_drifts(self, valid_only=False)
+        _, high = self.calibration.peak_band(predicted, self.novelty, self.level, kind="drift")
+        return high > self.truncation_drift
+
     @property
     def truncates(self) -> bool:
         """The case truncates its histories at a drift (so exceedance is scored)."""
@@ -121,9 +186,9 @@ def _one_device_trainer(accelerator: str) -> pl.Trainer:
                       enable_progress_bar=False, enable_model_summary=False)
 
 
-def evaluate(module, data, *, prefix: str = "test", accelerator: str = "auto") -> Evaluation:
+def evaluate(module, data, *, prefix: str = "test", accelerator: str = "auto", bands: bool = True) -> Evaluation:
     """Score ``module`` (a `SurrogateModule`) on ``data`` (a datamodule: its test split; or
-    test batches), every sample once.
+    test batches), every sample once; with the bands of the module's calibration (if it has one).
 
     Args:
         module: the trained `SurrogateModule`; its `evaluation` is filled and returned.
@@ -131,11 +196,27 @@ def evaluate(module, data, *, prefix: str = "test", accelerator: str = "auto") -
             `Trainer.test`).
         prefix: metric key prefix ("test", or e.g. "nearfield").
         accelerator: Lightning's accelerator of the one device ("auto": a GPU when there is one).
+        bands: score the bands of ``module.calibration`` too (`Evaluation.calibrate`).
     """
     module.test_prefix = prefix
     where = {"datamodule": data} if isinstance(data, pl.LightningDataModule) else {"dataloaders": data}
     _one_device_trainer(accelerator).test(module, verbose=False, **where)
+    if bands and getattr(module, "calibration", None) is not None:
+        module.evaluation.calibrate(module.calibration, prefix)
     return module.evaluation
+
+
+def calibrate_on_validation(module, dm, *, level: float = LEVEL, method: str = INTERVAL_METHODS[0],
+                            accelerator: str = "auto") -> Calibration:
+    """The `Calibration` of ``module``'s bands from its predictions of ``dm``'s validation split
+    (a `CaseDataModule`, set up here), with its training structures for the out-of-range score."""
+    dm.prepare_data()
+    dm.setup()
+    validation = evaluate(module, [dm.val_dataloader()], prefix="val", accelerator=accelerator, bands=False)
+    train = dm.dataset("train")
+    pgas = train.pga_g[np.unique(train.cells[:, 2])]
+    return calibrate(validation, train.structures[np.unique(train.cells[:, 0])], [pgas.min(), pgas.max()],
+                     dt=dm.dt, method=method, level=level)
 
 
 def predict(module, ground_acceleration: np.ndarray, structure: np.ndarray, *, accelerator: str = "auto",

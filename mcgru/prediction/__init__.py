@@ -11,6 +11,7 @@ from mcgru.prediction.predictor import (
                                         MAX_REQUEST_STEPS,
                                         MAX_ROWS,
                                         MIN_DT_S,
+                                        Band,
                                         ExtrapolationWarning,
                                         HistorySummary,
                                         Predictor,
@@ -26,6 +27,6 @@ from mcgru.prediction.predictor import (
 )
 
 __all__ = ["EXTRAPOLATION_HINT", "EXTRAPOLATION_LIMIT", "MAX_DT_S", "MAX_DURATION_S", "MAX_RECORD_SAMPLES",
-           "MAX_REQUEST_STEPS", "MAX_ROWS", "MIN_DT_S", "ExtrapolationWarning", "HistorySummary", "Predictor",
+           "MAX_REQUEST_STEPS", "MAX_ROWS", "MIN_DT_S", "Band", "ExtrapolationWarning", "HistorySummary", "Predictor",
            "Structure", "load", "out_of_range", "refuse_outside", "report", "response_columns", "structure_of",
            "summarize", "truncation_drift_of"]

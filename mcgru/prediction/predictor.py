@@ -292,6 +292,37 @@ class HistorySummary:
     exceeded: bool | None
 
 
+@dataclasses.dataclass(frozen=True)
+class Band:
+    """The calibrated band of n predictions (`mcgru.evaluation.intervals`): at its nominal level
+    it covers each step, each peak and the peak drift as often as on the validation structures.
+
+    Attributes:
+        level: the nominal level (0.9: the 90 % band).
+        lower, upper: [n, T, R] the band of every step, in the responses' units.
+        novelty: [n] the out-of-range score (1: as far from the training structures as they are
+            from each other; the band widens past 1).
+        peak_lower, peak_upper: [n, R] the band of each response's peak |x|.
+        peak_drift_lower, peak_drift_upper: [n] the band of the peak drift (a ratio); NaN where
+            it is unknown (no drifts, or a structure given by its features).
+        exceedance_probability: [n] the probability that the peak drift passes the truncation
+            drift; NaN where either is unknown.
+        likely_exceeded: [n] the band's upper bound passes the truncation drift (how an
+            exceedance is flagged so that a likely one is not missed); False where unknown.
+    """
+
+    level: float
+    lower: np.ndarray
+    upper: np.ndarray
+    novelty: np.ndarray
+    peak_lower: np.ndarray
+    peak_upper: np.ndarray
+    peak_drift_lower: np.ndarray
+    peak_drift_upper: np.ndarray
+    exceedance_probability: np.ndarray
+    likely_exceeded: np.ndarray
+
+
 def summarize(signature, responses: np.ndarray, structure: Structure, dt: float,
               truncation_drift: float | None) -> HistorySummary:
     """The `HistorySummary` of responses [T, R] at step ``dt`` (s) of ``structure``."""
@@ -309,10 +340,19 @@ def summarize(signature, responses: np.ndarray, structure: Structure, dt: float,
 
 
 def report(signature, summary: HistorySummary, truncation_drift: float | None,
-           spell: Callable[[Iterable[str]], str] = _names) -> list[str]:
-    """One line per response (peak |x| and residual, in its unit), and the drift's (in %)."""
-    lines = [f"{r.name}: peak |x| {summary.peak[i]:.4g} {r.unit}, residual {summary.residual[i]:.4g} {r.unit}"
-             for i, r in enumerate(signature.responses)]
+           spell: Callable[[Iterable[str]], str] = _names, band: Band | None = None, index: int = 0) -> list[str]:
+    """One line per response (peak |x| and residual, in its unit), and the drift's (in %); with
+    the ``index``-th prediction's ``band``, each peak's band, the probability of passing the
+    truncation drift and the out-of-range score."""
+    from mcgru.evaluation.intervals import suffix
+
+    level = f"{suffix(band.level)} % band" if band is not None else ""
+    lines = [f"{r.name}: peak |x| {summary.peak[i]:.4g} {r.unit}"
+             + (f" ({level} {band.peak_lower[index, i]:.4g}-{band.peak_upper[index, i]:.4g} {r.unit})" if band else "")
+             + f", residual {summary.residual[i]:.4g} {r.unit}" for i, r in enumerate(signature.responses)]
+    if band is not None:
+        lines.append(f"out-of-range score {band.novelty[index]:.3g} (1: as far from the training structures as "
+                     "they are from each other; the band widens past 1)")
     if not signature.drifts:
         return lines
     drifts = ", ".join(drift.label for drift in signature.drifts)
@@ -320,8 +360,15 @@ def report(signature, summary: HistorySummary, truncation_drift: float | None,
         return [*lines, f"drift: give the inputs ({spell(signature.input_names)}) to see {drifts}"]
     exceedance = "" if summary.exceeded is None else (
         f" ({'past' if summary.exceeded else 'within'} the truncation drift {100 * truncation_drift:.3g} %)")
-    return [*lines, f"drift ({drifts}): peak {100 * summary.peak_drift:.3g} %, "
-                    f"residual {100 * summary.residual_drift:.3g} %{exceedance}"]
+    drift_band = "" if band is None else (
+        f" ({level} {100 * band.peak_drift_lower[index]:.3g}-{100 * band.peak_drift_upper[index]:.3g} %)")
+    lines.append(f"drift ({drifts}): peak {100 * summary.peak_drift:.3g} %{drift_band}, "
+                 f"residual {100 * summary.residual_drift:.3g} %{exceedance}")
+    if band is not None and truncation_drift is not None:
+        lines.append(f"probability of passing the truncation drift {100 * truncation_drift:.3g} %: "
+                     f"{band.exceedance_probability[index]:.2f}"
+                     + (" (likely: the band's upper bound passes it)" if band.likely_exceeded[index] else ""))
+    return lines
 
 
 def truncation_drift_of(case: str) -> float | None:
@@ -486,6 +533,60 @@ class Predictor:
             raise ValueError(f"the network's responses of pair(s) {', '.join(map(str, bad[:10]))} (from 0) are not "
                              f"finite: their records or structures lie too far from the training data")
         return responses
+
+    @property
+    def calibrated(self) -> bool:
+        """The model carries a calibrated band (every training since mcgru 0.?; `band`)."""
+        return self.module.calibration is not None
+
+    def band(self, responses: np.ndarray, structures: Sequence[Structure], pgas: Sequence[float],
+             level: float | None = None) -> Band:
+        """The calibrated `Band` of responses [n, T, R] (`responses`) of ``structures`` under
+        records of PGAs ``pgas`` (g), at ``level`` (default: the one the run was scored at).
+
+        Raises:
+            ValueError: the model has no calibration (trained before bands existed: train it
+                again), or ``level`` lies outside (0, 1).
+        """
+        import torch
+
+        from mcgru.evaluation.intervals import check_level
+
+        calibration = self.module.calibration
+        if calibration is None:
+            raise ValueError(f"{self.source or 'this model'} carries no calibrated band (it was trained before "
+                             "mcgru calibrated one): train it again to get bands")
+        level = calibration.level if level is None else check_level(level)
+        features = np.array([[s.features[name] for name in self.signature.feature_names] for s in structures])
+        normalised = self.module.scalers.normalize("structure", torch.as_tensor(features, dtype=torch.float32))
+        novelty = calibration.novelty(normalised.numpy(), np.asarray(pgas, dtype=np.float64))
+        lower, upper = calibration.band(responses, novelty, level)
+        peak_lower, peak_upper = calibration.peak_band(np.abs(responses).max(axis=1), novelty, level)
+        drift = np.array([np.nan if (d := summarize(self.signature, r, s, self.dt, None).peak_drift) is None else d
+                          for r, s in zip(responses, structures)])
+        drift_lower, drift_upper = calibration.peak_band(drift, novelty, level, kind="drift")
+        threshold = self.truncation_drift
+        probability = (np.full(len(drift), np.nan) if threshold is None
+                       else np.where(np.isnan(drift), np.nan,
+                                     calibration.exceedance_probability(np.nan_to_num(drift), threshold, novelty)))
+        likely = (drift_upper > threshold) if threshold is not None else np.zeros(len(drift), dtype=bool)
+        return Band(level, lower, upper, novelty, peak_lower, peak_upper, drift_lower, drift_upper, probability,
+                    np.nan_to_num(likely, nan=False).astype(bool))
+
+    def predict_band(self, ground_accelerations, dt: float, structures: Sequence[Mapping[str, float]], *,
+                     level: float | None = None, allow_extrapolation: bool = False) -> tuple[np.ndarray, Band]:
+        """`predict_many`'s responses [n, T', R] and their calibrated `Band` at ``level``."""
+        from mcgru.evaluation.intervals import check_level
+        from mcgru.units import G
+
+        level = None if level is None else check_level(level)  # before any work
+        records, checked = self.prepare(ground_accelerations, dt, structures, allow_extrapolation=allow_extrapolation)
+        if len({len(record) for record in records}) > 1:
+            raise ValueError(f"the records differ in length ({sorted({len(r) for r in records})} steps at "
+                             f"{self.dt} s): give records of one length")
+        responses = self.responses(np.stack(records), checked)
+        pgas = [float(np.abs(record).max()) / G for record in records]
+        return responses, self.band(responses, checked, pgas, level)
 
     def at_model_step(self, ground_acceleration, dt: float) -> np.ndarray:
         """A record [T] (m/s²) at step ``dt`` (s) at the model's step `dt`: [T * dt / self.dt]."""

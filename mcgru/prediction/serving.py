@@ -11,7 +11,10 @@ holds one artifact, the run's ``best.pt`` (scalers and training ranges inside). 
 * param ``allow_extrapolation`` (boolean, default false): as `Predictor.predict`; every row is
   checked against the training ranges before any is predicted;
 * output, one row per input row: one array column per response, named as `mcgru predict`'s CSV
-  columns (``displacement_m``), at the model's step, and that step ``dt`` (s).
+  columns (``displacement_m``), at the model's step, with its calibrated band (``displacement_m_lo``,
+  ``displacement_m_hi``: `Predictor.band`, at the level the run was scored at) and the
+  out-of-range score ``novelty`` (a model trained before bands existed has neither), and that
+  step ``dt`` (s).
 
 A request is bounded by the limits of `mcgru.prediction.predictor` (rows, dt, record length and
 duration, steps in all) and checked against them before any work; a refusal is HTTP 400 with one
@@ -32,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import tempfile
 import warnings
@@ -49,6 +53,8 @@ CHECKPOINT_KEY = "checkpoint"
 """The pyfunc artifact holding the checkpoint."""
 GROUND, DT, ALLOW = "ground_acceleration", "dt", "allow_extrapolation"
 """The input columns besides the structure's, and the param."""
+NOVELTY = "novelty"
+"""The output column of each row's out-of-range score (`mcgru.evaluation.intervals`)."""
 MODEL_NAME = "model"
 """The LoggedModel's name in its run."""
 MODEL_CODE = Path(__file__).with_name("serving_model.py")
@@ -165,19 +171,29 @@ class SurrogateModel(mlflow.pyfunc.PythonModel):
 
     def _predict(self, model_input: pd.DataFrame, allow: bool) -> pd.DataFrame:
         from mcgru.prediction.predictor import response_columns
+        from mcgru.units import G
 
         predictor = self.predictor
         records, dts, structures = _request(model_input, predictor.signature.input_names)
         records, structures = predictor.prepare(records, dts, structures, allow_extrapolation=allow,
                                                 hint=f"pass the param {ALLOW}=true", label="row")
         responses: list = [None] * len(records)
+        lower, upper, novelty = list(responses), list(responses), [math.nan] * len(records)
         for length in {len(r) for r in records}:  # one batch per record length
             rows = [i for i, r in enumerate(records) if len(r) == length]
-            for i, history in zip(rows, predictor.responses(np.stack([records[i] for i in rows]),
-                                                            [structures[i] for i in rows])):
-                responses[i] = history  # [T, R]
-        columns = response_columns(predictor.signature)
-        return pd.DataFrame({**{c: [h[:, r].tolist() for h in responses] for r, c in enumerate(columns)},
+            batch = predictor.responses(np.stack([records[i] for i in rows]), [structures[i] for i in rows])
+            band = predictor.band(batch, [structures[i] for i in rows],
+                                  [float(np.abs(records[i]).max()) / G for i in rows]) if predictor.calibrated else None
+            for n, i in enumerate(rows):
+                responses[i] = batch[n]  # [T, R]
+                if band is not None:
+                    lower[i], upper[i], novelty[i] = band.lower[n], band.upper[n], float(band.novelty[n])
+        table = {}
+        for r, c in enumerate(response_columns(predictor.signature)):
+            table[c] = [h[:, r].tolist() for h in responses]
+            if predictor.calibrated:
+                table[f"{c}_lo"], table[f"{c}_hi"] = ([h[:, r].tolist() for h in side] for side in (lower, upper))
+        return pd.DataFrame({**table, **({NOVELTY: novelty} if predictor.calibrated else {}),
                              DT: [predictor.dt] * len(responses)})
 
 
@@ -222,8 +238,10 @@ def model_signature(predictor) -> ModelSignature:
 
     inputs = Schema([ColSpec(Array("double"), GROUND), ColSpec("double", DT),
                      *[ColSpec("double", name) for name in predictor.signature.input_names]])
-    outputs = Schema([*[ColSpec(Array("double"), c) for c in response_columns(predictor.signature)],
-                      ColSpec("double", DT)])
+    banded = ("", "_lo", "_hi") if predictor.calibrated else ("",)
+    outputs = Schema([*[ColSpec(Array("double"), c + side) for c in response_columns(predictor.signature)
+                        for side in banded],
+                      *([ColSpec("double", NOVELTY)] if predictor.calibrated else []), ColSpec("double", DT)])
     return ModelSignature(inputs, outputs, params=ParamSchema([ParamSpec(ALLOW, "boolean", False)]))
 
 

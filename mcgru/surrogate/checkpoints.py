@@ -29,12 +29,15 @@ import yaml
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from mcgru import simulate
+from mcgru.evaluation.intervals import Calibration
 from mcgru.platform.files import replace_synced
 from mcgru.surrogate.module import OLD_CHECKPOINT, SurrogateModule
 from mcgru.units import with_unit
 
 EXPORTED_KEYS = ("state_dict", "hyper_parameters", "pytorch-lightning_version", "epoch", "global_step")
 """What `export` keeps of a Lightning checkpoint."""
+CALIBRATION_KEY = "calibration"
+"""An exported checkpoint's `mcgru.evaluation.intervals.Calibration`, as plain data."""
 REQUIRED_KEYS = ("state_dict", "hyper_parameters")
 """What `load` needs."""
 
@@ -175,14 +178,28 @@ def load_module(path: str | Path) -> SurrogateModule:
     except (RuntimeError, ValueError, TypeError, KeyError) as err:
         raise ValueError(f"checkpoint {path}: its weights do not fit {_described(hyper['model'])} "
                          f"({(str(err).splitlines() or [''])[0]})") from None
+    module.calibration = _calibration(Path(path), content.get(CALIBRATION_KEY))
     return module.eval()
 
 
-def export(checkpoint: str | Path, out: str | Path, metrics: dict[str, float]) -> Path:
-    """Write ``out`` (`save`): ``checkpoint`` without optimiser and loop states, with ``metrics``."""
+def _calibration(path: Path, content) -> Calibration | None:
+    """The `Calibration` an exported checkpoint holds (None: a Lightning checkpoint, or an older export)."""
+    if content is None:
+        return None
+    try:
+        return Calibration.from_dict(content)
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"checkpoint {path}: its {CALIBRATION_KEY} is not a band's calibration ({err})") from None
+
+
+def export(checkpoint: str | Path, out: str | Path, metrics: dict[str, float],
+           calibration: Calibration | None = None) -> Path:
+    """Write ``out`` (`save`): ``checkpoint`` without optimiser and loop states, with ``metrics``
+    and the bands' ``calibration`` (plain data, `CALIBRATION_KEY`)."""
     content = read(checkpoint)
+    extra = {CALIBRATION_KEY: calibration.to_dict()} if calibration is not None else {}
     return save({**{key: content[key] for key in EXPORTED_KEYS if key in content},
-                 "metrics": {k: float(v) for k, v in metrics.items()}}, out)
+                 "metrics": {k: float(v) for k, v in metrics.items()}, **extra}, out)
 
 
 def save(content: dict, path: str | Path) -> Path:

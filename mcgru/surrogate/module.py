@@ -24,6 +24,7 @@ from torch import nn
 from mcgru.config import OptimConfig, section
 from mcgru.data.scaling import Scalers
 from mcgru.evaluation import Evaluation
+from mcgru.evaluation.intervals import Calibration
 from mcgru.evaluation.metrics import (
     TRAIN_LOSS,
     VAL_LOSS,
@@ -104,6 +105,7 @@ class SurrogateModule(pl.LightningModule):
         self.val_subset_r2: SubsetR2 | None = None  # `val/<index>/r2`, made at setup
         self.test_prefix = "test"
         self.evaluation: Evaluation | None = None
+        self.calibration: Calibration | None = None  # its bands, calibrated after the fit (checkpoints.export)
 
     @classmethod
     def from_config(cls, config, signature: Signature) -> SurrogateModule:
@@ -208,6 +210,7 @@ class SurrogateModule(pl.LightningModule):
         self._test_metrics.update(*(values.flatten() for values in valid_steps(mask, prediction, target)))
         values = {"prediction": prediction, "target": target.masked_fill(~mask, float("nan")),
                   "valid_steps": mask[..., 0].sum(dim=1), "ci": masked_pearson(prediction, target, mask),
+                  "features": batch["structure"],
                   **{key: batch[key] for key in ("drift_length", "truncation_drift", "status", "structure_id",
                                                  "record_id", "pga")}}
         self._test_parts.append({key: value.detach().cpu().numpy() for key, value in values.items()})

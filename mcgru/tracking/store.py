@@ -295,11 +295,15 @@ def log_evaluation_artifacts(client: MlflowClient, run_id: str, evaluation: Eval
 def save_predictions(evaluation: Evaluation, path: Path) -> Path:
     """The test predictions, compressed: ``prediction`` [N, T, R] float32 (every step, in the
     units of the ``responses`` [R] named), and per sample ``structure_id``, ``record_id``, ``pga``
-    (g), ``valid_steps``."""
+    (g), ``valid_steps``; with calibrated bands also ``lower``, ``upper`` [N, T, R] float32, the
+    out-of-range score ``novelty`` [N] and the band's ``level``."""
+    bands = {} if evaluation.lower is None else {
+        "lower": evaluation.lower.astype(np.float32), "upper": evaluation.upper.astype(np.float32),
+        "novelty": evaluation.novelty, "level": np.array(evaluation.level)}
     np.savez_compressed(path, prediction=evaluation.prediction.astype(np.float32),
                         responses=np.array(evaluation.signature.response_names),
                         structure_id=evaluation.structure_id, record_id=evaluation.record_id,
-                        pga=evaluation.pga, valid_steps=evaluation.valid_steps)
+                        pga=evaluation.pga, valid_steps=evaluation.valid_steps, **bands)
     return path
 
 

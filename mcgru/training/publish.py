@@ -21,7 +21,7 @@ from mlflow.exceptions import MlflowException
 
 from mcgru import tracking
 from mcgru.config import Config, TrackingConfig, validate
-from mcgru.evaluation import evaluate
+from mcgru.evaluation import calibrate_on_validation, evaluate
 from mcgru.evaluation.metrics import VAL_LOSS
 from mcgru.platform import masking
 from mcgru.prediction import serving
@@ -67,6 +67,8 @@ def _finish(made: Setup, run_id: str, log_checkpoint: bool) -> dict:
         warnings.warn(reason, RuntimeWarning, stacklevel=4)
     module = checkpoints.load_module(best)
     test_dm = datamodule(config, scalers=module.scalers)
+    module.calibration = calibrate_on_validation(module, test_dm, level=config.intervals.level,
+                                                 method=config.intervals.method, accelerator=config.trainer.accelerator)
     evaluation = evaluate(module, test_dm, accelerator=config.trainer.accelerator)
     content = checkpoints.read(best)
     # min val/loss (inf: none finite)
@@ -75,7 +77,7 @@ def _finish(made: Setup, run_id: str, log_checkpoint: bool) -> dict:
                "best_epoch": float(content["epoch"])}
     folder = Path(checkpoint.dirpath)
     if log_checkpoint:
-        checkpoints.export(best, exported_checkpoint(folder), metrics)
+        checkpoints.export(best, exported_checkpoint(folder), metrics, module.calibration)
     pending = outbox.Outbox.load(folder) or outbox.Outbox(run_id, store.tracking_uri)
     if not (pending.metrics or pending.tags):
         pending.metrics, pending.tags = made.trainer.logger.pending()  # ddp_spawn: this copy never sent any: none
