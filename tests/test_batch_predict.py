@@ -86,6 +86,15 @@ def test_a_batch_csv_writes_every_history_and_a_summary_of_them(column, tmp_path
         assert row["exceeds_truncation_drift"] == str(peak / 0.8 > TRUNCATION_DRIFT)
         assert (float(row["mass"]), float(row["stiffness"])) == pytest.approx((mass, stiffness), rel=1e-9)
         assert (float(row["pga_g"]), float(row["height"]), float(row["axial_ratio"])) == (0.2, 0.8, 0.3)
+        # the band of each history (beside each response) holds it; the summary's bands hold its peaks
+        lower, upper = written[:, 3], written[:, 4]  # displacement_m_lo, displacement_m_hi
+        assert np.all(lower <= displacement) and np.all(displacement <= upper)
+        assert float(row["peak_displacement_m_lo"]) <= peak <= float(row["peak_displacement_m_hi"])
+        assert float(row["peak_drift_lo"]) <= peak / 0.8 <= float(row["peak_drift_hi"])
+        probability = float(row["exceedance_probability"])
+        assert 0 <= probability <= 1
+        assert row["likely_exceeds_truncation_drift"] == str(float(row["peak_drift_hi"]) > TRUNCATION_DRIFT)
+        assert float(row["novelty"]) >= 0
     expected = prepare_record(raw, 0.01) * 0.2  # the .AT2 file's digits aside
     np.testing.assert_allclose(history(out / summary[1]["history"])[:, 1], expected, atol=1e-6 * np.abs(expected).max())
 

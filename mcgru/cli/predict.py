@@ -309,8 +309,8 @@ def _write_summary(path: Path, predictor, rows: list[Row], structures, summaries
     given = list(rows[0].given)
     derived = [name for name in signature.feature_names if name not in given]
     columns = response_columns(signature)
-    kinds = ("peak", "peak_lo", "peak_hi", "residual") if band is not None else ("peak", "residual")
-    header = ["row", RECORD_COLUMN, "pga_g", *given, *derived, *[f"{kind}_{c}" for c in columns for kind in kinds]]
+    kinds = ("peak_{}", "peak_{}_lo", "peak_{}_hi", "residual_{}") if band is not None else ("peak_{}", "residual_{}")
+    header = ["row", RECORD_COLUMN, "pga_g", *given, *derived, *[kind.format(c) for c in columns for kind in kinds]]
     if signature.drifts:
         header += ["peak_drift", *(["peak_drift_lo", "peak_drift_hi"] if band is not None else []),
                    "residual_drift", "exceeds_truncation_drift"]
