@@ -50,7 +50,8 @@ def main() -> None:
     validation = evaluate(module, [dm.val_dataloader()], prefix="val", bands=False)
     val_seconds = time.perf_counter() - started
     train = dm.dataset("train")
-    points = train.structures[np.unique(train.cells[:, 0])]
+    used = np.unique(train.cells[:, 0])
+    points, inputs = train.structures[used], train.inputs[used]
     pgas = train.pga_g[np.unique(train.cells[:, 2])]
     test = evaluate(module, dm, prefix="test", bands=False)
     tag = suffix(args.level)
@@ -59,12 +60,13 @@ def main() -> None:
     for method in INTERVAL_METHODS:
         started = time.perf_counter()
         calibration = calibrate(validation, points, [pgas.min(), pgas.max()], dt=dm.dt, method=method,
-                                level=args.level)
+                                level=args.level, train_inputs=inputs)
         seconds = time.perf_counter() - started
         held_out = []
         for structure in np.unique(validation.structure_id) if len(np.unique(validation.structure_id)) > 1 else ():
             others = calibrate(part(validation, validation.structure_id != structure), points,
-                               [pgas.min(), pgas.max()], dt=dm.dt, method=method, level=args.level)
+                               [pgas.min(), pgas.max()], dt=dm.dt, method=method, level=args.level,
+                               train_inputs=inputs)
             one = part(validation, validation.structure_id == structure)
             held_out.append(one.calibrate(others, "val")[f"val/coverage_{tag}"])
         print(f"\n{method}: calibration {seconds:.1f} s after the validation pass; validation, each structure "

@@ -94,6 +94,24 @@ def test_the_band_widens_with_the_out_of_range_score():
     assert (upper - lower)[1].mean() == pytest.approx((upper - lower)[0].mean() * far / max(inside, 1))
 
 
+def test_the_out_of_range_score_counts_the_simulators_inputs_where_they_are_known():
+    rng = np.random.default_rng(2)
+    validation = evaluation(rng, 10, records(rng, 2))
+    features = np.stack([np.linspace(-1, 1, 5), np.zeros(5)], 1)
+    inputs = np.stack([np.linspace(1.0, 2.0, 5), np.full(5, 0.4)], 1)  # e.g. height (m), axial ratio
+    validation.inputs = np.tile([1.5, 0.4], (len(validation.pga), 1))
+    calibration = calibrate(validation, features, [0.1, 0.5], dt=DT, train_inputs=inputs)
+    assert calibration.input_ranges == [[1.0, 2.0], [0.4, 0.4]]
+    same = calibration.novelty(features[:1], np.array([0.3]), inputs[:1])[0]
+    taller = calibration.novelty(features[:1], np.array([0.3]), np.array([[3.0, 0.4]]))[0]
+    unknown = calibration.novelty(features[:1], np.array([0.3]), np.array([[np.nan, np.nan]]))[0]
+    assert same == unknown == 0
+    # height 3 m scales to 3 on [-1, 1] over 1-2 m: nearest is the 2 m structure (feature 1 apart by 2,
+    # input by 2), over the training structures' spacing (0.5 in each)
+    assert calibration.reference == pytest.approx(np.hypot(0.5, 0.5))
+    assert taller == pytest.approx(np.hypot(2, 2) / np.hypot(0.5, 0.5))
+
+
 @pytest.mark.parametrize("level", [0, 1, 1.5, -0.1, True, "0.9"])
 def test_a_level_outside_zero_one_is_refused_in_one_line(level):
     with pytest.raises(ValueError, match=r"lies in \(0, 1\)") as err:

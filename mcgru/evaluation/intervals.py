@@ -81,7 +81,9 @@ class Calibration:
         peak: [R] quantiles of |log peak ratio|; peak_count.
         drift: quantiles of the signed log ratio (true / predicted) of the peak drift, [] without
             drifts; drift_count.
-        train_points: [S, F + 1] the training structures' normalised features, and 0 for the PGA.
+        train_points: [S, F + I + 1] the training structures' normalised features, their inputs
+            scaled to [-1, 1] over `input_ranges`, and 0 for the PGA.
+        input_ranges: [I] the training structures' [min, max] of each simulator input.
         pga_range: [min, max] of the training PGAs (g).
         reference: the training structures' median nearest-neighbour distance (normalised units).
     """
@@ -97,6 +99,7 @@ class Calibration:
     drift: list[float]
     drift_count: int
     train_points: list[list[float]]
+    input_ranges: list[list[float]]
     pga_range: list[float]
     reference: float
 
@@ -118,16 +121,21 @@ class Calibration:
         rank = conformal_rank(count, level)
         return np.array([np.quantile(row, rank, method="higher") if len(row) else np.inf for row in values])
 
-    def novelty(self, features: np.ndarray, pga: np.ndarray) -> np.ndarray:
-        """[N] out-of-range score of structures with normalised features [N, F] under PGAs [N] (g):
-        the distance to the nearest training structure, the PGA counted by how far it lies
-        outside the training PGAs (in units of their span), over `reference`."""
+    def novelty(self, features: np.ndarray, pga: np.ndarray, inputs: np.ndarray | None = None) -> np.ndarray:
+        """[N] out-of-range score of structures with normalised features [N, F] and simulator
+        inputs [N, I] (their units; None or NaN where unknown: the features alone count) under
+        PGAs [N] (g): the distance to the nearest training structure, the inputs scaled to
+        [-1, 1] over the training inputs and the PGA counted by how far it lies outside the
+        training PGAs (in units of their span), over `reference`."""
         points = np.asarray(self.train_points)
         low, high = self.pga_range
+        pga = np.asarray(pga, np.float64)
         outside = np.maximum(0, np.maximum(low - pga, pga - high)) / max(high - low, 1e-12)
-        query = np.concatenate([np.asarray(features, np.float64), np.asarray(outside, np.float64)[:, None]], axis=1)
-        distance = np.sqrt(((query[:, None, :] - points[None]) ** 2).sum(-1)).min(axis=1)
-        return distance / self.reference
+        scaled = (np.full((len(pga), len(self.input_ranges)), np.nan) if inputs is None or not self.input_ranges
+                  else _scaled(np.asarray(inputs, np.float64), self.input_ranges))
+        query = np.concatenate([np.asarray(features, np.float64), scaled, outside[:, None]], axis=1)
+        squares = np.nan_to_num((query[:, None, :] - points[None]) ** 2)  # an unknown input counts 0
+        return np.sqrt(squares.sum(-1)).min(axis=1) / self.reference
 
     def scale(self, prediction: np.ndarray, novelty: np.ndarray) -> np.ndarray:
         """[N, T, R] the step band's scale of predictions [N, T, R] with out-of-range scores [N]."""
@@ -174,6 +182,12 @@ def _log_ratio(true, predicted) -> np.ndarray:
     return np.log(np.maximum(true, tiny) / np.maximum(predicted, tiny))
 
 
+def _scaled(values: np.ndarray, ranges) -> np.ndarray:
+    """Values [N, I] min-max scaled to [-1, 1] over ``ranges`` [I] of [min, max] (a constant input: 0)."""
+    low, high = np.asarray(ranges, np.float64).T.reshape(2, -1)
+    return 2 * (values - low) / np.where(high > low, high - low, 1.0) - 1 if len(low) else values
+
+
 def reference_distance(points: np.ndarray) -> float:
     """The median distance of each of ``points`` [S, D] to its nearest other one (1 for one point)."""
     if len(points) < 2:
@@ -184,7 +198,7 @@ def reference_distance(points: np.ndarray) -> float:
 
 
 def calibrate(validation, train_features: np.ndarray, pga_range, *, dt: float, method: str = INTERVAL_METHODS[0],
-              level: float = LEVEL) -> Calibration:
+              level: float = LEVEL, train_inputs: np.ndarray | None = None) -> Calibration:
     """A `Calibration` from the `mcgru.evaluation.Evaluation` of the validation split.
 
     Args:
@@ -194,17 +208,23 @@ def calibrate(validation, train_features: np.ndarray, pga_range, *, dt: float, m
         dt: the step (s), for the envelope window.
         method: the step band's (`mcgru.config.INTERVAL_METHODS`).
         level: the nominal level the run is scored at.
+        train_inputs: [S, I] the training structures' simulator inputs (None: the features alone).
     """
     if method not in INTERVAL_METHODS:
         raise ValueError(f"interval method {method!r} is not valid; valid: {', '.join(INTERVAL_METHODS)}")
-    train_points = np.concatenate([np.asarray(train_features, np.float64), np.zeros((len(train_features), 1))], 1)
+    train_inputs = np.zeros((len(train_features), 0)) if train_inputs is None else np.asarray(train_inputs, np.float64)
+    input_ranges = [[float(train_inputs[:, i].min()), float(train_inputs[:, i].max())]
+                    for i in range(train_inputs.shape[1])]
+    train_points = np.concatenate([np.asarray(train_features, np.float64), _scaled(train_inputs, input_ranges),
+                                   np.zeros((len(train_features), 1))], 1)
     valid = np.isfinite(validation.target)  # [N, T, R]
     rms = np.sqrt(np.nanmean(validation.target ** 2, axis=(0, 1)))
     calibration = Calibration(method=method, level=check_level(level), window=max(1, round(WINDOW_S / dt)),
                               floor=(FLOOR * rms).tolist(), step=[], step_count=0, peak=[], peak_count=0,
-                              drift=[], drift_count=0, train_points=train_points.tolist(),
+                              drift=[], drift_count=0, train_points=train_points.tolist(), input_ranges=input_ranges,
                               pga_range=[float(v) for v in pga_range], reference=reference_distance(train_points))
-    novelty = calibration.novelty(validation.features, validation.pga)
+    inputs = validation.inputs if train_inputs.shape[1] else None
+    novelty = calibration.novelty(validation.features, validation.pga, inputs)
     widening = np.maximum(1.0, novelty)
     scores = np.abs(validation.target - validation.prediction) / calibration.scale(validation.prediction, novelty)
     calibration.step = [_quantiles(scores[..., r][valid[..., r]]) for r in range(scores.shape[-1])]

@@ -44,6 +44,7 @@ class Evaluation:
         structure_id, record_id: [N] int; pga: [N] (g).
         signature: the names and units of the responses (`mcgru.simulate.Signature`).
         features: [N, F] the structure's features as the network takes them (normalised).
+        inputs: [N, I] the structure's simulator inputs (`signature.inputs`, their units).
         calibration: the `mcgru.evaluation.intervals.Calibration` of the bands, once `calibrate` ran;
         lower, upper: [N, T, R] its band of every step; novelty: [N] the out-of-range score.
     """
@@ -61,6 +62,7 @@ class Evaluation:
     pga: np.ndarray
     signature: Signature
     features: np.ndarray | None = None
+    inputs: np.ndarray | None = None
     calibration: Calibration | None = None
     level: float | None = None
     lower: np.ndarray | None = None
@@ -113,7 +115,7 @@ class Evaluation:
         """Set the bands of ``calibration`` at ``level`` (default: its own) and add their scores
         to `metrics` (`band_scores`); those scores."""
         self.calibration, self.level = calibration, calibration.level if level is None else level
-        self.novelty = calibration.novelty(self.features, self.pga)
+        self.novelty = calibration.novelty(self.features, self.pga, self.inputs)
         self.lower, self.upper = calibration.band(self.prediction, self.novelty, self.level)
         scores = self.band_scores(prefix, np.ones(len(self.pga), dtype=bool))
         self.metrics.update(scores)
@@ -214,9 +216,9 @@ def calibrate_on_validation(module, dm, *, level: float = LEVEL, method: str = I
     dm.setup()
     validation = evaluate(module, [dm.val_dataloader()], prefix="val", accelerator=accelerator, bands=False)
     train = dm.dataset("train")
-    pgas = train.pga_g[np.unique(train.cells[:, 2])]
-    return calibrate(validation, train.structures[np.unique(train.cells[:, 0])], [pgas.min(), pgas.max()],
-                     dt=dm.dt, method=method, level=level)
+    pgas, used = train.pga_g[np.unique(train.cells[:, 2])], np.unique(train.cells[:, 0])
+    return calibrate(validation, train.structures[used], [pgas.min(), pgas.max()], dt=dm.dt, method=method,
+                     level=level, train_inputs=train.inputs[used])
 
 
 def predict(module, ground_acceleration: np.ndarray, structure: np.ndarray, *, accelerator: str = "auto",

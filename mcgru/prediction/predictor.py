@@ -559,7 +559,9 @@ class Predictor:
         level = calibration.level if level is None else check_level(level)
         features = np.array([[s.features[name] for name in self.signature.feature_names] for s in structures])
         normalised = self.module.scalers.normalize("structure", torch.as_tensor(features, dtype=torch.float32))
-        novelty = calibration.novelty(normalised.numpy(), np.asarray(pgas, dtype=np.float64))
+        inputs = np.array([[(s.inputs or {}).get(name, np.nan) for name in self.signature.input_names]
+                           for s in structures], dtype=np.float64)  # NaN: given by its features
+        novelty = calibration.novelty(normalised.numpy(), np.asarray(pgas, dtype=np.float64), inputs)
         lower, upper = calibration.band(responses, novelty, level)
         peak_lower, peak_upper = calibration.peak_band(np.abs(responses).max(axis=1), novelty, level)
         drift = np.array([np.nan if (d := summarize(self.signature, r, s, self.dt, None).peak_drift) is None else d

@@ -56,11 +56,13 @@ class CaseDataset(Dataset):
         status: [N] outcome codes (`mcgru.data.cache.STATUS`).
         drift_lengths: [n_s, D] float32 the length input of each declared drift (m), per structure.
         truncation_drift: the case's truncation drift (a ratio), inf where it has none.
+        inputs: [n_s, I] float32 the simulator's inputs of each structure, in their units.
     """
 
     def __init__(self, records, structures, pga_g, cells, responses, valid_steps, status,
-                 drift_lengths, truncation_drift: float):
+                 drift_lengths, truncation_drift: float, inputs):
         self.records, self.structures, self.pga_g = records, structures, np.asarray(pga_g, np.float32)
+        self.inputs = inputs
         self.drift_lengths, self.truncation_drift = drift_lengths, torch.tensor(truncation_drift, dtype=torch.float32)
         self.cells, self.responses = cells, responses
         self.valid_steps, self.status = valid_steps, status
@@ -82,6 +84,7 @@ class CaseDataset(Dataset):
             "record_id": torch.tensor(r, dtype=torch.long),
             "pga": torch.tensor(pga, dtype=torch.float32),
             "drift_length": torch.from_numpy(self.drift_lengths[s]),  # [D]
+            "inputs": torch.from_numpy(self.inputs[s]),  # [I]
             "truncation_drift": self.truncation_drift,
         }
 
@@ -208,6 +211,7 @@ class CaseDataModule(pl.LightningDataModule):
                 status=data["status"],
                 drift_lengths=_drift_lengths(data),
                 truncation_drift=np.inf if data["truncation_drift"] is None else data["truncation_drift"],
+                inputs=np.stack([data["inputs"][name] for name in self.signature.input_names], 1).astype(np.float32),
             )  # the physical responses are dropped: one copy per sample in memory
 
     def train_ranges(self) -> dict:

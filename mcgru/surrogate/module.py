@@ -210,7 +210,7 @@ class SurrogateModule(pl.LightningModule):
         self._test_metrics.update(*(values.flatten() for values in valid_steps(mask, prediction, target)))
         values = {"prediction": prediction, "target": target.masked_fill(~mask, float("nan")),
                   "valid_steps": mask[..., 0].sum(dim=1), "ci": masked_pearson(prediction, target, mask),
-                  "features": batch["structure"],
+                  "features": batch["structure"], "inputs": batch["inputs"],
                   **{key: batch[key] for key in ("drift_length", "truncation_drift", "status", "structure_id",
                                                  "record_id", "pga")}}
         self._test_parts.append({key: value.detach().cpu().numpy() for key, value in values.items()})
