@@ -17,6 +17,7 @@ import dataclasses
 import time
 
 import numpy as np
+from scipy.stats import spearmanr
 
 from mcgru.config import INTERVAL_METHODS, validate
 from mcgru.evaluation import evaluate
@@ -82,6 +83,8 @@ def main() -> None:
         table[f"width_{tag}"] = table[f"width_{tag}"] / rms
         table = table.rename(columns={f"width_{tag}": f"width_{tag}/rms"})
         print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+        rho = spearmanr(table["novelty_mean"], table["r2"]).statistic
+        print(f"Spearman rho(out-of-range score, R²) over the {len(table)} test structures: {rho:.3f}")
         print("pooled: " + ", ".join(f"{k.split('/', 1)[1]} {v:.3f}" for k, v in test.metrics.items()
                                       if any(s in k for s in ("coverage", "exceed_recall", "exceed_precision"))))
 
