@@ -18,7 +18,7 @@ LAYERS = [
     {"surrogate"},
     {"prediction"},
     {"training"},
-    {"comparison", "tuning", "bench"},
+    {"comparison", "tuning", "bench", "fragility"},
     {"api", "cli"},
     {"__main__"},
 ]

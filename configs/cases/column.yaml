@@ -11,6 +11,19 @@ simulator:
     geometric_transformation: pdelta   # pdelta | linear (no P-Delta moment: ablations only)
 truncation_drift: 0.05      # every history is kept up to the first step with |drift| > this; a
                             # validity mask marks the rest (training and scores use valid steps)
+damage_states:              # `mcgru fragility`: a state is passed when the peak drift (|top displacement| / height of the column) exceeds its drift
+  - name: IO
+    drift: 0.01
+    source: "FEMA 356 (2000) Table C1-3, concrete frames: Immediate Occupancy, 1 % transient drift"
+  - name: LS
+    drift: 0.02
+    source: "FEMA 356 (2000) Table C1-3, concrete frames: Life Safety, 2 % transient drift"
+  - name: CP
+    drift: 0.04
+    source: "FEMA 356 (2000) Table C1-3, concrete frames: Collapse Prevention, 4 % transient drift"
+  - name: collapse
+    drift: 0.05
+    source: "this case's truncation_drift: past it the history is not kept nor trained on (collapse, for the surrogate)"
 pga_g: [0.1, 0.2, 0.3, 0.4, 0.5]
 structures:
   source: column            # configs/structures/column.yaml

@@ -10,6 +10,19 @@ simulator:
     collapse_drift: 0.10    # largest |inter-storey drift| beyond which an analysis "collapsed"
     geometric_transformation: pdelta   # of the columns; linear: no P-Delta (ablations only)
 truncation_drift: 0.05      # histories are kept up to the first step with inter-storey drift > 5 %
+damage_states:              # `mcgru fragility`: a state is passed when the peak drift (largest inter-storey drift) exceeds its drift
+  - name: IO
+    drift: 0.01
+    source: "FEMA 356 (2000) Table C1-3, concrete frames: Immediate Occupancy, 1 % transient drift"
+  - name: LS
+    drift: 0.02
+    source: "FEMA 356 (2000) Table C1-3, concrete frames: Life Safety, 2 % transient drift"
+  - name: CP
+    drift: 0.04
+    source: "FEMA 356 (2000) Table C1-3, concrete frames: Collapse Prevention, 4 % transient drift"
+  - name: collapse
+    drift: 0.05
+    source: "this case's truncation_drift: past it the history is not kept nor trained on (collapse, for the surrogate)"
 pga_g: [0.1, 0.2, 0.35, 0.5]
 structures:
   source: frame             # configs/structures/frame.yaml

@@ -31,6 +31,7 @@ COMMANDS = {
     "evaluate": ("evaluate", "re-evaluate a trained model on a test set"),
     "sync": ("sync", "log what a training could not log to its MLflow store (a server away, a full disk)"),
     "predict": ("predict", "predict the responses of a structure under your own .AT2 record"),
+    "fragility": ("fragility", "fragility curves from a trained run, checked with --check against the simulator"),
     "compare": ("compare", "GRU/LSTM on the fixed structure vs MC-GRU (paper Tables 6, 12)"),
     "tune": ("tune", "Optuna study of network size and training settings (MLflow parent + child runs)"),
     "bench": ("bench", "speed benchmarks: MC-GRU vs nn.GRU training step, surrogate vs simulators"),

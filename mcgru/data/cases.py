@@ -173,13 +173,14 @@ def load_case(case: str) -> dict:
     Returns the YAML as a dict with keys simulator {name, params}, pga_g, structures {source,
     tables {split: table}}, fixed_structures {name: structure id "table/no"}, chunk_size,
     presets {preset: {structures {split: selection}, records {split: selection}, pga_g?}} (some
-    of `PRESETS`) and optionally paper_case and truncation_drift (a drift ratio; simulators that
-    declare a drift only).
+    of `PRESETS`) and optionally paper_case, truncation_drift (a drift ratio; simulators that
+    declare a drift only) and damage_states (a list of {name, drift, source}, the peak drifts
+    `mcgru fragility` fits curves to; `_check_damage_states`).
     """
     path = case_config_path(case)
     config = yaml.safe_load(path.read_text()) or {}
     required = ("simulator", "pga_g", "structures", "fixed_structures", "chunk_size", "presets")
-    optional = ("paper_case", "truncation_drift")
+    optional = ("paper_case", "truncation_drift", "damage_states")
     for key in required:
         if key not in config:
             _fail(path, key, "missing")
@@ -211,6 +212,8 @@ def load_case(case: str) -> dict:
         if not simulate.get(simulator["name"]).drifts:
             _fail(path, "truncation_drift", f"needs a simulator that declares a drift; {simulator['name']} does not")
 
+    if "damage_states" in config:
+        _check_damage_states(path, config["damage_states"], config.get("truncation_drift"))
     for name, structure_id in (config["fixed_structures"] or {}).items():
         table, _, no = str(structure_id).partition("/")
         if table not in tables or not no.isdigit() or int(no) not in {r["no"] for r in tables[table]}:
@@ -231,6 +234,27 @@ def load_case(case: str) -> dict:
         if "chunk_size" in entry:
             _check_count(path, f"presets.{preset}.chunk_size", entry["chunk_size"])
     return config
+
+
+def _check_damage_states(path: Path, states, truncation_drift) -> None:
+    """``damage_states``: a list of {name, drift, source}, drifts rising, each a ratio in (0,
+    truncation_drift] (past it the simulator's history is not kept), names distinct."""
+    if not isinstance(states, list) or not states:
+        _fail(path, "damage_states", "must be a non-empty list of {name, drift, source}")
+    if truncation_drift is None:
+        _fail(path, "damage_states", "needs the case's truncation_drift (the largest drift a state may have)")
+    for i, state in enumerate(states):
+        if not isinstance(state, dict) or set(state) != {"name", "drift", "source"}:
+            _fail(path, f"damage_states[{i}]", f"must have exactly the keys name, drift, source; got {state!r}")
+        drift = state["drift"]
+        if isinstance(drift, bool) or not isinstance(drift, (int, float)) or not 0 < drift <= truncation_drift:
+            _fail(path, f"damage_states[{i}].drift", f"must be a drift ratio in (0, truncation_drift = "
+                  f"{truncation_drift}], got {drift!r}")
+    drifts, names = [s["drift"] for s in states], [str(s["name"]) for s in states]
+    if drifts != sorted(set(drifts)):
+        _fail(path, "damage_states", f"drifts must rise from state to state, got {drifts}")
+    if len(set(names)) != len(names):
+        _fail(path, "damage_states", f"names a state twice: {names}")
 
 
 def fixed_structure_names(case: str) -> tuple[str, ...]:

@@ -27,7 +27,7 @@ RUNS_VIEW_COLUMNS = ("metrics.`test/mae`", "metrics.`test/r2`", "metrics.`test/c
                      "metrics.`compare/mae`", "metrics.`compare/ci_mean`",
                      "tags.`case`", "tags.`model`", "tags.`preset`")
 RUN_TYPE_TAG = "mcgru.run_type"
-"""`train`, `compare` or `study`: which of the `RUN_TYPES` a run is."""
+"""`train`, `compare`, `study` or `fragility`: which of the `RUN_TYPES` a run is."""
 
 RUN_TYPES = {
     "train": ("`<case>-<model>-<UTC time>`", "`mcgru train` (and each model of a comparison, each "
@@ -38,6 +38,8 @@ RUN_TYPES = {
                 "and 12, its CI figures); `mcgru compare --runs ID ...` builds one from existing runs"),
     "study": ("`study-<name>`", "`mcgru tune`: an Optuna study; its trials "
               "(`<study>-trial-<n>`) are its child runs"),
+    "fragility": ("`<case>-fragility-<UTC time>`", "`mcgru fragility`: fragility curves of structures from a "
+                  "trained model (tag `mcgru.model_run_id`), checked against the simulator with --check"),
 }
 
 TRAIN_ARTIFACTS = (

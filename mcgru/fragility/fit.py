@@ -1,0 +1,82 @@
+"""Lognormal fragility functions fitted by maximum likelihood over intensity stripes.
+
+A fragility function gives the probability that a structure passes a damage state at an
+intensity measure x (here the PGA, g): P(DS | x) = Φ(ln(x / θ) / β), with median θ and
+dispersion β. With a multiple-stripe analysis (n_j analyses at each of m stripes x_j, z_j of them
+past the state) the number past the state at a stripe is binomial, and θ, β maximise
+
+    Σ_j [ z_j ln Φ(ln(x_j / θ) / β) + (n_j - z_j) ln(1 - Φ(ln(x_j / θ) / β)) ]
+
+(Baker 2015, "Efficient analytical fragility function fitting using dynamic structural analysis",
+Earthquake Spectra 31(1), eq. 11). The counts may be fractional (the expected count of a
+calibrated probability), which the same likelihood takes as it is.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from scipy import optimize, special, stats
+
+BETA_BOUNDS = (0.01, 5.0)
+"""The dispersions searched: below 0.01 a curve is a step (the stripes separate the analyses
+cleanly: every one below a stripe passes nothing, every one above passes), above 5 it is flat."""
+THETA_FACTOR = 100.0
+"""The medians searched: within 100 times beyond the stripes' range each way."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Curve:
+    """A lognormal fragility function: median ``theta`` (g) and dispersion ``beta``; NaN where
+    the stripes do not determine it (``note`` says why: none or all of the analyses passed the
+    state, fewer than two stripes)."""
+
+    theta: float
+    beta: float
+    note: str = ""
+
+    def probability(self, intensity) -> np.ndarray:
+        """P(passing the state) at intensities ``intensity`` (g)."""
+        x = np.asarray(intensity, dtype=np.float64)
+        if not (math.isfinite(self.theta) and math.isfinite(self.beta)):
+            return np.full(x.shape, np.nan)
+        return stats.norm.cdf(np.log(x / self.theta) / self.beta)
+
+
+def log_likelihood(theta: float, beta: float, intensity, analyses, passed) -> float:
+    """Baker's (2015) binomial log-likelihood (without its constant) of θ, β given the stripes:
+    intensities [m] (g), analyses [m] and how many passed the state [m] (fractional allowed)."""
+    u = (np.log(np.asarray(intensity, np.float64)) - math.log(theta)) / beta
+    z, n = np.asarray(passed, np.float64), np.asarray(analyses, np.float64)
+    return float(np.sum(z * special.log_ndtr(u) + (n - z) * special.log_ndtr(-u)))
+
+
+def fit(intensity, analyses, passed) -> Curve:
+    """The maximum-likelihood `Curve` of stripes: intensities [m] (g, > 0), analyses [m] at each
+    (a stripe of none is left out) and how many of them passed the state [m] (0 <= passed <=
+    analyses; fractional counts allowed). NaN with a note where the stripes do not determine θ
+    and β: fewer than two stripes, none or all of the analyses passed."""
+    x, n, z = (np.asarray(v, dtype=np.float64) for v in (intensity, analyses, passed))
+    keep = n > 0
+    x, n, z = x[keep], n[keep], z[keep]
+    if len(x) < 2:
+        return Curve(math.nan, math.nan, "fewer than two stripes with analyses")
+    if z.sum() <= 0:
+        return Curve(math.nan, math.nan, "no analysis passed the state")
+    if (n - z).sum() <= 0:
+        return Curve(math.nan, math.nan, "every analysis passed the state")
+    log_x = np.log(x)
+    bounds = [(log_x.min() - math.log(THETA_FACTOR), log_x.max() + math.log(THETA_FACTOR)),
+              tuple(math.log(b) for b in BETA_BOUNDS)]
+
+    def negative(params):
+        return -log_likelihood(math.exp(params[0]), math.exp(params[1]), x, n, z)
+
+    starts = [(float(np.average(log_x, weights=np.maximum(z, 1e-9))), math.log(0.5)), (float(log_x.mean()), 0.0)]
+    best = min((optimize.minimize(negative, start, method="L-BFGS-B", bounds=bounds) for start in starts),
+               key=lambda result: result.fun)
+    theta, beta = math.exp(best.x[0]), math.exp(best.x[1])
+    note = "stripes separate the analyses (beta at its lower bound)" if beta <= BETA_BOUNDS[0] * 1.0001 else ""
+    return Curve(theta, beta, note)
