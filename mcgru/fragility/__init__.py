@@ -27,7 +27,7 @@ def latest_run(case: str, tracking_uri: str | None = None, *, model: str = "mcgr
                          f"(make train CASE={case})")
     client = store.client()
     experiments = [e.experiment_id for e in client.search_experiments()]
-    query = (f"tags.case = '{case}' and tags.model = '{model}' and tags.preset = '{preset}' and "
+    query = (f"tags.`case` = '{case}' and tags.`model` = '{model}' and tags.`preset` = '{preset}' and "
              f"tags.`{descriptions.RUN_TYPE_TAG}` = 'train' and attributes.status = 'FINISHED'")
     runs = client.search_runs(experiments, query, order_by=["attributes.start_time DESC"], max_results=50)
     for run in runs:

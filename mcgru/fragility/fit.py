@@ -21,8 +21,9 @@ import numpy as np
 from scipy import optimize, special, stats
 
 BETA_BOUNDS = (0.01, 5.0)
-"""The dispersions searched: below 0.01 a curve is a step (the stripes separate the analyses
-cleanly: every one below a stripe passes nothing, every one above passes), above 5 it is flat."""
+"""The dispersions searched: below 0.01 a curve is a step, above 5 it is flat. Stripes that
+separate the analyses (none passed up to a stripe, all above it) have no maximum: their curve is
+that step, θ between the two stripes (`fit`'s note says so)."""
 THETA_FACTOR = 100.0
 """The medians searched: within 100 times beyond the stripes' range each way."""
 
@@ -67,6 +68,12 @@ def fit(intensity, analyses, passed) -> Curve:
         return Curve(math.nan, math.nan, "no analysis passed the state")
     if (n - z).sum() <= 0:
         return Curve(math.nan, math.nan, "every analysis passed the state")
+    order = np.argsort(x)
+    x, n, z = x[order], n[order], z[order]
+    separated = _separation(x, n, z)
+    if separated is not None:
+        return Curve(separated, BETA_BOUNDS[0], "the stripes separate the analyses (none passed below, all above): "
+                     "theta between two stripes, beta at its lower bound")
     log_x = np.log(x)
     bounds = [(log_x.min() - math.log(THETA_FACTOR), log_x.max() + math.log(THETA_FACTOR)),
               tuple(math.log(b) for b in BETA_BOUNDS)]
@@ -77,6 +84,14 @@ def fit(intensity, analyses, passed) -> Curve:
     starts = [(float(np.average(log_x, weights=np.maximum(z, 1e-9))), math.log(0.5)), (float(log_x.mean()), 0.0)]
     best = min((optimize.minimize(negative, start, method="L-BFGS-B", bounds=bounds) for start in starts),
                key=lambda result: result.fun)
-    theta, beta = math.exp(best.x[0]), math.exp(best.x[1])
-    note = "stripes separate the analyses (beta at its lower bound)" if beta <= BETA_BOUNDS[0] * 1.0001 else ""
-    return Curve(theta, beta, note)
+    return Curve(math.exp(best.x[0]), math.exp(best.x[1]))
+
+
+def _separation(x: np.ndarray, n: np.ndarray, z: np.ndarray) -> float | None:
+    """Where rising stripes ``x`` separate their analyses (none passed at the stripes up to one,
+    every one passed above it: the likelihood grows as β falls to 0, no maximum), the geometric
+    mean of the two stripes around the step; None otherwise."""
+    for i in range(len(x) - 1):
+        if not z[:i + 1].any() and (z[i + 1:] == n[i + 1:]).all():
+            return math.sqrt(x[i] * x[i + 1])
+    return None
