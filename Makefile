@@ -20,6 +20,11 @@ TUNED   ?=
 SET     ?=
 RUNS    ?=
 VENV    ?= .venv
+# make fragility: the PGA stripes (g; default: 6 spread over the run's trained range), the records
+# (a set or a folder of .AT2 files) and the output folder
+STRIPES ?=
+RECORDS ?= farfield
+FRAGILITY_OUT ?= fragility-$(CASE)
 # the home's store folder, <MCGRU_HOME or the project root>/mlruns (mcgru.platform.home), whatever folder make runs in
 STORE_DIR = $(shell $(PY) -c 'from mcgru.platform import home; print(home.store_folder())')
 # make ui: the local store the UI serves (default: mcgru's own, as `mcgru train` uses it), on
@@ -52,7 +57,7 @@ TRAIN_FLAGS = --model $(MODEL) --preset $(PRESET) \
 	$(if $(TUNED),--tuned $(if $(filter 1,$(TUNED)),$(TUNE_PRESET),$(TUNED))) $(foreach s,$(SET),--set $(s))
 
 .DEFAULT_GOAL := help
-.PHONY: help venv lint test test-long test-slow data train compare tune ui server bench gpu-check clean
+.PHONY: help venv lint test test-long test-slow data train compare tune ui server bench gpu-check fragility clean
 
 help: ## list the targets
 	@awk 'BEGIN {FS = ":.*## "} /^[a-z-]+:.*## / {printf "  make %-10s %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -115,6 +120,10 @@ server: $(STAMP) ## MLflow tracking server: SERVER_HOST=0.0.0.0 (needs MLFLOW_AU
 	@$(MCGRU) server --host $(SERVER_HOST) --port $(SERVER_PORT) \
 		$(if $(SERVER_PASSWORD_FILE),--password-file '$(SERVER_PASSWORD_FILE)') \
 		$(if $(filter-out 0,$(SERVER_OPEN)),--open) $(if $(SERVER_OPTS),-- $(SERVER_OPTS))
+
+fragility: $(STAMP) ## fragility curves of the test structures of the latest paper-scale run, checked against the simulator: make fragility CASE=column [STRIPES="0.1 0.2 ..." RECORDS=farfield]
+	$(MCGRU) fragility --latest $(CASE) --test-structures --records $(RECORDS) $(if $(STRIPES),--stripes $(STRIPES)) \
+		--check --out $(FRAGILITY_OUT)
 
 bench: $(STAMP) ## speed benchmarks: MC-GRU vs GRU training step, surrogate vs simulator per response -> bench.json
 	$(MCGRU) bench --out bench.json

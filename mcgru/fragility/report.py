@@ -11,6 +11,7 @@ import csv
 import datetime
 import io
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -168,7 +169,8 @@ def plot(result: Result, path: Path) -> Path:
         ax.set_visible(False)
     band = "" if result.level is None else f"; shaded: the {round(100 * result.level):g} % band's peak drifts"
     check = "" if simulated is None else "; dashed and points: the simulator"
-    axes[0, 0].legend(fontsize=7, title=f"solid: surrogate{band}{check}", title_fontsize=6)
+    axes[0, 0].legend(fontsize=7, loc="lower right")
+    fig.suptitle(textwrap.fill(f"solid: surrogate{band}{check}", 60 * columns), fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
