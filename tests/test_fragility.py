@@ -218,3 +218,16 @@ def test_latest_run_finds_the_latest_finished_training(column):
     assert latest_run("column", uri, preset="smoke") == run_id
     with pytest.raises(ValueError, match="no FINISHED paper-preset mcgru training of column"):
         latest_run("column", uri)
+
+
+@pytest.mark.parametrize("states, message", [
+    ([{"name": "a", "drift": 0.02, "source": "s"}, {"name": "b", "drift": 0.01, "source": "s"}], "must rise"),
+    ([{"name": "a", "drift": 0.08, "source": "s"}], "in \\(0, truncation_drift = 0.05\\]"),
+    ([{"name": "a", "drift": 0.01}], "exactly the keys name, drift, source"),
+    ([{"name": "a", "drift": 0.01, "source": "s"}, {"name": "a", "drift": 0.02, "source": "s"}], "names a state twice"),
+])
+def test_a_cases_damage_states_are_validated_naming_the_file_and_key(states, message, tmp_path):
+    from mcgru.data import cases
+
+    with pytest.raises(ValueError, match=f"case.yaml: damage_states.*{message}"):
+        cases._check_damage_states(tmp_path / "case.yaml", states, 0.05)
