@@ -123,3 +123,29 @@ def test_the_conformal_rank_and_the_metric_suffix():
     assert conformal_rank(9, 0.9) == 1.0  # ⌈10 * 0.9⌉ = 9 of 9: the largest
     assert conformal_rank(99, 0.9) == pytest.approx(90 / 99)
     assert (suffix(0.9), suffix(0.95), suffix(0.975)) == ("90", "95", "97.5")
+
+
+def test_a_case_of_several_responses_gets_a_band_on_each_and_on_its_peak_drift():
+    """The frame's three floors (floor_k = k x the oscillator's displacement here): each response
+    and each peak its own band, scored per response, and the peak drift's band."""
+    rng = np.random.default_rng(11)
+    ground = records(rng, 4)
+
+    def three_floors(one):
+        n = len(one.pga)
+        frame = cases.signature("frame")
+        return Evaluation(**{**{f: getattr(one, f) for f in ("metrics", "valid_steps", "truncation_drift", "status",
+                                                              "ci", "structure_id", "record_id", "pga", "features")},
+                             "prediction": one.prediction * [1, 2, 3], "target": one.target * [1, 2, 3],
+                             "drift_length": np.full((n, len(frame.drifts)), 3.0), "signature": frame})
+
+    validation, test = three_floors(evaluation(rng, 20, ground)), three_floors(evaluation(rng, 20, ground))
+    calibration = calibrate(validation, np.zeros((1, 2)), [0.1, 0.5], dt=DT)
+    scores = test.calibrate(calibration, "test")
+    assert test.lower.shape == test.upper.shape == test.prediction.shape
+    for floor in ("floor_1", "floor_2", "floor_3"):
+        assert 0.7 <= scores[f"test/{floor}/coverage_90"] <= 1 and 0.7 <= scores[f"test/{floor}/peak_coverage_90"] <= 1
+    assert scores["test/floor_3/width_90"] == pytest.approx(3 * scores["test/floor_1/width_90"], rel=1e-6)
+    low, high = calibration.peak_band(np.abs(test.prediction).max(axis=1), test.novelty)
+    assert low.shape == high.shape == (len(test.pga), 3)
+    assert 0.7 <= scores["test/drift_coverage_90"] <= 1

@@ -151,8 +151,8 @@ class Calibration:
 
     def peak_band(self, peak: np.ndarray, novelty: np.ndarray, level: float | None = None, kind: str = "peak"):
         """(lower, upper) of predicted peaks [N, R] ("peak") or [N] ("drift": the peak drift)."""
-        factor = self.quantile(kind, level) * np.maximum(1.0, novelty)
-        factor = factor[:, None] if np.ndim(peak) == 2 else factor
+        bound, widening = self.quantile(kind, level), np.maximum(1.0, novelty)  # [R] or a scalar; [N]
+        factor = np.outer(widening, bound) if np.ndim(peak) == 2 else widening * bound
         with np.errstate(over="ignore"):  # an unbounded band (too few validation samples) is [0, inf]
             return peak * np.exp(-factor), peak * np.exp(factor)
 
