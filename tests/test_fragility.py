@@ -231,3 +231,22 @@ def test_a_cases_damage_states_are_validated_naming_the_file_and_key(states, mes
 
     with pytest.raises(ValueError, match=f"case.yaml: damage_states.*{message}"):
         cases._check_damage_states(tmp_path / "case.yaml", states, 0.05)
+
+
+def test_a_model_trained_before_bands_is_calibrated_on_its_validation_structures_first(column, tmp_path, capsys):
+    """A checkpoint without a calibration (an older training) still gets its band: calibrated
+    on the run's validation structures, said in a warning, kept out of the surrogate's time."""
+    import torch
+
+    run_id, uri, records = column
+    exported = tracking.Store.of(uri).checkpoint_dir / run_id / "best.pt"
+    content = torch.load(exported, weights_only=True)
+    assert content.pop("calibration") is not None
+    older = tmp_path / "older.pt"
+    torch.save(content, older)
+    out = tmp_path / "out"
+    assert main(["fragility", str(older), "--tracking-uri", uri, "--records", str(records), "--out", str(out),
+                 "--test-structures", "--stripes", "0.1", "0.2", "0.4", "--allow-extrapolation"]) == 0
+    assert "carries no calibrated band (trained before bands existed): calibrated on" in capsys.readouterr().err
+    rows = read(out / "stripes.csv")
+    assert all(0 <= float(r["probability_calibrated"]) <= 1 for r in rows)  # the calibration's probabilities

@@ -204,6 +204,25 @@ def calibrated_probability(predictor, peaks: study.Peaks, thresholds: Sequence[f
         return np.stack([np.nanmean(p.reshape(peaks.drift.shape), axis=1) for p in per], axis=1)
 
 
+def calibrate_if_missing(predictor) -> tuple[float, list[str]]:
+    """Give a model trained before bands existed its band, calibrated on its validation structures
+    as `mcgru evaluate` does (its dataset built or found); (the seconds it took, a warning line)."""
+    if predictor.calibrated:
+        return 0.0, []
+    from mcgru.config import validate
+    from mcgru.evaluation import calibrate_on_validation
+    from mcgru.training import datamodule
+
+    started = time.perf_counter()
+    config = validate(predictor.module.hparams.config)
+    predictor.module.calibration = calibrate_on_validation(
+        predictor.module, datamodule(config, scalers=predictor.module.scalers), level=config.intervals.level,
+        method=config.intervals.method, accelerator="cpu")
+    seconds = time.perf_counter() - started
+    return seconds, [f"{predictor.source} carries no calibrated band (trained before bands existed): calibrated on "
+                     f"its validation structures now, in {seconds:.1f} s (not counted in the surrogate's time)"]
+
+
 def run(request: Request) -> Result:
     """The fragility study of ``request`` (the module docstring gives the order of the work)."""
     stripes = check_stripes(request.stripes)
@@ -219,6 +238,8 @@ def run(request: Request) -> Result:
     if not predictor.signature.drifts:
         raise ValueError(f"case {predictor.case} declares no drift: a fragility needs a peak drift")
     states = study.damage_states(predictor.case)
+    calibrating, calibrated_now = calibrate_if_missing(predictor)
+    started += calibrating  # a one-off of the model, not of the study: not the surrogate's cost
     stripes, warned = stripes_of(predictor, stripes, request.allow_extrapolation)
     targets = list(request.targets) or dataset_targets(predictor, request.test_structures, request.names)
     structures, inside, outside = structures_of(predictor, targets, request.allow_extrapolation)
@@ -229,7 +250,8 @@ def run(request: Request) -> Result:
     calibrated = calibrated_probability(predictor, surrogate, [s.drift for s in states])
     surrogate.seconds = time.perf_counter() - started
     result = Result(predictor.case, run_id, str(request.source), states, stripes, records, targets, inside,
-                    surrogate, level, calibrated, seconds_loading=loading, warnings=[*warned, *outside])
+                    surrogate, level, calibrated, seconds_loading=loading,
+                    warnings=[*calibrated_now, *warned, *outside])
     if request.check:
         result.simulator, result.statuses = study.simulator_peaks(
             predictor.case, predictor.signature, [s.inputs for s in structures], records, stripes,
