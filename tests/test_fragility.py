@@ -59,6 +59,9 @@ def test_stripes_that_do_not_determine_a_curve_give_nan_and_say_why():
     separated = fit.fit([0.1, 0.2, 0.3], [10] * 3, [0, 10, 10])
     assert separated.beta == fit.BETA_BOUNDS[0] and separated.theta == pytest.approx(math.sqrt(0.1 * 0.2))
     assert "separate" in separated.note
+    one_stripe = fit.fit(STRIPES, [44] * 6, [0, 0, 0, 0, 0, 6])  # the frame's CP: passes at the top stripe alone
+    assert one_stripe.note == fit.UNDETERMINED and math.isfinite(one_stripe.theta)
+    assert fit.fit(STRIPES, [44] * 6, [0, 0, 0, 0, 2, 6]).note == ""  # two stripes with passes: determined
 
 
 def test_damage_levels_counts_and_agreement():

@@ -24,6 +24,11 @@ BETA_BOUNDS = (0.01, 5.0)
 """The dispersions searched: below 0.01 a curve is a step, above 5 it is flat. Stripes that
 separate the analyses (none passed up to a stripe, all above it) have no maximum: their curve is
 that step, θ between the two stripes (`fit`'s note says so)."""
+UNDETERMINED = ("rests on one stripe: the analyses passed (or stayed below) at one stripe only, so theta and beta "
+                "are not determined by the stripes (add stripes where it passes)")
+"""The note of a fit whose passes (or non-passes) all lie at one stripe: its maximum exists, but θ
+and β trade off along a ridge (the frame's CP state, passed at the top stripe alone), so it is
+reported and not held to the other side's (`mcgru.fragility.report.summary`)."""
 THETA_FACTOR = 100.0
 """The medians searched: within 100 times beyond the stripes' range each way."""
 
@@ -84,7 +89,9 @@ def fit(intensity, analyses, passed) -> Curve:
     starts = [(float(np.average(log_x, weights=np.maximum(z, 1e-9))), math.log(0.5)), (float(log_x.mean()), 0.0)]
     best = min((optimize.minimize(negative, start, method="L-BFGS-B", bounds=bounds) for start in starts),
                key=lambda result: result.fun)
-    return Curve(math.exp(best.x[0]), math.exp(best.x[1]))
+    weak = UNDETERMINED if np.count_nonzero(z > 0) < 2 or np.count_nonzero(z < n) < 2 else ""
+    return Curve(math.exp(best.x[0]), math.exp(best.x[1]), weak)
+
 
 
 def _separation(x: np.ndarray, n: np.ndarray, z: np.ndarray) -> float | None:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mcgru.fragility import fit
 from mcgru.fragility.analysis import Result
 
 EXPERIMENT = "fragility"
@@ -194,7 +195,8 @@ def write(result: Result, out: Path) -> list[Path]:
 
 def summary(result: Result) -> dict[str, float]:
     """The run's metrics: costs, speed-up, the agreement and the largest |θ| and |β| errors
-    of the structures inside the training ranges (and of those beyond, apart)."""
+    of the structures inside the training ranges (and of those beyond, apart), over the states
+    whose curves the stripes determine on both sides (`fit.UNDETERMINED`: counted apart)."""
     metrics = {"seconds_surrogate": result.surrogate.seconds, "seconds_loading": result.seconds_loading,
                "analyses": float(result.surrogate.drift.size),
                "structures_per_second": len(result.targets) / max(result.surrogate.seconds, 1e-9)}
@@ -206,8 +208,10 @@ def summary(result: Result) -> dict[str, float]:
     agreement = result.agreement()
     for inside, label in ((True, "in_range"), (False, "beyond_range")):
         chosen = [dict(zip(header, row)) for row in rows if row[1] is inside]
-        theta = [abs(row["theta_error"]) for row in chosen if math.isfinite(row["theta_error"])]
-        beta = [abs(row["beta_error"]) for row in chosen if math.isfinite(row["beta_error"])]
+        held = [row for row in chosen if fit.UNDETERMINED not in row["note"]]  # both sides determined
+        theta = [abs(row["theta_error"]) for row in held if math.isfinite(row["theta_error"])]
+        beta = [abs(row["beta_error"]) for row in held if math.isfinite(row["beta_error"])]
+        metrics[f"{label}/undetermined_states"] = float(len(chosen) - len(held))
         share = [a for a, i in zip(agreement, result.in_range) if i is inside and math.isfinite(a)]
         metrics |= {f"{label}/max_theta_error": max(theta)} if theta else {}
         metrics |= {f"{label}/max_beta_error": max(beta)} if beta else {}
