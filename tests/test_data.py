@@ -518,7 +518,7 @@ def test_scalers_are_fitted_on_the_training_split_only(smoke_dm, smoke_dir):
 def test_batches_hold_the_simulated_response_of_their_triple(smoke_dm):
     batch = next(iter(smoke_dm.test_dataloader()))
     assert set(batch) == {"ground_motion", "structure", "response", "mask", "status", "structure_id",
-                          "record_id", "pga", "drift_length", "truncation_drift"}
+                          "record_id", "pga", "drift_length", "truncation_drift", "inputs"}
     assert batch["ground_motion"].shape == batch["response"].shape == batch["mask"].shape == (5, 1500, 1)
     # an SDOF case has no truncation: every step is valid, every analysis ok
     assert batch["mask"].all() and (batch["status"] == 0).all()

@@ -138,8 +138,9 @@ def test_a_simulator_from_outside_mcgru_is_a_case_of_every_command(installed):
     assert ("floor_1: peak |x|" in predicted and "floor_2: peak |x|" in predicted
             and "drift (floor_1 / storey_height, floor_2 - floor_1 / storey_height)" in predicted)
     table = np.loadtxt(project / "mine.csv", delimiter=",", skiprows=1)
-    assert (project / "mine.csv").read_text().startswith("time_s,ground_acceleration_m_s2,floor_1_m,floor_2_m")
-    assert table.shape == (1500, 4) and np.isfinite(table).all()
+    assert (project / "mine.csv").read_text().startswith(
+        "time_s,ground_acceleration_m_s2,floor_1_m,floor_1_m_lo,floor_1_m_hi,floor_2_m,floor_2_m_lo,floor_2_m_hi")
+    assert table.shape == (1500, 8) and np.isfinite(table).all()  # each floor with its band
     refused = subprocess.run([installed.mcgru, "predict", metrics["run_id"], "--record", "farfield/12a", "--pga",
                               "0.3", "--mass", "3e5", "--stiffness", "1.2e8", "--out", "x.csv"],
                              cwd=project, env=installed.environment, capture_output=True, text=True, timeout=600)

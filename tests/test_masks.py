@@ -106,7 +106,7 @@ def test_masked_scores_equal_the_scores_of_the_valid_steps_by_hand():
              "mask": torch.tensor(mask)[..., None], "status": torch.zeros(n, dtype=torch.long),
              "structure_id": torch.tensor(structure), "record_id": torch.arange(n),
              "pga": torch.full((n,), 0.5), "drift_length": torch.full((n, 1), height),
-             "truncation_drift": torch.full((n,), limit)}
+             "truncation_drift": torch.full((n,), limit), "inputs": torch.tensor([[height, 0.3]] * n)}
 
     class Fixed(torch.nn.Module):
         def forward(self, ground_motion, structure):

@@ -124,7 +124,7 @@ def test_train_without_a_terminal_prints_one_line_per_epoch_with_the_logged_numb
 
     # the end: the run's test metrics with their units, both copies of its checkpoint, its address
     run = client.get_run(run_id)
-    printed = {line.split()[0]: line.split()[1:] for line in done.stdout.splitlines()[-12:]}
+    printed = {line.split()[0]: line.split()[1:] for line in done.stdout.splitlines()[-50:] if line.strip()}
     assert printed[keys.TEST_MAE] == [f"{run.data.metrics[keys.TEST_MAE] * 1e3:.4g}", "mm"]
     assert printed[keys.TEST_MSE] == [f"{run.data.metrics[keys.TEST_MSE] * 1e6:.4g}", "mm²"]
     assert printed[keys.TEST_R2] == [f"{run.data.metrics[keys.TEST_R2]:.4g}", "(-)"]
