@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -192,7 +193,7 @@ def test_two_nodes_one_process_each_give_one_run_testing_every_sample_once(serve
     client = MlflowClient(url)
     [run] = client.search_runs([client.get_experiment_by_name("two-nodes").experiment_id])
     assert run.info.status == "FINISHED"
-    assert f"run_id             {run.info.run_id}" in logs[0] and "test/n_samples" not in logs[1]
+    assert re.search(rf"^run_id +{run.info.run_id}$", logs[0], re.M) and "test/n_samples" not in logs[1]
     config = load_config("linear", "mcgru", "smoke", [f"data.data_dir={tmp_path / 'data-0'}"])
     dm = datamodule(config)
     dm.setup("test")
