@@ -23,6 +23,7 @@ from mcgru.config import INTERVAL_METHODS, validate
 from mcgru.evaluation import evaluate
 from mcgru.evaluation.intervals import calibrate, suffix
 from mcgru.evaluation.reports import subset_table
+from mcgru.evaluation.scoring import training_structures
 from mcgru.surrogate import checkpoints
 from mcgru.tracking import checkpoint_source
 from mcgru.training import datamodule
@@ -50,24 +51,20 @@ def main() -> None:
     started = time.perf_counter()
     validation = evaluate(module, [dm.val_dataloader()], prefix="val", bands=False)
     val_seconds = time.perf_counter() - started
-    train = dm.dataset("train")
-    used = np.unique(train.cells[:, 0])
-    points, inputs = train.structures[used], train.inputs[used]
-    pgas = train.pga_g[np.unique(train.cells[:, 2])]
+    points, inputs, pga_range = training_structures(dm)
     test = evaluate(module, dm, prefix="test", bands=False)
     tag = suffix(args.level)
     rms = np.sqrt(np.nanmean(test.target ** 2))
     print(f"validation pass {val_seconds:.1f} s ({len(validation.pga)} samples), level {args.level}")
     for method in INTERVAL_METHODS:
         started = time.perf_counter()
-        calibration = calibrate(validation, points, [pgas.min(), pgas.max()], dt=dm.dt, method=method,
-                                level=args.level, train_inputs=inputs)
+        calibration = calibrate(validation, points, pga_range, dt=dm.dt, method=method, level=args.level,
+                                train_inputs=inputs)
         seconds = time.perf_counter() - started
         held_out = []
         for structure in np.unique(validation.structure_id) if len(np.unique(validation.structure_id)) > 1 else ():
-            others = calibrate(part(validation, validation.structure_id != structure), points,
-                               [pgas.min(), pgas.max()], dt=dm.dt, method=method, level=args.level,
-                               train_inputs=inputs)
+            others = calibrate(part(validation, validation.structure_id != structure), points, pga_range,
+                               dt=dm.dt, method=method, level=args.level, train_inputs=inputs)
             one = part(validation, validation.structure_id == structure)
             held_out.append(one.calibrate(others, "val")[f"val/coverage_{tag}"])
         print(f"\n{method}: calibration {seconds:.1f} s after the validation pass; validation, each structure "

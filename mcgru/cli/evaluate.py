@@ -27,20 +27,18 @@ def register(subparsers) -> None:
 
 def _evaluate(args) -> int:
     from mcgru.config import validate
-    from mcgru.evaluation import calibrate_on_validation, evaluate
+    from mcgru.evaluation import evaluate
     from mcgru.evaluation.metrics import metric_lines
     from mcgru.surrogate import checkpoints
     from mcgru.tracking import checkpoint_source
-    from mcgru.training import datamodule
+    from mcgru.training import calibrated_band, datamodule
 
     path, run_id, store = checkpoint_source(args.source, _common.tracking_uri(args))
     module = checkpoints.load_module(path)
     config = validate(module.hparams.config)
     if module.calibration is None:  # trained before bands: calibrated now, on its validation structures
         print(f"{path} carries no calibrated band: calibrating one on its validation structures", file=sys.stderr)
-        module.calibration = calibrate_on_validation(
-            module, datamodule(config, scalers=module.scalers), level=config.intervals.level,
-            method=config.intervals.method, accelerator=config.trainer.accelerator)
+        module.calibration = calibrated_band(module, config)
     if args.level is not None:
         module.calibration.level = args.level
     dm = datamodule(config, scalers=module.scalers, ground_motion_set=args.ground_motions)

@@ -239,13 +239,12 @@ def calibrate(validation, train_features: np.ndarray, pga_range, *, dt: float, m
     return calibration
 
 
-def peak_drifts(evaluation, *, valid_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """([N] true, [N] predicted) largest |drift| of each sample of an `Evaluation` over its valid
-    steps (``valid_only=False``: the prediction's over every step)."""
+def peak_drifts(evaluation) -> tuple[np.ndarray, np.ndarray]:
+    """([N] true, [N] predicted) largest |drift| of each sample of an `Evaluation` over its valid steps."""
     lengths = {d.length: evaluation.drift_length[:, i] for i, d in enumerate(evaluation.signature.drifts)}
     true = np.abs(evaluation.signature.drift_histories(np.nan_to_num(evaluation.target), lengths))
     predicted = np.abs(evaluation.signature.drift_histories(evaluation.prediction, lengths))
     steps = np.isfinite(evaluation.target[..., 0])[..., None]
     true = np.where(steps, true, 0).max(axis=(1, 2))
-    predicted = (np.where(steps, predicted, 0) if valid_only else predicted).max(axis=(1, 2))
+    predicted = np.where(steps, predicted, 0).max(axis=(1, 2))
     return true, predicted

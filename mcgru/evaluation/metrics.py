@@ -61,17 +61,15 @@ UNITS: dict[str, tuple[str, str]] = {
     "relative_width": ("1", "mean width of the calibrated band over the RMS of the simulated responses"),
     "novelty_mean": ("1", "mean out-of-range score (1: as far from the training structures as they are from "
                      "each other)"),
-    "band_exceed_tp": ("count", "samples past the truncation drift, flagged by the band's upper bound"),
-    "band_exceed_fp": ("count", "samples within the truncation drift, flagged by the band's upper bound"),
-    "band_exceed_fn": ("count", "samples past the truncation drift, not flagged by the band's upper bound"),
-    "band_exceed_tn": ("count", "samples within the truncation drift, not flagged by the band's upper bound"),
-    "band_exceed_precision": ("1", "precision of exceedance flagged by the band's upper bound"),
-    "band_exceed_recall": ("1", "recall of exceedance flagged by the band's upper bound"),
     "best_epoch": ("epoch", "epoch of the best checkpoint (lowest val/loss)"),
     "epoch": ("epoch", "Lightning's epoch counter"),
 }
 """Unit and meaning of every metric by its name after the prefix (``test/mae`` -> ``mae``):
 ``1`` is dimensionless. The keys of `mcgru.comparison` runs (``<model>/mae``) use the same names."""
+UNITS |= {f"band_{name}": (unit, f"{text}; the flag: the calibrated peak-drift band's upper bound past the "
+                                 "truncation drift, not the point prediction")
+          for name, (unit, text) in list(UNITS.items()) if name.startswith("exceed_")}
+"""The exceedance scores of the band's flag (``test/band90_exceed_recall``, `Evaluation.band_exceeded`)."""
 
 
 def response_key(prefix: str, response: str, name: str) -> str:

@@ -10,6 +10,7 @@ module collects an `Evaluation`: the predictions in their units, one row per sam
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import lightning.pytorch as pl
 import numpy as np
@@ -149,9 +150,9 @@ class Evaluation:
                            response_key(prefix, name, f"peak_coverage_{tag}"): float(in_peak[:, r].mean()),
                            response_key(prefix, name, f"width_{tag}"): float(width[..., r][valid[..., r]].mean())}
         if self.signature.drifts:
-            true, predicted = peak_drifts(self)
-            low, high = self.calibration.peak_band(predicted[samples], self.novelty[samples], level, kind="drift")
-            scores[f"{prefix}/drift_coverage_{tag}"] = float(((low <= true[samples]) & (true[samples] <= high)).mean())
+            true, predicted = (values[samples] for values in self.valid_peak_drifts)
+            low, high = self.calibration.peak_band(predicted, self.novelty[samples], level, kind="drift")
+            scores[f"{prefix}/drift_coverage_{tag}"] = float(((low <= true) & (true <= high)).mean())
         if self.truncates:
             scores |= {key.replace("/exceed_", f"/band{tag}_exceed_"): value for key, value in exceedance_scores(
                 self.exceeded[samples], self.band_exceeded[samples], prefix).items()}
@@ -161,9 +162,20 @@ class Evaluation:
     def band_exceeded(self) -> np.ndarray:
         """[N] bool: the upper bound of the peak-drift band (on the prediction's every step)
         passes the truncation drift: an exceedance flagged so that a likely one is not missed."""
-        _, predicted = peak_drifts(self, valid_only=False)
-        _, high = self.calibration.peak_band(predicted, self.novelty, self.level, kind="drift")
+        _, high = self.calibration.peak_band(self.predicted_peak_drift, self.novelty, self.level, kind="drift")
         return high > self.truncation_drift
+
+    @functools.cached_property
+    def valid_peak_drifts(self) -> tuple[np.ndarray, np.ndarray]:
+        """([N] simulated, [N] predicted) largest |drift| of each sample over its valid steps
+        (`mcgru.evaluation.intervals.peak_drifts`), once for every subset scored."""
+        return peak_drifts(self)
+
+    @functools.cached_property
+    def predicted_peak_drift(self) -> np.ndarray:
+        """[N] the largest predicted |drift| of each sample over every step (0 without drifts)."""
+        lengths = {drift.length: self.drift_length[:, i] for i, drift in enumerate(self.signature.drifts)}
+        return np.abs(self.signature.drift_histories(self.prediction, lengths)).max(axis=(1, 2), initial=0.0)
 
     @property
     def truncates(self) -> bool:
@@ -178,9 +190,7 @@ class Evaluation:
     @property
     def predicted_exceeded(self) -> np.ndarray:
         """[N] bool: the largest predicted |drift| passes the truncation drift at some step."""
-        lengths = {drift.length: self.drift_length[:, i] for i, drift in enumerate(self.signature.drifts)}
-        peak = np.abs(self.signature.drift_histories(self.prediction, lengths)).max(axis=(1, 2), initial=0.0)
-        return peak > self.truncation_drift
+        return self.predicted_peak_drift > self.truncation_drift
 
 
 def _one_device_trainer(accelerator: str) -> pl.Trainer:
@@ -215,10 +225,17 @@ def calibrate_on_validation(module, dm, *, level: float = LEVEL, method: str = I
     dm.prepare_data()
     dm.setup()
     validation = evaluate(module, [dm.val_dataloader()], prefix="val", accelerator=accelerator, bands=False)
+    features, inputs, pga_range = training_structures(dm)
+    return calibrate(validation, features, pga_range, dt=dm.dt, method=method, level=level, train_inputs=inputs)
+
+
+def training_structures(dm) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """What the out-of-range score measures against, from a set-up `CaseDataModule`: the training
+    structures' normalised features [S, F] and simulator inputs [S, I], and [min, max] of the
+    training PGAs (g)."""
     train = dm.dataset("train")
     pgas, used = train.pga_g[np.unique(train.cells[:, 2])], np.unique(train.cells[:, 0])
-    return calibrate(validation, train.structures[used], [pgas.min(), pgas.max()], dt=dm.dt, method=method,
-                     level=level, train_inputs=train.inputs[used])
+    return train.structures[used], train.inputs[used], [float(pgas.min()), float(pgas.max())]
 
 
 def predict(module, ground_acceleration: np.ndarray, structure: np.ndarray, *, accelerator: str = "auto",

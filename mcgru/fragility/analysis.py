@@ -210,14 +210,11 @@ def calibrate_if_missing(predictor) -> tuple[float, list[str]]:
     if predictor.calibrated:
         return 0.0, []
     from mcgru.config import validate
-    from mcgru.evaluation import calibrate_on_validation
-    from mcgru.training import datamodule
+    from mcgru.training import calibrated_band
 
     started = time.perf_counter()
-    config = validate(predictor.module.hparams.config)
-    predictor.module.calibration = calibrate_on_validation(
-        predictor.module, datamodule(config, scalers=predictor.module.scalers), level=config.intervals.level,
-        method=config.intervals.method, accelerator="cpu")
+    predictor.module.calibration = calibrated_band(predictor.module, validate(predictor.module.hparams.config),
+                                                   accelerator="cpu")
     seconds = time.perf_counter() - started
     return seconds, [f"{predictor.source} carries no calibrated band (trained before bands existed): calibrated on "
                      f"its validation structures now, in {seconds:.1f} s (not counted in the surrogate's time)"]

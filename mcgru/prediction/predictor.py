@@ -582,11 +582,7 @@ class Predictor:
         from mcgru.units import G
 
         level = None if level is None else check_level(level)  # before any work
-        records, checked = self.prepare(ground_accelerations, dt, structures, allow_extrapolation=allow_extrapolation)
-        if len({len(record) for record in records}) > 1:
-            raise ValueError(f"the records differ in length ({sorted({len(r) for r in records})} steps at "
-                             f"{self.dt} s): give records of one length")
-        responses = self.responses(np.stack(records), checked)
+        records, checked, responses = self._predicted(ground_accelerations, dt, structures, allow_extrapolation)
         pgas = [float(np.abs(record).max()) / G for record in records]
         return responses, self.band(responses, checked, pgas, level)
 
@@ -646,11 +642,15 @@ class Predictor:
 
         Every pair is checked before any is predicted (`prepare`).
         """
+        return self._predicted(ground_accelerations, dt, structures, allow_extrapolation)[2]
+
+    def _predicted(self, ground_accelerations, dt, structures, allow_extrapolation: bool):
+        """`predict_many`'s work: (the records at the model's step, their `Structure`, the responses [n, T', R])."""
         records, checked = self.prepare(ground_accelerations, dt, structures, allow_extrapolation=allow_extrapolation)
         if len({len(record) for record in records}) > 1:
             raise ValueError(f"the records differ in length ({sorted({len(r) for r in records})} steps at "
                              f"{self.dt} s): give records of one length")
-        return self.responses(np.stack(records), checked)
+        return records, checked, self.responses(np.stack(records), checked)
 
     def prepare(self, ground_accelerations, dt: float | Sequence[float], structures: Sequence[Mapping[str, float]],
                 *, allow_extrapolation: bool = False, hint: str = EXTRAPOLATION_HINT,

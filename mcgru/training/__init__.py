@@ -6,10 +6,10 @@ of a config (`mcgru.training.setup`); `fit` opens the run and fits (`mcgru.train
 """
 
 from mcgru.config import load_config
-from mcgru.training.publish import exported_checkpoint, finish, sync
+from mcgru.training.publish import calibrated_band, exported_checkpoint, finish, sync
 from mcgru.training.run import TAG_LAYOUT, fit, train
 from mcgru.training.setup import LAST_CHECKPOINT, Setup, datamodule, setup
 from mcgru.training.signals import Interrupted
 
-__all__ = ["train", "setup", "fit", "finish", "sync", "Setup", "datamodule", "exported_checkpoint", "load_config",
-           "Interrupted", "LAST_CHECKPOINT", "TAG_LAYOUT"]
+__all__ = ["train", "setup", "fit", "finish", "sync", "calibrated_band", "Setup", "datamodule", "exported_checkpoint",
+           "load_config", "Interrupted", "LAST_CHECKPOINT", "TAG_LAYOUT"]

@@ -67,8 +67,7 @@ def _finish(made: Setup, run_id: str, log_checkpoint: bool) -> dict:
         warnings.warn(reason, RuntimeWarning, stacklevel=4)
     module = checkpoints.load_module(best)
     test_dm = datamodule(config, scalers=module.scalers)
-    module.calibration = calibrate_on_validation(module, test_dm, level=config.intervals.level,
-                                                 method=config.intervals.method, accelerator=config.trainer.accelerator)
+    module.calibration = calibrated_band(module, config, test_dm)
     evaluation = evaluate(module, test_dm, accelerator=config.trainer.accelerator)
     content = checkpoints.read(best)
     # min val/loss (inf: none finite)
@@ -87,6 +86,15 @@ def _finish(made: Setup, run_id: str, log_checkpoint: bool) -> dict:
     pending.predictions = log_checkpoint
     _publish(store, pending, folder, config.tracking.server_wait_s, _Results(module, test_dm, evaluation))
     return {**metrics, "run_id": run_id}
+
+
+def calibrated_band(module, config: Config, dm=None, accelerator: str | None = None):
+    """``module``'s band (`mcgru.evaluation.intervals.Calibration`) calibrated on the validation
+    structures of ``config``'s dataset (``dm``: its datamodule, if made already) at the level and
+    method of ``config.intervals``, on ``accelerator`` (default: the config's)."""
+    dm = dm if dm is not None else datamodule(config, scalers=module.scalers)
+    return calibrate_on_validation(module, dm, level=config.intervals.level, method=config.intervals.method,
+                                   accelerator=accelerator or config.trainer.accelerator)
 
 
 def write_failed(err: OSError, run_id: str) -> OSError:
