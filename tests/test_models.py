@@ -14,10 +14,11 @@ from mcgru.models.reference import reference_forward
 from mcgru.platform import resources
 
 
-@pytest.mark.parametrize("num_layers", [1, 3])
-def test_mcgru_equals_naive_eq_2_to_6_outputs_and_gradients(num_layers):
+@pytest.mark.parametrize("num_layers, structure_gates", [(1, False), (3, False), (2, True)])
+def test_mcgru_equals_naive_eq_2_to_6_outputs_and_gradients(num_layers, structure_gates):
     torch.manual_seed(0)
-    net = MCGRU(hidden_size=5, num_layers=num_layers, input_size=2, output_size=3).double()
+    net = MCGRU(hidden_size=5, num_layers=num_layers, input_size=2, output_size=3,
+                structure_gates=structure_gates).double()
     ground_motion = torch.randn(4, 11, 2, dtype=torch.float64, requires_grad=True)
     structure = torch.randn(4, 2, dtype=torch.float64, requires_grad=True)
     fast, reference = net(ground_motion, structure), reference_forward(net, ground_motion, structure)
@@ -55,6 +56,23 @@ def test_mcgru_structure_enters_only_the_candidate():
     hidden = layer(torch.zeros(1, 1, 1, dtype=torch.float64), structure)  # [T=1, B=1, H]
     expected = 0.5 * torch.tanh(torch.tensor([0.2, -0.5, -0.3], dtype=torch.float64))
     torch.testing.assert_close(hidden[0, 0], expected, rtol=0, atol=1e-12)
+
+
+def test_structure_gates_let_the_structure_set_the_update_gate():
+    """The option: S = [S_r; S_z; S_h] and, at h_0 = 0 with no input, h_1 = σ(S_z) ⊙ tanh(S_h)."""
+    net = MCGRU(hidden_size=2, num_layers=1, structure_gates=True).double()
+    layer = net.layers[0]
+    assert layer.weight_s.shape == (6, 2) and layer.bias_s.shape == (6,)
+    with torch.no_grad():
+        layer.weight_x.zero_()
+        layer.bias_x.zero_()
+        layer.bias_s.zero_()
+        layer.weight_s.copy_(torch.tensor([[0, 0], [0, 0], [3.0, 0], [0, -2.0], [1.0, 0], [0, 1.0]]))
+    structure = torch.tensor([[0.5, 0.25]], dtype=torch.float64)  # (mass, stiffness)
+    hidden = layer(torch.zeros(1, 1, 1, dtype=torch.float64), structure)
+    z = torch.sigmoid(torch.tensor([1.5, -0.5], dtype=torch.float64))
+    torch.testing.assert_close(hidden[0, 0], z * torch.tanh(torch.tensor([0.5, 0.25], dtype=torch.float64)),
+                               rtol=0, atol=1e-12)
 
 
 def test_mcgru_initialised_like_nn_gru():

@@ -3,3 +3,4 @@
 hidden_size: 64
 num_layers: 2
 dropout: 0.0
+structure_gates: false    # true: the structure enters the reset and update gates too (not the paper's eq. 2-3)

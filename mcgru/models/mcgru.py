@@ -11,6 +11,10 @@ One layer, at time t (x_t its input, h_{t-1} its previous hidden state, k / m st
 The reset gate acts *before* W_hh (unlike cuDNN's GRU) and S enters the candidate only. Each
 layer has its own W_sh, W_mh, b_s; layer l > 1 takes layer l − 1's hidden states as x_t.
 
+Option ``structure_gates`` (not the paper's): S = W_s [k, m] + b_s is [3H] and enters the reset
+and update gates too, S_r in eq. 2 and S_z in eq. 3, so the structure sets how fast each unit
+forgets (the time scale of its response) as GRU+static's gates can, not only what it adds.
+
 Implementation for speed: S is constant in time, so it is a per-sample bias of the candidate;
 the input projections of all time steps are one matrix product; only the two recurrent
 products stay inside the time loop, which runs in a custom autograd function with a
@@ -173,19 +177,21 @@ class MCGRULayer(nn.Module):
     ``weight_x`` [3H, I] = [W_xr; W_xz; W_xh], ``bias_x`` [3H] = [b_r; b_z; b_h],
     ``weight_hrz`` [2H, H] = [W_hr; W_hz], ``weight_hh`` [H, H] = W_hh,
     ``weight_s`` [H, structure_size] = [W_mh, W_sh] (columns follow the structure vector,
-    (mass, stiffness)), ``bias_s`` [H] = b_s. Initialised like ``nn.GRU``: U(±1/√H).
+    (mass, stiffness)), ``bias_s`` [H] = b_s; with ``structure_gates`` [3H, structure_size] and
+    [3H], rows in the order reset, update, candidate. Initialised like ``nn.GRU``: U(±1/√H).
     """
 
-    def __init__(self, input_size: int, hidden_size: int, structure_size: int = 2):
+    def __init__(self, input_size: int, hidden_size: int, structure_size: int = 2, structure_gates: bool = False):
         super().__init__()
         check_sizes(input_size=input_size, hidden_size=hidden_size, structure_size=structure_size)
-        self.hidden_size = hidden_size
+        self.hidden_size, self.structure_gates = hidden_size, structure_gates
+        rows = (3 if structure_gates else 1) * hidden_size
         self.weight_x = nn.Parameter(torch.empty(3 * hidden_size, input_size))
         self.bias_x = nn.Parameter(torch.empty(3 * hidden_size))
         self.weight_hrz = nn.Parameter(torch.empty(2 * hidden_size, hidden_size))
         self.weight_hh = nn.Parameter(torch.empty(hidden_size, hidden_size))
-        self.weight_s = nn.Parameter(torch.empty(hidden_size, structure_size))
-        self.bias_s = nn.Parameter(torch.empty(hidden_size))
+        self.weight_s = nn.Parameter(torch.empty(rows, structure_size))
+        self.bias_s = nn.Parameter(torch.empty(rows))
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -196,9 +202,10 @@ class MCGRULayer(nn.Module):
     def forward(self, x: torch.Tensor, structure: torch.Tensor) -> torch.Tensor:
         """`x` [T, B, I] (time-major), `structure` [B, structure_size] -> hidden states [T, B, H]."""
         hidden = self.hidden_size
-        s = nn.functional.linear(structure, self.weight_s, self.bias_s)  # eq. 4, [B, H]
-        zeros = s.new_zeros(s.shape[0], 2 * hidden)
-        bias = self.bias_x + torch.cat((zeros, s), dim=1)  # [B, 3H]: S enters the candidate only
+        s = nn.functional.linear(structure, self.weight_s, self.bias_s)  # eq. 4, [B, H] ([B, 3H]: gates too)
+        if not self.structure_gates:  # S enters the candidate only
+            s = torch.cat((s.new_zeros(s.shape[0], 2 * hidden), s), dim=1)
+        bias = self.bias_x + s  # [B, 3H]
         projection = nn.functional.linear(x, self.weight_x)  # all steps, [T, B, 3H]
         keep_for_backward = torch.is_grad_enabled() and any(
             t.requires_grad for t in (projection, bias, self.weight_hrz, self.weight_hh))
@@ -220,7 +227,8 @@ class MCGRU(nn.Module):
     """MC-GRU network (paper Fig. 3): stacked MC-GRU layers, then a linear head per time step.
 
     forward(ground_motion [B, T, input_size], structure [B, structure_size] (normalised mass,
-    stiffness)) -> displacement [B, T, output_size]. ``dropout`` acts between layers.
+    stiffness)) -> displacement [B, T, output_size]. ``dropout`` acts between layers;
+    ``structure_gates``: the structure enters the gates too (`MCGRULayer`; the paper: False).
     """
 
     def __init__(
@@ -231,13 +239,14 @@ class MCGRU(nn.Module):
         input_size: int = 1,
         structure_size: int = 2,
         output_size: int = 1,
+        structure_gates: bool = False,
     ):
         super().__init__()
         check_network(hidden_size=hidden_size, num_layers=num_layers, dropout=dropout,
                       input_size=input_size, structure_size=structure_size, output_size=output_size)
         self.input_size, self.structure_size = input_size, structure_size
         self.layers = nn.ModuleList(
-            MCGRULayer(input_size if i == 0 else hidden_size, hidden_size, structure_size)
+            MCGRULayer(input_size if i == 0 else hidden_size, hidden_size, structure_size, structure_gates)
             for i in range(num_layers)
         )
         self.dropout = nn.Dropout(dropout)

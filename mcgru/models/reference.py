@@ -13,7 +13,8 @@ def reference_forward(net: MCGRU, ground_motion: torch.Tensor, structure: torch.
     """``net``'s output computed by eq. 2-6 one time step at a time, with its weights unpacked from
     the layout `mcgru.models.mcgru.MCGRULayer` documents; autograd runs through every step.
 
-    ground_motion [B, T, I], structure [B, 2] (mass, stiffness) -> [B, T, output_size].
+    ground_motion [B, T, I], structure [B, 2] (mass, stiffness) -> [B, T, output_size]. With
+    ``structure_gates`` S has a part for each gate, S_r and S_z added inside eq. 2 and 3.
     """
     mass, stiffness = structure[:, 0:1], structure[:, 1:2]
     inputs = ground_motion  # [B, T, I]
@@ -29,9 +30,10 @@ def reference_forward(net: MCGRU, ground_motion: torch.Tensor, structure: torch.
         outputs = []
         for t in range(inputs.shape[1]):
             x = inputs[:, t]
-            r = torch.sigmoid(x @ W_xr.T + h @ W_hr.T + b_r)  # eq. 2
-            z = torch.sigmoid(x @ W_xz.T + h @ W_hz.T + b_z)  # eq. 3
             S = stiffness @ W_sh.T + mass @ W_mh.T + b_s  # eq. 4
+            S_r, S_z, S = S.chunk(3, dim=1) if layer.structure_gates else (0, 0, S)  # the option: gates too
+            r = torch.sigmoid(x @ W_xr.T + h @ W_hr.T + b_r + S_r)  # eq. 2
+            z = torch.sigmoid(x @ W_xz.T + h @ W_hz.T + b_z + S_z)  # eq. 3
             candidate = torch.tanh(x @ W_xh.T + (r * h) @ W_hh.T + S + b_h)  # eq. 5
             h = (1 - z) * h + z * candidate  # eq. 6
             outputs.append(h)
