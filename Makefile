@@ -4,18 +4,18 @@
 CASE    ?= linear
 MODEL   ?= mcgru
 PRESET  ?= paper
-# make tune: a study of TIMEOUT seconds (1 h, so that the study and a paper-scale training of its best
-# fit an afternoon on 2 cores; TIMEOUT=6900 for 1 h 55 min) by WORKERS processes,
-# its trials on the quick preset unless PRESET is given (TRIALS=N bounds the count too)
-TRIALS  ?=
-TIMEOUT ?= 3600
-WORKERS ?= 2
-TUNE_PRESET = $(if $(filter command line environment,$(origin PRESET)),$(PRESET),quick)
+# make tune: successive halving whose last rung is PRESET's own schedule (the paper's by default),
+# the case's rung ladder from configs/search_space.yaml unless RUNGS="8x5 4x15 3" is given, by
+# WORKERS processes of DEVICES each (default: 1 worker on every core); TIMEOUT=s stops it starting
+# trainings after that (default none: the ladder bounds it; tuning/README.md, "What a study costs")
+RUNGS   ?=
+TIMEOUT ?=
+WORKERS ?= 1
 DEVICES ?=
 STRATEGY ?=
-# make train TUNED=1: the tuned config that `make tune` with the same variables writes (the quick
-# study unless PRESET is given, so `make train CASE=column TUNED=1` trains its best at the paper
-# preset); TUNED=Q: of the study on preset Q
+# make train TUNED=1: the tuned config that `make tune` with the same variables writes (the study
+# on PRESET; the default's values, with a message, when the default won there); TUNED=Q: of the
+# study on preset Q
 TUNED   ?=
 SET     ?=
 RUNS    ?=
@@ -54,7 +54,7 @@ TEST_STAMP := $(VENV)/.installed-test
 
 TRAIN_FLAGS = --model $(MODEL) --preset $(PRESET) \
 	$(if $(DEVICES),--devices $(DEVICES)) $(if $(STRATEGY),--strategy $(STRATEGY)) \
-	$(if $(TUNED),--tuned $(if $(filter 1,$(TUNED)),$(TUNE_PRESET),$(TUNED))) $(foreach s,$(SET),--set $(s))
+	$(if $(TUNED),--tuned $(if $(filter 1,$(TUNED)),$(PRESET),$(TUNED))) $(foreach s,$(SET),--set $(s))
 
 .DEFAULT_GOAL := help
 .PHONY: help venv lint test test-long test-slow data train compare tune ui server bench gpu-check fragility clean
@@ -100,9 +100,9 @@ train: $(STAMP) ## train and log an MLflow run: make train CASE=column MODEL=mcg
 compare: $(STAMP) ## the paper's GRU/LSTM vs MC-GRU comparison: make compare CASE=bouc_wen (or RUNS="ID ID ..." of existing runs)
 	$(MCGRU) compare $(CASE) $(if $(RUNS),--runs $(RUNS),--preset $(PRESET))
 
-tune: $(STAMP) ## Optuna study, 2 workers for 1 h on the quick preset: make tune CASE=column [TIMEOUT=s TRIALS=n PRESET=]
-	$(MCGRU) tune $(CASE) --model $(MODEL) --preset $(TUNE_PRESET) $(if $(TRIALS),--trials $(TRIALS)) \
-		$(if $(TIMEOUT),--timeout $(TIMEOUT)) --workers $(WORKERS)
+tune: $(STAMP) ## Optuna successive halving up to the paper schedule (column: ~2 h on 2 cores): make tune CASE=column [RUNGS="8x5 4x15 3" TIMEOUT=s WORKERS= DEVICES= PRESET=]
+	$(MCGRU) tune $(CASE) --model $(MODEL) --preset $(PRESET) $(if $(RUNGS),--rungs $(RUNGS)) \
+		$(if $(TIMEOUT),--timeout $(TIMEOUT)) --workers $(WORKERS) $(if $(DEVICES),--devices $(DEVICES))
 
 ui: export UI_STORE := $(UI_STORE)
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:5000 over mcgru's store, or UI_STORE=sqlite:///... as train prints (UI_PORT=)

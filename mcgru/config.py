@@ -387,6 +387,11 @@ def load_config(case: str, model: str, preset: str = "paper", overrides: Iterabl
     return config
 
 
+TUNED_DEFAULT_WINS = "# The default wins at the target"
+"""The first line of a tuned config whose study found nothing better than the default there
+(`mcgru.tuning.results.write_tuned_config`); `mcgru train --tuned` says so."""
+
+
 def tuned_config(case: str, model: str, study_preset: str) -> Path:
     """The tuned config of the study of ``case`` x ``model`` on ``study_preset`` (`mcgru.platform.home.tuned_path`).
 

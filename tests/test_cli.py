@@ -42,7 +42,7 @@ def test_every_command_shows_its_own_arguments(command, capsys):
     assert exit.value.code == 0
     shown = capsys.readouterr().out
     assert shown.startswith(f"usage: mcgru {command} ")
-    flags = {"train": ["--max-epochs", "--tuned", "--print-config"], "tune": ["--storage", "--trials"],
+    flags = {"train": ["--max-epochs", "--tuned", "--print-config"], "tune": ["--storage", "--rungs"],
              "predict": ["--height", "--axial-ratio", "--mass", "--stiffness", "--input"],
              "simulate": ["--height", "--axial-ratio", "--mass", "--stiffness", "--input"],
              "compare": ["--runs", "--models"], "data": ["--scheduler"],
@@ -71,7 +71,7 @@ def test_tune_refuses_an_unknown_case_model_or_preset_naming_the_valid_ones(give
                                                                              capsys):
     storage = tmp_path / "optuna.db"
     with pytest.raises(SystemExit) as exit:
-        main(["tune", *given, "--trials", "1", "--storage", f"sqlite:///{storage}"])
+        main(["tune", *given, "--rungs", "1", "--storage", f"sqlite:///{storage}"])
     assert exit.value.code == 2
     error = capsys.readouterr().err.splitlines()[-1]
     assert f"invalid choice: {wrong}" in error and all(choice in error for choice in choices), error

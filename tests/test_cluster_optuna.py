@@ -1,5 +1,6 @@
 """Optuna across machines, on a real PostgreSQL server this module starts (tests/servers.py):
-independent `mcgru tune` processes share one study and its --trials budget; a process killed
+independent `mcgru tune` processes share one study and its ladder (--rungs 5: 5 configurations at
+the target); a process killed
 mid-trial loses that trial only (FAIL, its MLflow run FAILED) and a restarted one goes on; a
 study outlives a crash and restart of its PostgreSQL server; the budget holds when processes
 race for the last trials (SQLite and PostgreSQL)."""
@@ -33,7 +34,6 @@ SPACE = """
 defaults:
   objective: {metric: val/loss, direction: minimize}
   sampler: {seed: 3, n_startup_trials: 2}
-  pruner: {name: none}
   parameters:
     model.hidden_size: {type: int, low: 4, high: 12}
     model.num_layers: {type: int, low: 1, high: 2}
@@ -78,7 +78,7 @@ def _trials(storage, name: str) -> list[optuna.trial.FrozenTrial]:
 @pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
 def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial_only(
         postgres, tmp_path):
-    """Two `mcgru tune --trials 5` processes (as on two machines) on one PostgreSQL study; the
+    """Two `mcgru tune --rungs 5` processes (as on two machines) on one PostgreSQL study; the
     first is SIGKILLed while its trial runs and started again once that trial's heartbeat is
     stale: the study ends with exactly 5 trials, the killed one FAIL, no trial left running."""
     space = tmp_path / "space.yaml"
@@ -87,7 +87,7 @@ def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial
     build_dataset("linear", "smoke", data_dir=tmp_path / "data", progress=False)
     command = [
         sys.executable, "-m", "mcgru", "tune", "linear", "--model", "mcgru", "--preset", "smoke",
-        "--trials", "5", "--storage", postgres, "--study", "shared", "--search-space", str(space),
+        "--rungs", "5", "--storage", postgres, "--study", "shared", "--search-space", str(space),
         "--tuned-dir", str(tmp_path / "tuned"), "--heartbeat", str(HEARTBEAT_S),
         "--set", f"tracking.tracking_uri={tracking_uri}", "--set", f"data.data_dir={tmp_path / 'data'}",
     ]
@@ -124,7 +124,7 @@ def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial
 
     trials = _trials(postgres, "shared")
     states = {t.number: t.state.name for t in trials}
-    assert sorted(states) == [0, 1, 2, 3, 4]  # exactly --trials, over all three processes
+    assert sorted(states) == [0, 1, 2, 3, 4]  # exactly the ladder, over all three processes
     assert states[killed] == "FAIL"
     assert {state for n, state in states.items() if n != killed} <= {"COMPLETE"}  # no pruner
     assert len({t.user_attrs["worker"] for t in trials}) >= 2
@@ -139,7 +139,7 @@ def test_independent_processes_share_one_budget_and_a_killed_one_loses_its_trial
     assert children[killed].info.status == "FAILED"
     assert "heartbeat" in children[killed].data.tags["optuna.error"]
     assert all(children[n].info.status == "FINISHED" for n in states if n != killed)
-    print(f"\nPostgreSQL study: --trials 5 requested, {len(trials)} stored, states "
+    print(f"\nPostgreSQL study: --rungs 5 requested, {len(trials)} stored, states "
           f"{dict(sorted(state_counts(trials).items()))}, killed trial {killed}")
 
 
@@ -155,7 +155,7 @@ def test_a_study_on_a_credentialed_postgresql_url_leaves_its_password_nowhere(po
     space.write_text(SPACE)
     log = tmp_path / "tune.log"
     command = [
-        sys.executable, "-m", "mcgru", "tune", "linear", "--model", "mcgru", "--preset", "smoke", "--trials", "2",
+        sys.executable, "-m", "mcgru", "tune", "linear", "--model", "mcgru", "--preset", "smoke", "--rungs", "2",
         "--workers", "2", "--storage", postgres.replace("mcgru@", f"mcgru:{password}@"), "--study", "credentialed",
         "--search-space", str(space), "--tuned-dir", str(tmp_path / "tuned"),
         "--set", f"tracking.tracking_uri=sqlite:///{tmp_path}/mlruns/mlflow.db",
@@ -195,7 +195,7 @@ OUTAGE_S = 3 * HEARTBEAT_S + 2  # longer than the grace period: every heartbeat 
 
 @pytest.mark.long  # run by `make test-long` (CI runs it after `make test`)
 def test_a_study_of_two_processes_outlives_a_restart_of_its_postgresql_server(restartable, tmp_path):
-    """Two `mcgru tune --trials 4` processes on one PostgreSQL study; while a trial runs the
+    """Two `mcgru tune --rungs 4` processes on one PostgreSQL study; while a trial runs the
     server is SIGKILLed, left down for longer than the heartbeat's grace period, and started
     again on the same data folder and port: the processes wait for it and go on, the trials
     that ran through it complete, and the study ends with exactly 4 trials, none left RUNNING."""
@@ -205,7 +205,7 @@ def test_a_study_of_two_processes_outlives_a_restart_of_its_postgresql_server(re
     build_dataset("linear", "smoke", data_dir=tmp_path / "data", progress=False)
     command = [
         sys.executable, "-m", "mcgru", "tune", "linear", "--model", "mcgru", "--preset", "smoke",
-        "--trials", str(RESTART_TRIALS), "--storage", restartable.url, "--study", "restarted",
+        "--rungs", str(RESTART_TRIALS), "--storage", restartable.url, "--study", "restarted",
         "--search-space", str(space), "--tuned-dir", str(tmp_path / "tuned"),
         "--heartbeat", str(HEARTBEAT_S), "--storage-wait", "120",
         "--set", f"tracking.tracking_uri={tracking_uri}", "--set", f"data.data_dir={tmp_path / 'data'}",
@@ -237,10 +237,10 @@ def test_a_study_of_two_processes_outlives_a_restart_of_its_postgresql_server(re
 
     states = {t.number: t.state.name for t in trials}
     through = sorted(t.number for t in running)
-    print(f"\nPostgreSQL restart: 1 restart survived ({OUTAGE_S} s down), --trials {RESTART_TRIALS} "
+    print(f"\nPostgreSQL restart: 1 restart survived ({OUTAGE_S} s down), --rungs {RESTART_TRIALS} "
           f"requested, {len(trials)} stored, states {dict(sorted(state_counts(trials).items()))}, "
           f"trials running through the restart {through}")
-    assert sorted(states) == list(range(RESTART_TRIALS))  # exactly --trials, none added by a retry
+    assert sorted(states) == list(range(RESTART_TRIALS))  # exactly the ladder, none added by a retry
     assert set(states.values()) == {"COMPLETE"}  # no pruner: those running at the crash finished too
     assert len({t.user_attrs["worker"] for t in trials}) == 2
     log_of = {f"{socket.gethostname()}:{process.pid}": log for process, log in zip(processes, logs.values())}

@@ -31,6 +31,8 @@ def _train(args) -> int:
     from mcgru.training import train
 
     config = _common.config_of(args, args.model)
+    if args.tuned:
+        _say_if_the_default_won(args)
     if args.continue_finished and not args.resume:
         raise ValueError("--continue-finished needs --resume RUN_ID")
     if args.resume:
@@ -48,6 +50,18 @@ def _train(args) -> int:
         print(f"mcgru train: error: {err}", file=sys.stderr)
         return 1
     return _print_result(config, metrics) if metrics else 0  # {} on DDP ranks > 0
+
+
+def _say_if_the_default_won(args) -> None:
+    """Say so on stderr when the tuned config read is the default's (its study found nothing
+    better at the target)."""
+    from mcgru.config import TUNED_DEFAULT_WINS, tuned_config
+
+    path = tuned_config(args.case, args.model, args.preset if args.tuned is True else args.tuned)
+    first = path.read_text().partition("\n")[0]
+    if first.startswith(TUNED_DEFAULT_WINS):
+        print(f"mcgru train: {path}: the study's default beat every tuned configuration at its target "
+              f"({first.removeprefix('# ').rstrip('.')}); training the default", file=sys.stderr)
 
 
 def _print_result(config, metrics: dict) -> int:

@@ -12,32 +12,40 @@ from mcgru.models import MODEL_NAMES
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "tune",
-        description="Run trials of an Optuna study (created, or resumed when the --study name "
-        "exists in --storage) by --workers processes on this machine until the study holds "
-        "--trials trials or its --timeout is spent; writes the best parameters to "
+        description="Run a successive-halving Optuna study (created, or resumed when the --study name "
+        "exists in --storage) whose last rung is --preset's own schedule: many configurations on "
+        "few epochs, the best promoted to more, the finalists trained to the target, the default "
+        "among them; by --workers processes on this machine until the ladder ends or its --timeout "
+        "is spent. Writes the target's best parameters (or the default's, when it wins) to "
         "<tuned-dir>/<case>-<model>-<preset>.yaml for `mcgru train --tuned`. Processes on other machines "
-        "join with the same --storage (postgresql://...) and --study; --trials and --timeout "
+        "join with the same --storage (postgresql://...) and --study; the ladder and --timeout "
         "count the whole study, all of them together.",
     )
     parser.add_argument("case", choices=CASES)
     parser.add_argument("--model", required=True, choices=MODEL_NAMES)
-    parser.add_argument("--preset", default="paper", choices=PRESETS, help="data size and epochs (default: paper)")
+    parser.add_argument("--preset", default="paper", choices=PRESETS,
+                        help="the target: data size and schedule of the last rung (default: paper)")
     parser.add_argument(
-        "--trials", type=int,
-        help="the study's total number of trials, all states, over every process and machine "
-        "(a study holding that many runs none; raise it to add trials)",
+        "--rungs", nargs="+", metavar="RUNG",
+        help="the rung ladder, e.g. --rungs 8x5 4x15 3: CONFIGURATIONSxEPOCHS per rung, the last "
+        "(the target's schedule) CONFIGURATIONS only, the default among each rung's (default: the "
+        "search space's ladder for the case)",
     )
     parser.add_argument(
         "--timeout", metavar="SECONDS",
         help="the study's wall-clock budget (s), its deadline stored in the study and shared by "
         "every process that joins before it passes; started after it passed: a new budget. No "
-        "trial starts after it, none runs past it. With --trials: whichever is spent first",
+        "training starts after it; one that started runs its rung to the end (default: none, the "
+        "ladder bounds the study)",
     )
     parser.add_argument(
         "--min-trial-time", type=float, default=60.0, metavar="SECONDS",
         help="with --timeout: start no trial with less than this left (default 60)",
     )
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--devices", type=int,
+                        help="processes each training runs on (DDP, ddp_spawn; default: the cores shared "
+                        "out over the workers)")
     parser.add_argument(
         "--storage",
         help="Optuna RDB storage URL (default sqlite:///<home>/mlruns/optuna.db, the home being "
@@ -74,7 +82,7 @@ def register(subparsers) -> None:
     parser.set_defaults(handler=run)
 
 
-STOPPED_BY = {"trials": "the trial budget (--trials)", "time": "the time budget (--timeout)",
+STOPPED_BY = {"ladder": "the end of its rung ladder", "time": "the time budget (--timeout)",
               "crash": "worker processes that died"}
 
 
@@ -98,27 +106,29 @@ def run(args: argparse.Namespace) -> int:
     if args.summary:
         print(tuning.summary_table(study_name, args.storage, top=args.top))
         return 0
-    if args.trials is None and args.timeout is None:
-        raise ValueError("give --trials N, --timeout SECONDS or both "
-                         "(or --summary to print an existing study)")
     result = tuning.tune(
-        args.case, args.model, n_trials=args.trials, timeout_s=_seconds(args.timeout),
-        workers=args.workers, preset=args.preset, storage=args.storage, study_name=study_name,
+        args.case, args.model, rungs=args.rungs, timeout_s=_seconds(args.timeout),
+        workers=args.workers, devices=args.devices, preset=args.preset, storage=args.storage, study_name=study_name,
         overrides=args.overrides, search_space=args.search_space, tuned_dir=args.tuned_dir,
         heartbeat_s=args.heartbeat, min_trial_s=args.min_trial_time, storage_wait_s=args.storage_wait,
     )
     print(tuning.summary_table(result.study_name, args.storage, top=args.top))
     states = result.states
-    print(f"trials: {result.n_trials} run ({result.added_trials} during this call), "
-          f"{states.get('COMPLETE', 0)} complete, {states.get('PRUNED', 0)} pruned, "
-          f"{states.get('FAIL', 0)} failed; stopped by {STOPPED_BY[result.stopped_by]}"
-          + (f" (deadline {result.deadline})" if result.deadline else ""))
+    print(f"trainings: {result.n_trials} run ({result.added_trials} during this call), "
+          f"{states.get('COMPLETE', 0)} complete, {states.get('FAIL', 0)} failed; stopped by "
+          f"{STOPPED_BY[result.stopped_by]}" + (f" (deadline {result.deadline})" if result.deadline else ""))
+    if result.rank_transfer:
+        print("rank transfer to the target (Spearman's rho): "
+              + ", ".join(f"rung {rung} {rho:+.2f}" for rung, rho in result.rank_transfer.items()))
     print(f"MLflow parent run: {result.parent_run_id}")
     if result.crashed_workers:
         print(f"worker process(es) {result.crashed_workers} died; their errors are above")
     if result.tuned_path is None:
-        print("no trial completed: no tuned config written")
+        print("no trial completed at the target rung: no tuned config written")
         return 1
+    default = "none" if result.default_value is None else f"{result.default_value:.6g}"
+    print(f"at the target ({args.preset}): best {result.best_value:.6g}, default {default}; "
+          + ("the default wins, the tuned file keeps it" if result.default_wins else "the best beats the default"))
     print(f"best parameters: {result.tuned_path} "
           f"(use: mcgru train {args.case} --model {args.model} --preset {args.preset} --tuned, "
           f"or at another preset --tuned {args.preset})")

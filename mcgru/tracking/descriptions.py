@@ -187,6 +187,7 @@ def comparison_run(case: str, fixed_structure: str, structure: dict, models: lis
 def study_run(case: str, model: str, preset: str, study: str, metric: str, direction: str) -> str:
     """The description of an Optuna study's parent run."""
     return (f"**Optuna study `{study}`**: tunes {model} on case {case} (preset `{preset}`) to "
-            f"{direction} `{metric}` (unit: see the experiment's description). Each trial is a "
-            "child run (`<study>-trial-<n>`, tag `optuna.state`); the best trial keeps its "
-            "checkpoint; the tuned config is written to `<home>/tuned/<case>-<model>-<preset>.yaml`.")
+            f"{direction} `{metric}` (unit: see the experiment's description). Each trial is one "
+            "training at one rung of its successive halving, a child run (`<study>-trial-<n>`, tags "
+            "`optuna.state`, `optuna.rung`); the target rung's best keeps its checkpoint; the tuned config "
+            "is written to `<home>/tuned/<case>-<model>-<preset>.yaml`.")

@@ -1,17 +1,23 @@
-"""One trial: the config of its parameters, trained by `mcgru.training.train`, its run tagged."""
+"""One trial: one configuration trained at one rung of the ladder by `mcgru.training.train`, its
+run tagged.
+
+A trial is one training: trial 0 is the default at rung 0; a trial the sampler makes is a new
+configuration at rung 0 (user attributes ``rung`` 0, ``config`` its own number); a promoted
+configuration is a new, enqueued trial at the next rung (``rung``, ``config`` the number of its
+rung-0 trial). Every rung trains from scratch with ``trainer.max_epochs`` set to the rung's
+epochs, so each rung's value is that of a training a user can run as it is.
+"""
 
 from __future__ import annotations
 
 import os
 import socket
-import time
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import optuna
 import yaml
-from optuna_integration import PyTorchLightningPruningCallback
 
 from mcgru import training
 from mcgru.config import apply_overrides
@@ -33,7 +39,9 @@ class Job:
     config: dict[str, Any]  # the trials' base config (`Config.to_dict` of load_config with `overrides`)
     parent_run_id: str
     threads: int  # torch threads per worker
-    n_trials: int | None  # the study's total (every process, every machine, all states); None: no limit
+    rung_epochs: tuple[int, ...]  # each rung's epochs, lowest first; the last: the target's max_epochs
+    rung_configs: tuple[int, ...]  # each rung's configurations (the default's among them)
+    n_trials: int  # trials the storage creates from the sampler: the default's rungs + rung 0's others
     deadline: float | None  # the study's time budget's end (Unix time, s); None: no limit
     min_trial_s: float  # no trial starts with less than this left before `deadline` (s)
     heartbeat_s: int  # heartbeat interval of running trials (s)
@@ -50,18 +58,6 @@ def config_value(value: Any) -> str:
     return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
 
 
-def trial_max_time(max_time: str | None, seconds_left: float) -> str:
-    """`trainer.max_time` (DD:HH:MM:SS) of a trial with `seconds_left` (s) before the deadline:
-    the smaller of that and the config's `max_time` (None: no limit of its own)."""
-    left = max(0, int(seconds_left))
-    if max_time is not None:
-        days, hours, minutes, seconds = (int(part) for part in max_time.split(":"))
-        left = min(left, ((days * 24 + hours) * 60 + minutes) * 60 + seconds)
-    days, left = divmod(left, 86400)
-    hours, left = divmod(left, 3600)
-    return f"{days:02d}:{hours:02d}:{left // 60:02d}:{left % 60:02d}"
-
-
 class Objective:
     """Train one trial's config and return the study's metric; tag its MLflow child run."""
 
@@ -73,20 +69,17 @@ class Objective:
         job, space = self.job, self.space
         run_name = trial_run_name(job.study_name, trial.number)
         trial.set_user_attr("worker", worker_name())
+        if "rung" not in trial.user_attrs:  # made by the sampler: a new configuration at rung 0
+            trial.set_user_attr("rung", 0)
+            trial.set_user_attr("config", trial.number)
+        rung = trial.user_attrs["rung"]
         params = {key: suggest(trial, key, dist) for key, dist in space.parameters.items()}
         state, error, value = "FAIL", None, None
         try:
             settings = [f"{k}={config_value(v)}" for k, v in params.items()]
-            if job.deadline is not None:  # the fit stops at the deadline; its best epoch is tested
-                max_time = trial_max_time(job.config["trainer"]["max_time"], job.deadline - time.time())
-                settings.append(f"trainer.max_time={config_value(max_time)}")
+            settings.append(f"trainer.max_epochs={job.rung_epochs[rung]}")  # the rung's schedule
             config = apply_overrides(job.config, settings)
-            metrics = training.train(
-                config,
-                extra_callbacks=[PyTorchLightningPruningCallback(trial, monitor=space.metric)],
-                parent_run_id=job.parent_run_id,
-                run_name=run_name,
-            )
+            metrics = training.train(config, parent_run_id=job.parent_run_id, run_name=run_name)
             if space.metric not in metrics:
                 raise ValueError(
                     f"train() returned no metric {space.metric!r}; it returned {sorted(metrics)}"
@@ -96,13 +89,11 @@ class Objective:
                 raise ValueError(f"{space.metric} is {value}")
             state = "COMPLETE"
             return value
-        except optuna.TrialPruned:
-            state = "PRUNED"
-            raise
         except Exception as err:
             error = f"{type(err).__name__}: {err}"
             trial.set_user_attr("error", error)
             raise
         finally:
-            run_id = tag_child_run(job, trial.number, params, state, error, value)
+            run_id = tag_child_run(job, trial.number, params, state, error, value,
+                                   rung=rung, epochs=job.rung_epochs[rung])
             trial.set_user_attr("mlflow_run_id", run_id)

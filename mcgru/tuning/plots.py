@@ -1,5 +1,6 @@
-"""The study's plots (optimisation history, parameter importances, parallel coordinates), and
-its history and importances as data."""
+"""The study's plots (optimisation history of every training; parameter importances and parallel
+coordinates of rung 0, where every configuration trained at one fidelity), and its history and
+importances as data."""
 
 from __future__ import annotations
 
@@ -17,29 +18,39 @@ from optuna.visualization import matplotlib as optuna_plots
 _log = logging.getLogger("mcgru.tuning")
 
 
+def first_rung(study: optuna.Study) -> optuna.Study:
+    """An in-memory study of `study`'s completed rung-0 trials (one fidelity, every configuration)."""
+    rung0 = optuna.create_study(direction=study.direction)
+    rung0.add_trials([t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+                      if t.user_attrs.get("rung") == 0])
+    return rung0
+
+
 def log_plots(study: optuna.Study, client, run_id: str) -> list[str]:
-    """Optimisation history, parameter importances, parallel coordinates as PNG artifacts.
+    """Optimisation history (every training), parameter importances and parallel coordinates
+    (rung 0) as PNG artifacts.
 
     Returns the artifact paths logged; a plot the study cannot support yet is skipped.
     """
-    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    rung0 = first_rung(study)
+    complete = rung0.get_trials(deepcopy=False)
     varying = [
         name for name in {n for t in complete for n in t.params}
         if len({repr(t.params.get(name)) for t in complete}) > 1
     ]
     plots = {}
-    if complete:
-        plots["optimization_history"] = optuna_plots.plot_optimization_history
+    if study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+        plots["optimization_history"] = (optuna_plots.plot_optimization_history, study)
     if len(complete) >= 2 and varying:
-        plots["param_importances"] = optuna_plots.plot_param_importances
-        plots["parallel_coordinate"] = optuna_plots.plot_parallel_coordinate
+        plots["param_importances"] = (optuna_plots.plot_param_importances, rung0)
+        plots["parallel_coordinate"] = (optuna_plots.plot_parallel_coordinate, rung0)
     else:
-        _log.info("importance and parallel-coordinate plots need 2 completed trials that differ")
+        _log.info("importance and parallel-coordinate plots need 2 completed rung-0 trials that differ")
     logged = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        for name, plot in plots.items():
-            axes = plot(study)
+        for name, (plot, of) in plots.items():
+            axes = plot(of)
             figure = np.ravel(axes)[0].figure
             figure.set_size_inches(9, 5.5)
             figure.tight_layout()
@@ -50,23 +61,25 @@ def log_plots(study: optuna.Study, client, run_id: str) -> list[str]:
 
 
 def log_history(study: optuna.Study, client, run_id: str) -> None:
-    """Every trial as a row of `trials.csv` (number, state, value, parameters, epochs reported,
-    start, duration s) and, with 2 completed trials that differ, each parameter's importance
+    """Every trial as a row of `trials.csv` (number, state, rung, config, value, parameters, start,
+    duration s) and, with 2 completed rung-0 trials that differ, each parameter's importance there
     (Optuna's fANOVA) as metric `optuna.importance.<key>`."""
     frame = study.trials_dataframe(attrs=("number", "state", "value", "params", "datetime_start", "duration"))
-    frame["epochs"] = [len(t.intermediate_values) for t in study.trials]
+    frame.insert(2, "rung", [t.user_attrs.get("rung") for t in study.trials])
+    frame.insert(3, "config", [t.user_attrs.get("config") for t in study.trials])
     if "duration" in frame:
         frame["duration"] = frame["duration"].dt.total_seconds()
     with tempfile.TemporaryDirectory() as tmp:
         frame.to_csv(Path(tmp) / "trials.csv", index=False)
         client.log_artifact(run_id, str(Path(tmp) / "trials.csv"))
-    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    rung0 = first_rung(study)
+    complete = rung0.get_trials(deepcopy=False)
     if len(complete) < 2 or len({repr(t.params) for t in complete}) < 2:
         return
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         try:
-            importances = optuna.importance.get_param_importances(study)
+            importances = optuna.importance.get_param_importances(rung0)
         except (RuntimeError, ValueError) as err:  # e.g. every completed trial alike in a parameter
             _log.info("no parameter importances: %s", err)
             return

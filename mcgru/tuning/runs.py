@@ -1,5 +1,5 @@
 """The study's MLflow runs: a parent per study and tracking store, a child per trial with its
-Optuna state, the best trial's checkpoint kept."""
+Optuna state and rung, the best trial's checkpoint kept."""
 
 from __future__ import annotations
 
@@ -25,16 +25,16 @@ def trial_run_name(study_name: str, number: int) -> str:
     return f"{study_name}-trial-{number}"
 
 
-RUN_STATUS = {"COMPLETE": "FINISHED", "PRUNED": "KILLED", "FAIL": "FAILED"}
+RUN_STATUS = {"COMPLETE": "FINISHED", "FAIL": "FAILED"}
 
 
 def tag_child_run(
     job, number: int, params: dict[str, Any], state: str, error: str | None,
-    value: float | None,
+    value: float | None, *, rung: int | None = None, epochs: int | None = None,
 ) -> str:
-    """Give trial `number`'s child run its Optuna state (the run that `train` started, or a new
-    one when the trial failed before that) and remove its local Lightning checkpoint folder;
-    returns the run's id."""
+    """Give trial `number`'s child run its Optuna state and rung (tags `optuna.rung`,
+    `optuna.epochs`; the run that `train` started, or a new one when the trial failed before
+    that) and remove its local Lightning checkpoint folder; returns the run's id."""
     tracking_section = TrackingConfig(**job.config["tracking"])
     store = tracking.Store.from_config(tracking_section)
     client = store.client()
@@ -64,6 +64,9 @@ def tag_child_run(
     client.set_tag(run_id, "optuna.study", job.study_name)
     client.set_tag(run_id, "optuna.trial", str(number))
     client.set_tag(run_id, "optuna.state", state)
+    if rung is not None:
+        client.set_tag(run_id, "optuna.rung", str(rung))
+        client.set_tag(run_id, "optuna.epochs", str(epochs))
     if error is not None:
         client.set_tag(run_id, "optuna.error", error[:5000])
     if value is not None:
@@ -79,7 +82,9 @@ def mark_stale_trial(job, study: optuna.Study, trial: optuna.trial.FrozenTrial) 
     error = (f"no heartbeat from {worker} within the grace period: its process was killed or "
              "its machine lost")
     try:
-        tag_child_run(job, trial.number, dict(trial.params), "FAIL", error, None)
+        rung = trial.user_attrs.get("rung")
+        tag_child_run(job, trial.number, dict(trial.params), "FAIL", error, None, rung=rung,
+                      epochs=None if rung is None else job.rung_epochs[rung])
     except Exception as err:  # the study goes on; the run stays as it was
         _log.warning("could not mark the MLflow run of stale trial %d: %s", trial.number, err)
 
@@ -113,20 +118,13 @@ def _parent_run(study: optuna.Study, config: Config, tags: dict[str, str]) -> st
     return run_id
 
 
-def keep_best_checkpoint(study: optuna.Study, client) -> None:
-    """Delete the `checkpoint/` artifacts of every completed trial's run but the best one's."""
-    best = best_trial(study)
+def keep_best_checkpoint(study: optuna.Study, best: optuna.trial.FrozenTrial, client) -> None:
+    """Delete the `checkpoint/` artifacts of every completed trial's run but `best`'s."""
     folder = Path(tracking.CHECKPOINT_ARTIFACT).parent.as_posix()
     for trial in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
         run_id = trial.user_attrs.get("mlflow_run_id")
         if trial.number != best.number and run_id is not None:
             tracking.delete_artifacts(client, run_id, folder)
-
-
-def best_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
-    if not study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
-        return None
-    return study.best_trial
 
 
 def study_tags(study: optuna.Study, storage: str) -> dict[str, str]:

@@ -1,8 +1,10 @@
 """The search-space language of `configs/search_space.yaml`: per model, training-config keys ->
-Optuna distributions, and the study's objective, sampler and pruner settings."""
+Optuna distributions, the study's objective and sampler settings; per case, the rung ladder of
+its successive halving (`Rung`) and the measured cost of an epoch."""
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -14,9 +16,67 @@ from optuna.distributions import BaseDistribution, CategoricalDistribution, Floa
 from mcgru.config import merge
 from mcgru.platform import resources
 
-PRUNERS = ("median", "hyperband", "none")
 DIRECTIONS = ("minimize", "maximize")
 PARAMETER_TYPES = ("int", "float", "categorical")
+
+
+@dataclass(frozen=True)
+class Rung:
+    """One rung of successive halving: `configs` configurations (the default's among them), each
+    trained from scratch for `epochs` epochs (its cosine compressed to them: `trainer.max_epochs`
+    is the schedule's length); `epochs` None: the target preset's own `trainer.max_epochs`."""
+
+    configs: int
+    epochs: int | None = None
+
+    def text(self) -> str:
+        return f"{self.configs}" if self.epochs is None else f"{self.configs}x{self.epochs}"
+
+
+def parse_rungs(items) -> tuple[Rung, ...]:
+    """``["8x5", "4x15", "3"]`` (the CLI's ``--rungs``) or YAML ``[{configs: 8, epochs: 5}, ...]``
+    as rungs; `ValueError` in one line for an entry of neither form."""
+    rungs = []
+    for item in items:
+        if isinstance(item, dict) and set(item) <= {"configs", "epochs"} and "configs" in item:
+            configs, epochs = item["configs"], item.get("epochs")
+        elif isinstance(item, str) and re.fullmatch(r"\d+(x\d+)?", item):
+            configs, _, epochs = item.partition("x")
+            configs, epochs = int(configs), int(epochs) if epochs else None
+        else:
+            raise ValueError(f"rung {item!r}: give CONFIGSxEPOCHS (e.g. 8x5) or CONFIGS for the target rung "
+                             "(YAML: {configs: 8, epochs: 5} or {configs: 3})")
+        if not (isinstance(configs, int) and (epochs is None or isinstance(epochs, int))):
+            raise ValueError(f"rung {item!r}: configs and epochs must be whole numbers")
+        rungs.append(Rung(configs, epochs))
+    return tuple(rungs)
+
+
+def ladder_text(rungs) -> str:
+    return " ".join(rung.text() for rung in rungs)
+
+
+def check_ladder(rungs: tuple[Rung, ...], target_epochs: int, check_val_every: int) -> None:
+    """`ValueError` in one line unless `rungs` is a ladder that ends at the target: at least one
+    rung, configurations >= 1 and not growing, every rung but the last on fewer epochs than the
+    next (each at least one validation, `check_val_every` epochs) and the last on the target's
+    `target_epochs` (its epochs left out or equal to them)."""
+    head = f"rung ladder {ladder_text(rungs) or '(empty)'!r}"
+    if not rungs:
+        raise ValueError(f"{head}: needs at least the target rung (e.g. '3')")
+    if rungs[-1].epochs not in (None, target_epochs):
+        raise ValueError(f"{head}: the last rung is the target, {target_epochs} epochs (trainer.max_epochs); "
+                         f"leave its epochs out, got {rungs[-1].epochs}")
+    counts = [rung.configs for rung in rungs]
+    if min(counts) < 1 or any(later > earlier for earlier, later in zip(counts, counts[1:])):
+        raise ValueError(f"{head}: configurations per rung must be >= 1 and not grow, got {counts}")
+    epochs = [rung.epochs for rung in rungs[:-1]] + [target_epochs]
+    if any(e is None for e in epochs) or any(later <= earlier for earlier, later in zip(epochs, epochs[1:])):
+        raise ValueError(f"{head}: epochs must grow rung by rung up to the target's {target_epochs}, "
+                         f"got {epochs}")
+    if epochs[0] < check_val_every:
+        raise ValueError(f"{head}: its first rung's {epochs[0]} epochs hold no validation "
+                         f"(trainer.check_val_every_n_epoch = {check_val_every})")
 
 
 @dataclass(frozen=True)
@@ -29,7 +89,8 @@ class SearchSpace:
     direction: str
     seed: int
     n_startup_trials: int
-    pruner: dict[str, Any]
+    rungs: tuple[Rung, ...]  # the ladder, lowest rung first; the last is the target's own schedule
+    epoch_s: float | None  # s per epoch of the case's recipe at the paper preset on the measuring machine
     source: str  # the YAML text it came from (logged with the study)
 
 
@@ -59,8 +120,9 @@ def _distribution(key: str, spec: Any) -> BaseDistribution:
         raise ValueError(f"search space parameter {key!r}: {err}") from err
 
 
-def load_search_space(model: str, path: str | Path | None = None) -> SearchSpace:
-    """Read `model`'s section of a search-space YAML (default `tuning/search_space.yaml`).
+def load_search_space(model: str, path: str | Path | None = None, case: str | None = None) -> SearchSpace:
+    """Read `model`'s section of a search-space YAML (default `configs/search_space.yaml`), merged
+    over its `defaults` and under `case`'s section of `cases` (its rungs, epoch cost, parameters).
 
     Raises `ValueError` naming the bad entry and the valid choices.
     """
@@ -77,13 +139,12 @@ def load_search_space(model: str, path: str | Path | None = None) -> SearchSpace
             f"model {model!r} has no section in search space {str(path)!r}; "
             f"valid: {sorted(models)}"
         )
-    settings = merge(document.get("defaults") or {}, models[model] or {})
-    unknown = set(settings) - {"objective", "sampler", "pruner", "parameters"}
+    cases = document.get("cases") or {}
+    settings = merge(merge(document.get("defaults") or {}, models[model] or {}), cases.get(case) or {})
+    valid = ["epoch_s", "objective", "parameters", "rungs", "sampler"]
+    unknown = set(settings) - set(valid)
     if unknown:
-        raise ValueError(
-            f"search space {str(path)!r}: unknown section(s) {sorted(unknown)}; "
-            "valid: ['objective', 'parameters', 'pruner', 'sampler']"
-        )
+        raise ValueError(f"search space {str(path)!r}: unknown section(s) {sorted(unknown)}; valid: {valid}")
     parameters = {k: _distribution(k, v) for k, v in (settings.get("parameters") or {}).items()}
     if not parameters:
         raise ValueError(f"search space {str(path)!r}: model {model!r} has no parameters")
@@ -91,9 +152,6 @@ def load_search_space(model: str, path: str | Path | None = None) -> SearchSpace
     direction = objective.get("direction", "minimize")
     if direction not in DIRECTIONS:
         raise ValueError(f"objective.direction {direction!r}; valid: {list(DIRECTIONS)}")
-    pruner = dict(settings.get("pruner") or {"name": "none"})
-    if pruner.get("name") not in PRUNERS:
-        raise ValueError(f"pruner.name {pruner.get('name')!r}; valid: {list(PRUNERS)}")
     sampler = settings.get("sampler") or {}
     return SearchSpace(
         model=model,
@@ -102,7 +160,8 @@ def load_search_space(model: str, path: str | Path | None = None) -> SearchSpace
         direction=direction,
         seed=int(sampler.get("seed", 0)),
         n_startup_trials=int(sampler.get("n_startup_trials", 10)),
-        pruner=pruner,
+        rungs=parse_rungs(settings.get("rungs") or [{"configs": 1}]),
+        epoch_s=settings.get("epoch_s"),
         source=text,
     )
 
@@ -117,17 +176,3 @@ def suggest(trial: optuna.Trial, key: str, distribution: BaseDistribution) -> An
             key, distribution.low, distribution.high, step=distribution.step, log=distribution.log
         )
     return trial.suggest_categorical(key, distribution.choices)
-
-
-def make_pruner(settings: dict[str, Any], max_epochs: int) -> optuna.pruners.BasePruner:
-    options = {k: v for k, v in settings.items() if k != "name"}
-    try:
-        if settings["name"] == "median":
-            return optuna.pruners.MedianPruner(**options)
-        if settings["name"] == "hyperband":
-            return optuna.pruners.HyperbandPruner(
-                **{"min_resource": 1, "max_resource": max_epochs, **options}
-            )
-    except TypeError as err:
-        raise ValueError(f"pruner {settings['name']!r}: {err}") from err
-    return optuna.pruners.NopPruner()

@@ -1,9 +1,10 @@
 """Optuna storages: the default SQLite file, or a PostgreSQL server that processes on several
 machines share; a study-wide trial budget and time budget enforced by the storage itself.
 
-`--trials N` is the study's total: every process of every machine, all states (COMPLETE,
-PRUNED, FAIL, and the RUNNING and WAITING ones that will end in one of those). A trial is
-created only under a lock that the storage's users share, after counting the study's trials
+`budget` is the number of trials the study may create from its sampler: the default's queued
+trials and rung 0's other configurations (`mcgru.tuning.study`), over every process of every
+machine, all states (COMPLETE, FAIL, and the RUNNING and WAITING ones that will end in one of
+those). A trial is created only under a lock that the storage's users share, after counting the study's trials
 there (`StudyStorage._create_new_trial`), so no two processes can both take the last slot:
 
 * SQLite (one machine): the file lock ``<db>.trials.lock`` next to the database;
@@ -73,8 +74,8 @@ _log = logging.getLogger("mcgru.tuning")
 
 
 class TrialBudgetSpent(Exception):
-    """The study holds its `--trials` trials, or its time budget is spent: this process
-    starts no more."""
+    """The study holds its budget of trials (its rung 0 is full), or its time budget is spent:
+    this process creates no more."""
 
 
 def time_budget_spent(deadline: float, min_trial_s: float) -> bool:
