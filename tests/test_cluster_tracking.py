@@ -28,7 +28,6 @@ SPACE = """
 defaults:
   objective: {metric: val/loss, direction: minimize}
   sampler: {seed: 5, n_startup_trials: 2}
-  pruner: {name: none}
   parameters:
     model.hidden_size: {type: int, low: 4, high: 12}
 models:
@@ -138,7 +137,7 @@ def test_a_two_worker_tuning_smoke_logs_its_trials_over_http(server, data_dir, t
     space = tmp_path / "space.yaml"
     space.write_text(SPACE)
     assert main([
-        "tune", "linear", "--model", "mcgru", "--preset", "smoke", "--trials", "2", "--workers", "2",
+        "tune", "linear", "--model", "mcgru", "--preset", "smoke", "--rungs", "2", "--workers", "2",
         "--storage", f"sqlite:///{tmp_path}/optuna.db", "--study", "http", "--search-space", str(space),
         "--tuned-dir", str(tmp_path / "tuned"), "--set", f"tracking.tracking_uri={url}",
         "--set", f"data.data_dir={data_dir}", "--set", f"tracking.checkpoint_dir={tmp_path / 'ckpt'}",
