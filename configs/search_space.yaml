@@ -49,14 +49,14 @@ models:
 # cores) trains the default and 2 other configurations to the full paper schedule; costs in
 # tuning/README.md ("What a study costs").
 cases:
-  # 120 epochs ~28 min: 8 x 5 + 4 x 15 + 3 x 120 = 460 epochs ~ 107 min + ~15 trainings' start
-  # and test. No configuration costs more per epoch than the default (64 x 2, batch 32), so that
-  # the 3 finalists fit: hidden <= 64, layers <= 2, batch >= 32.
+  # 120 epochs ~28 min: 8 x 3 + 4 x 10 + 3 x 120 = 424 epochs ~ 99 min + ~15 trainings' start
+  # and test (~40 s each), within 2 h. No configuration costs more per epoch than the default
+  # (64 x 2, batch 32), so that the 3 finalists fit: hidden <= 64, layers <= 2, batch >= 32.
   column:
     epoch_s: 14
     rungs:
-      - {configs: 8, epochs: 5}
-      - {configs: 4, epochs: 15}
+      - {configs: 8, epochs: 3}
+      - {configs: 4, epochs: 10}
       - {configs: 3}
     parameters:
       model.hidden_size: {type: int, low: 32, high: 64, log: true}
