@@ -252,7 +252,7 @@ def test_default_search_space_covers_every_model_and_each_cases_ladder_reaches_t
             check_ladder(space.rungs, config.trainer.max_epochs, config.trainer.check_val_every_n_epoch)
             assert space.rungs[-1].configs >= 3 and space.epoch_s > 0  # the default and 2 others at the target
     column = tuning.load_search_space("mcgru", case="column")
-    assert [(r.configs, r.epochs) for r in column.rungs] == [(8, 5), (4, 15), (3, None)]
+    assert [(r.configs, r.epochs) for r in column.rungs] == [(8, 3), (4, 10), (3, None)]
     assert column.parameters["model.hidden_size"].high == 64  # no finalist costs more than the default
 
 
