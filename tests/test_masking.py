@@ -100,7 +100,8 @@ def test_the_ui_address_carries_no_credentials_and_the_hint_masks_them(tmp_path)
 
 def test_an_error_naming_a_credentialed_storage_is_masked(tmp_path, capsys):
     code = main(["tune", "linear", "--model", "mcgru", "--preset", "smoke", "--rungs", "1", "--devices", "1",
-                 "--storage", f"mysql://root:{SECRET}@db-host/optuna", "--set", f"tracking.tracking_uri={SERVER}"])
+                 "--storage", f"mysql://root:{SECRET}@db-host/optuna", "--set", f"tracking.tracking_uri={SERVER}",
+                 "--set", "model.hidden_size=32", "--set", "data.batch_size=32"])  # a default inside the space
     error = capsys.readouterr().err
     assert code == 2 and "mysql is not supported" in error, error
     assert SECRET not in error and "root:***@db-host" in error

@@ -84,8 +84,8 @@ def summary_table(study_name: str, storage: str | None = None, top: int = 10) ->
     for trial in trials[:top]:
         duration = trial.duration.total_seconds() if trial.duration is not None else None
         value = trial.value * factor if trial.value is not None else float("nan")
-        row = {"trial": trial.number, "state": trial.state.name, "rung": trial.user_attrs.get("rung"),
-               "config": trial.user_attrs.get("config"), column: value}
+        row = {"trial": trial.number, "state": trial.state.name, "rung": trial.user_attrs.get("rung", 0),
+               "config": trial.user_attrs.get("config", trial.number), column: value}  # unattributed: rung 0, its own
         row.update({name.rsplit(".", 1)[-1]: trial.params.get(name) for name in names})
         row["duration_s"] = None if duration is None else round(duration, 1)
         row["error"] = trial.user_attrs.get("error", "")[:80]
