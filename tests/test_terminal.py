@@ -117,7 +117,8 @@ def test_the_tuning_summary_gives_the_studys_metric_its_unit(tmp_path):
     study.add_trial(optuna.trial.create_trial(params={"model.hidden_size": 8},
                                               distributions={"model.hidden_size": size}, value=0.0123))
     head, columns, row = tuning.summary_table("units", storage).splitlines()
-    assert "val/mae (mm)" in columns and row.split()[:5] == ["0", "COMPLETE", "0", "0", "12.3"]  # rung 0, its own config
+    # an unattributed trial: rung 0, its own configuration
+    assert "val/mae (mm)" in columns and row.split()[:5] == ["0", "COMPLETE", "0", "0", "12.3"]
 
 
 def test_make_ui_serves_the_store_it_is_given(comparison, monkeypatch, capsys):
