@@ -27,6 +27,7 @@ from mcgru.cli import main
 from mcgru.config import TUNED_DEFAULT_WINS, flatten
 from mcgru.models import MODELS
 from mcgru.tracking import descriptions
+from mcgru.tuning.plots import log_history
 from mcgru.tuning.results import state_counts, write_tuned_config
 from mcgru.tuning.space import check_ladder
 
@@ -426,3 +427,19 @@ def test_a_bad_time_budget_is_refused_in_one_line_before_the_storage_exists(
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and err.startswith("mcgru tune: error:") and flag in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["space.yaml"]
+
+
+def test_the_history_of_a_study_stopped_with_trials_queued_gives_them_no_duration(tmp_path):
+    """A deadline can stop a ladder whose next rung is queued and none of it run: every duration
+    is then missing, and trials.csv still says each trial's state, with an empty duration."""
+    study = optuna.create_study()
+    study.enqueue_trial({"model.hidden_size": 8}, user_attrs={"rung": 1, "config": 0})
+
+    class Client:  # what log_history asks of MlflowClient: one artifact kept
+        def log_artifact(self, run_id, path):
+            self.table = pd.read_csv(path)
+
+    client = Client()
+    log_history(study, client, "run")
+    assert client.table["state"].tolist() == ["WAITING"] and client.table["duration"].isna().all()
+    assert client.table["rung"].tolist() == [1]

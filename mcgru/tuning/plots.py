@@ -12,6 +12,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 import optuna
+import pandas as pd
 from optuna.trial import TrialState
 from optuna.visualization import matplotlib as optuna_plots
 
@@ -67,8 +68,8 @@ def log_history(study: optuna.Study, client, run_id: str) -> None:
     frame = study.trials_dataframe(attrs=("number", "state", "value", "params", "datetime_start", "duration"))
     frame.insert(2, "rung", [t.user_attrs.get("rung") for t in study.trials])
     frame.insert(3, "config", [t.user_attrs.get("config") for t in study.trials])
-    if "duration" in frame:
-        frame["duration"] = frame["duration"].dt.total_seconds()
+    if "duration" in frame:  # None for a trial queued but not run (a deadline stopped the ladder)
+        frame["duration"] = pd.to_timedelta(frame["duration"]).dt.total_seconds()
     with tempfile.TemporaryDirectory() as tmp:
         frame.to_csv(Path(tmp) / "trials.csv", index=False)
         client.log_artifact(run_id, str(Path(tmp) / "trials.csv"))
