@@ -21,11 +21,19 @@ DEFAULT_CONFIG = 0  # the config number of the default: the study's trial 0
 UNFINISHED = (TrialState.RUNNING, TrialState.WAITING)
 
 
+def rung_of(trial: FrozenTrial) -> int:
+    """The rung of ``trial`` (a trial the sampler made that has no attributes yet: rung 0)."""
+    return trial.user_attrs.get("rung", 0)
+
+
+def config_of(trial: FrozenTrial) -> int:
+    """The configuration of ``trial`` (a trial without attributes yet: its own number)."""
+    return trial.user_attrs.get("config", trial.number)
+
+
 def at_rung(trials: list[FrozenTrial], rung: int, states=(TrialState.COMPLETE,)) -> dict[int, FrozenTrial]:
-    """Config -> its trial at `rung` among `trials` in `states` (a trial the sampler made that
-    has no attributes yet: rung 0, its own configuration)."""
-    return {t.user_attrs.get("config", t.number): t for t in trials
-            if t.user_attrs.get("rung", 0) == rung and t.state in states}
+    """Config -> its trial at `rung` among `trials` in `states` (`rung_of`, `config_of`)."""
+    return {config_of(t): t for t in trials if rung_of(t) == rung and t.state in states}
 
 
 def _filled(study: optuna.Study, trials: list[FrozenTrial], configs: tuple[int, ...], rung: int) -> bool:

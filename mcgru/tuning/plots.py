@@ -16,6 +16,8 @@ import pandas as pd
 from optuna.trial import TrialState
 from optuna.visualization import matplotlib as optuna_plots
 
+from mcgru.tuning.ladder import config_of, rung_of
+
 _log = logging.getLogger("mcgru.tuning")
 
 
@@ -23,7 +25,7 @@ def first_rung(study: optuna.Study) -> optuna.Study:
     """An in-memory study of `study`'s completed rung-0 trials (one fidelity, every configuration)."""
     rung0 = optuna.create_study(direction=study.direction)
     rung0.add_trials([t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-                      if t.user_attrs.get("rung") == 0])
+                      if rung_of(t) == 0])
     return rung0
 
 
@@ -66,8 +68,8 @@ def log_history(study: optuna.Study, client, run_id: str) -> None:
     duration s) and, with 2 completed rung-0 trials that differ, each parameter's importance there
     (Optuna's fANOVA) as metric `optuna.importance.<key>`."""
     frame = study.trials_dataframe(attrs=("number", "state", "value", "params", "datetime_start", "duration"))
-    frame.insert(2, "rung", [t.user_attrs.get("rung") for t in study.trials])
-    frame.insert(3, "config", [t.user_attrs.get("config") for t in study.trials])
+    frame.insert(2, "rung", [rung_of(t) for t in study.trials])
+    frame.insert(3, "config", [config_of(t) for t in study.trials])
     if "duration" in frame:  # None for a trial queued but not run (a deadline stopped the ladder)
         frame["duration"] = pd.to_timedelta(frame["duration"]).dt.total_seconds()
     with tempfile.TemporaryDirectory() as tmp:

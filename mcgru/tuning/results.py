@@ -14,7 +14,7 @@ from optuna.trial import FrozenTrial
 
 from mcgru.config import TUNED_DEFAULT_WINS, merge, nest
 from mcgru.platform import masking
-from mcgru.tuning.ladder import DEFAULT_CONFIG
+from mcgru.tuning.ladder import DEFAULT_CONFIG, config_of, rung_of
 from mcgru.tuning.storage import default_storage, load_study
 
 
@@ -68,7 +68,7 @@ def summary_table(study_name: str, storage: str | None = None, top: int = 10) ->
     sign = 1.0 if study.direction == optuna.study.StudyDirection.MINIMIZE else -1.0
     trials = sorted(
         trials,
-        key=lambda t: (STATE_ORDER[t.state.name], -t.user_attrs.get("rung", 0),
+        key=lambda t: (STATE_ORDER[t.state.name], -rung_of(t),
                        sign * t.value if t.value is not None else 0.0, t.number),
     )
     names = sorted({name for t in trials for name in t.params})
@@ -84,8 +84,8 @@ def summary_table(study_name: str, storage: str | None = None, top: int = 10) ->
     for trial in trials[:top]:
         duration = trial.duration.total_seconds() if trial.duration is not None else None
         value = trial.value * factor if trial.value is not None else float("nan")
-        row = {"trial": trial.number, "state": trial.state.name, "rung": trial.user_attrs.get("rung", 0),
-               "config": trial.user_attrs.get("config", trial.number), column: value}  # unattributed: rung 0, its own
+        row = {"trial": trial.number, "state": trial.state.name, "rung": rung_of(trial),
+               "config": config_of(trial), column: value}
         row.update({name.rsplit(".", 1)[-1]: trial.params.get(name) for name in names})
         row["duration_s"] = None if duration is None else round(duration, 1)
         row["error"] = trial.user_attrs.get("error", "")[:80]
